@@ -1,0 +1,3 @@
+from mdb.cli import main
+
+raise SystemExit(main())

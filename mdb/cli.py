@@ -1,0 +1,107 @@
+"""The ``mdb`` command: router, run, status (and up, view as they land)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import msgspec
+
+from mdb import __version__
+from mdb.bus import DEFAULT_ROUTER_CONFIG, BusError, BusOptions, add_bus_arguments, open_session
+from mdb.config import ConfigError
+from mdb.logs import setup_logging
+
+
+def _cmd_router(ns: argparse.Namespace) -> int:
+    from mdb import router
+
+    setup_logging("router", ns.log_level)
+    opts = BusOptions.from_env(default_config=DEFAULT_ROUTER_CONFIG).with_args(ns)
+    opts.mode = "router"
+    router.serve(opts)
+    return 0
+
+
+def _cmd_run(ns: argparse.Namespace, rest: list[str]) -> int:
+    from mdb import service
+
+    if ns.service is None:
+        print("services: " + (", ".join(sorted(service.SERVICES)) or "(none yet)"))
+        return 0
+    try:
+        spec = service.load_spec(ns.service)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return service.run(spec, rest)
+
+
+def _cmd_status(ns: argparse.Namespace) -> int:
+    from mdb import status
+
+    opts = BusOptions.from_env().with_args(ns)
+    robot = ns.robot or "*"
+    opts.robot = robot if robot != "*" else opts.robot
+    with open_session(opts) as session:
+        entries = status.collect(session, robot, ns.timeout)
+    if ns.json:
+        print(json.dumps([{"robot": e.robot, "service": e.service, "instance": e.instance,
+                           "status": msgspec.to_builtins(e.status) if e.status else None}
+                          for e in entries], indent=2))
+    elif not entries:
+        print(f"no live services for robot {robot!r}")
+    else:
+        print(status.table(entries))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mdb", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"mdb {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("router", help="run the embedded Zenoh router",
+                       description="Run eclipse-zenoh in router mode from a JSON5 file "
+                                   "(default broker_config/router.json5) until Ctrl-C.")
+    add_bus_arguments(p)
+    p.add_argument("--log-level", default=None)
+
+    p = sub.add_parser("run", help="run one service in the foreground", add_help=False,
+                       description="mdb run SERVICE [service flags]; mdb run SERVICE --help")
+    p.add_argument("service", nargs="?", help="service name (omit to list them)")
+
+    p = sub.add_parser("status", help="list the live services of a robot",
+                       description="Every live service (from liveliness) with its status.")
+    add_bus_arguments(p)
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    if argv[:1] == ["run"]:
+        # Everything after the service name belongs to the service's own parser.
+        ns, rest = parser.parse_known_args(argv[:2])
+        rest = argv[2:]
+        if ns.service in ("-h", "--help"):
+            ns.service = None
+        return _cmd_run(ns, rest)
+    ns = parser.parse_args(argv)
+    try:
+        if ns.command == "router":
+            return _cmd_router(ns)
+        if ns.command == "status":
+            return _cmd_status(ns)
+    except (BusError, ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    parser.error(f"unknown command {ns.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

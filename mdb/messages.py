@@ -1,0 +1,342 @@
+"""Message schemas of the bus contract, MessagePack on the wire.
+
+Every message is a ``msgspec.Struct`` decoded with its own type, so a wrong type or a
+missing field is reported with the field's path. Checks that types cannot express (finite
+numbers, matching sizes) live in ``__post_init__`` and name the field. Schemas evolve
+compatibly: a new field always gets a default, and unknown fields from newer senders are
+ignored by older receivers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, TypeVar
+
+import msgspec
+import numpy as np
+
+from mdb.genome import Genome
+
+DEFAULT_MAX_PAYLOAD = 4 * 1024 * 1024
+
+T = TypeVar("T", bound="Message")
+
+
+class MessageError(ValueError):
+    """A payload that was rejected at the boundary; ``str()`` says what was wrong."""
+
+
+class Message(msgspec.Struct, kw_only=True):
+    """Base of every bus message."""
+
+
+def _finite(field: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ValueError(f"{field}: must be finite, got {value}")
+
+
+def _finite_map(field: str, values: dict[str, float]) -> None:
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise ValueError(f"{field}[{name!r}]: must be finite, got {value}")
+
+
+def _non_negative(field: str, value: int) -> None:
+    if value < 0:
+        raise ValueError(f"{field}: must be >= 0, got {value}")
+
+
+def now() -> float:
+    return time.time()
+
+
+class Matrix(msgspec.Struct, kw_only=True, frozen=True):
+    """A float32 matrix: ``rows x cols`` little-endian values, row-major."""
+
+    rows: int
+    cols: int
+    data: bytes
+
+    def __post_init__(self) -> None:
+        _non_negative("rows", self.rows)
+        _non_negative("cols", self.cols)
+        if len(self.data) != self.rows * self.cols * 4:
+            raise ValueError(
+                f"data: {len(self.data)} bytes for a {self.rows}x{self.cols} float32 matrix, "
+                f"expected {self.rows * self.cols * 4}"
+            )
+        if not np.isfinite(self.array()).all():
+            raise ValueError("data: contains NaN or infinity")
+
+    @classmethod
+    def of(cls, array: np.ndarray) -> "Matrix":
+        a = np.ascontiguousarray(array, dtype="<f4")
+        if a.ndim == 1:
+            a = a[:, None]
+        if a.ndim != 2:
+            raise ValueError(f"Matrix.of needs a 1-D or 2-D array, got shape {a.shape}")
+        return cls(rows=a.shape[0], cols=a.shape[1], data=a.tobytes())
+
+    def array(self) -> np.ndarray:
+        return np.frombuffer(self.data, dtype="<f4").reshape(self.rows, self.cols)
+
+
+# --- robot side -------------------------------------------------------------------------
+
+
+class Perception(Message):
+    """What the gateway's perception package made of one sensor frame."""
+
+    seq: int
+    stamp: float
+    sensors: dict[str, float]
+    visible: dict[str, bool] = {}
+
+    def __post_init__(self) -> None:
+        _non_negative("seq", self.seq)
+        _finite("stamp", self.stamp)
+        _finite_map("sensors", self.sensors)
+
+
+class Action(Message):
+    """The action the gateway actually applied for ``seq``, and where it came from."""
+
+    seq: int
+    stamp: float
+    actuators: dict[str, float]
+    # command | hold | stop | behavior: which part of the reactive executor decided.
+    source: str = "command"
+
+    def __post_init__(self) -> None:
+        _non_negative("seq", self.seq)
+        _finite("stamp", self.stamp)
+        _finite_map("actuators", self.actuators)
+
+
+class Command(Message):
+    """The behaviour service's chosen action for perception ``seq``."""
+
+    seq: int
+    actuators: dict[str, float]
+    stamp: float = 0.0
+    by: str = ""
+
+    def __post_init__(self) -> None:
+        _non_negative("seq", self.seq)
+        _finite("stamp", self.stamp)
+        _finite_map("actuators", self.actuators)
+
+
+class BehaviorCurrent(Message):
+    """An ANN controller (perception -> action) for the gateway's reactive executor."""
+
+    genome: Genome
+    inputs: list[str]
+    outputs: list[str]
+    fitness: float
+    version: int = 0
+    # model id -> STM version the controller was evaluated on (coherence).
+    models: dict[str, int] = {}
+
+    def __post_init__(self) -> None:
+        _finite("fitness", self.fitness)
+        if len(self.inputs) != self.genome.n_inputs:
+            raise ValueError(
+                f"inputs: {len(self.inputs)} names for a network with {self.genome.n_inputs} inputs")
+        if len(self.outputs) != self.genome.n_outputs:
+            raise ValueError(
+                f"outputs: {len(self.outputs)} names for a network with {self.genome.n_outputs} outputs")
+
+
+# --- motivation -------------------------------------------------------------------------
+
+
+class Satisfaction(Message):
+    """Satisfaction of iteration ``seq`` under the active motivation."""
+
+    seq: int
+    value: float
+    motivation: str
+
+    def __post_init__(self) -> None:
+        _non_negative("seq", self.seq)
+        _finite("value", self.value)
+
+
+class Motivation(Message):
+    """The DMS's state: dominant motivation, active skill, drives, wellbeing, Q values."""
+
+    stamp: float
+    motivation: str
+    skill: str
+    drives: dict[str, float]
+    wellbeing: float
+    seq: int = 0
+    skill_state: str = "activated"
+    # target ("ball", "dock") -> skill -> Q value in the current state.
+    q_values: dict[str, dict[str, float]] = {}
+
+    def __post_init__(self) -> None:
+        _finite("stamp", self.stamp)
+        _finite("wellbeing", self.wellbeing)
+        _finite_map("drives", self.drives)
+        for target, row in self.q_values.items():
+            _finite_map(f"q_values[{target!r}]", row)
+
+
+# --- memory -----------------------------------------------------------------------------
+
+
+class StmVersion(Message):
+    """A new content of one model's STM is available."""
+
+    model: str
+    version: int
+    size: int
+
+    def __post_init__(self) -> None:
+        _non_negative("version", self.version)
+        _non_negative("size", self.size)
+
+
+class StmSnapshot(Message):
+    """One model's STM: normalized inputs and targets, one row per sample."""
+
+    model: str
+    version: int
+    inputs: Matrix
+    targets: Matrix
+    input_names: list[str] = []
+    target_names: list[str] = []
+    # Optional per-sample weights for the fitness (e.g. saliency); one column.
+    weights: Matrix | None = None
+
+    def __post_init__(self) -> None:
+        _non_negative("version", self.version)
+        if self.inputs.rows != self.targets.rows:
+            raise ValueError(
+                f"targets: {self.targets.rows} rows but inputs has {self.inputs.rows}")
+        if self.input_names and len(self.input_names) != self.inputs.cols:
+            raise ValueError(
+                f"input_names: {len(self.input_names)} names for {self.inputs.cols} input columns")
+        if self.target_names and len(self.target_names) != self.targets.cols:
+            raise ValueError(
+                f"target_names: {len(self.target_names)} names for {self.targets.cols} target columns")
+        if self.weights is not None and (self.weights.rows, self.weights.cols) != (self.inputs.rows, 1):
+            raise ValueError(
+                f"weights: shape {self.weights.rows}x{self.weights.cols}, expected {self.inputs.rows}x1")
+
+
+class LtmEntry(Message):
+    """A model kept in long-term memory with the context it was learned in."""
+
+    model: str
+    genome: Genome
+    fitness: float
+    motivation: str = ""
+    fitness_history: list[float] = []
+    stm_summary: dict[str, float] = {}
+    stamp: float = 0.0
+    entry_id: int = 0
+
+    def __post_init__(self) -> None:
+        _finite("fitness", self.fitness)
+        for i, f in enumerate(self.fitness_history):
+            _finite(f"fitness_history[{i}]", f)
+        _finite_map("stm_summary", self.stm_summary)
+
+
+class LtmReply(Message):
+    model: str
+    entries: list[LtmEntry]
+
+
+# --- evolvers ---------------------------------------------------------------------------
+
+
+class ModelBest(Message):
+    """An island's best model, with the STM version it was scored on."""
+
+    model: str
+    worker: str
+    genome: Genome
+    fitness: float
+    stm_version: int
+    generation: int
+    stamp: float = 0.0
+
+    def __post_init__(self) -> None:
+        _finite("fitness", self.fitness)
+        _non_negative("stm_version", self.stm_version)
+        _non_negative("generation", self.generation)
+
+
+class Migrants(Message):
+    """Individuals an island sends to its siblings every few generations."""
+
+    model: str
+    worker: str
+    generation: int
+    genomes: list[Genome]
+    fitness: list[float]
+
+    def __post_init__(self) -> None:
+        if len(self.fitness) != len(self.genomes):
+            raise ValueError(f"fitness: {len(self.fitness)} values for {len(self.genomes)} genomes")
+        for i, f in enumerate(self.fitness):
+            if math.isnan(f):
+                raise ValueError(f"fitness[{i}]: NaN")
+
+
+# --- runtime ----------------------------------------------------------------------------
+
+
+class Status(Message):
+    """Reply of every service's status queryable."""
+
+    service: str
+    instance: str
+    robot: str
+    host: str
+    pid: int
+    started: float
+    uptime_s: float
+    counters: dict[str, int] = {}
+    rates: dict[str, float] = {}
+    rejected: dict[str, int] = {}
+    last_error: str = ""
+    extra: dict[str, Any] = {}
+
+
+class ErrorReply(Message):
+    """Payload of a queryable's error reply."""
+
+    error: str
+
+
+# --- codec ------------------------------------------------------------------------------
+
+_encoder = msgspec.msgpack.Encoder()
+_decoders: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def encode(message: msgspec.Struct) -> bytes:
+    return _encoder.encode(message)
+
+
+def decode(schema: type[T], payload: bytes | bytearray | memoryview,
+           max_bytes: int = DEFAULT_MAX_PAYLOAD) -> T:
+    """Decode and validate ``payload`` as ``schema``; raise ``MessageError`` saying why not."""
+    name = schema.__name__
+    if len(payload) > max_bytes:
+        raise MessageError(f"{name}: payload of {len(payload)} bytes exceeds the limit of {max_bytes}")
+    decoder = _decoders.get(schema)
+    if decoder is None:
+        decoder = _decoders[schema] = msgspec.msgpack.Decoder(schema)
+    try:
+        return decoder.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise MessageError(f"{name}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise MessageError(f"{name}: malformed MessagePack ({exc})") from None

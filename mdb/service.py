@@ -1,0 +1,107 @@
+"""What a service is, and how ``mdb run <service>`` starts one in the foreground.
+
+A service module exposes a :class:`ServiceSpec`: its name, its configuration schema and a
+``setup(runtime, config)`` function that declares subscriptions, publishers, queryables
+and timers on the runtime and returns the service's state object (or None). The runtime
+then does the work until SIGINT/SIGTERM; if the state object has ``close()``, it is
+called on the way out (flush a database, write a checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from mdb import config as cfg
+from mdb.bus import BusError, BusOptions, add_bus_arguments
+from mdb.logs import setup_logging
+from mdb.runtime import Runtime
+
+log = logging.getLogger("mdb.service")
+
+# Services that ship with the project, by the name used in `mdb run` and deployment files.
+SERVICES: dict[str, str] = {}
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    summary: str
+    config: type[cfg.Config]
+    setup: Callable[[Runtime, Any], Any]
+    # Deliberative services run at lower CPU priority than the reactive path.
+    nice: int = 0
+
+
+def load_spec(name: str) -> ServiceSpec:
+    """A shipped service by name, or any ``package.module:ATTRIBUTE`` spec."""
+    target = SERVICES.get(name, name)
+    if ":" not in target:
+        known = ", ".join(sorted(SERVICES)) or "none yet"
+        raise cfg.ConfigError(f"unknown service {name!r} (known: {known}; or give module:SPEC)")
+    module_name, _, attr = target.partition(":")
+    try:
+        spec = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise cfg.ConfigError(f"service {name!r}: cannot load {target} ({exc})") from None
+    if not isinstance(spec, ServiceSpec):
+        raise cfg.ConfigError(f"service {name!r}: {target} is not a ServiceSpec")
+    return spec
+
+
+def build_parser(spec: ServiceSpec, prog: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog or f"mdb run {spec.name}", description=spec.summary)
+    parser.add_argument("--config", metavar="FILE",
+                        help=f"TOML file with this service's settings (its [{spec.name}] table, "
+                             "or the whole file); flags override it")
+    parser.add_argument("--instance", help="instance id (default: <host>-<pid>); "
+                        "keep it fixed for a worker that must resume its checkpoint")
+    parser.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (env MDB_LOG_LEVEL)")
+    parser.add_argument("--nice", type=int, default=None,
+                        help=f"CPU niceness increment (default {spec.nice})")
+    add_bus_arguments(parser)
+    cfg.add_arguments(parser.add_argument_group(f"{spec.name} settings"), spec.config)
+    return parser
+
+
+def _section(path: str, name: str) -> str | None:
+    data = cfg.read_toml(path)
+    return name if isinstance(data.get(name), dict) else None
+
+
+def run(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Parse flags, build the configuration, run the service until stopped; exit code."""
+    ns = build_parser(spec, prog).parse_args(argv)
+    try:
+        conf = cfg.from_args(ns, spec.config, ns.config,
+                             _section(ns.config, spec.name) if ns.config else None)
+        bus = BusOptions.from_env().with_args(ns)
+    except (cfg.ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    instance = ns.instance or os.environ.get("MDB_INSTANCE")
+    setup_logging(f"{spec.name}/{instance or os.getpid()}", ns.log_level)
+    niceness = spec.nice if ns.nice is None else ns.nice
+    if niceness:
+        os.nice(niceness)
+    try:
+        with Runtime(spec.name, bus, instance) as rt:
+            state = spec.setup(rt, conf)
+            try:
+                rt.run()
+            finally:
+                close = getattr(state, "close", None)
+                if callable(close):
+                    close()
+    except BusError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except cfg.ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,106 @@
+"""Configuration files: errors name the file, the key and the problem; flags override."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import sys
+
+import pytest
+
+from mdb import config as cfg
+from mdb.logs import BurstLog
+from tests.helpers.bus import REPO, child_env
+
+
+class Island(cfg.Config):
+    population: int = 20
+    algorithm: str = "de"
+
+    def __post_init__(self) -> None:
+        cfg.check_range("population", self.population, 4, 10_000)
+        cfg.check_choice("algorithm", self.algorithm, ["de", "jade"])
+
+
+class Experiment(cfg.Config):
+    name: str
+    seed: int = 0
+    models: list[str] = []
+    island: Island = Island()
+    islands: list[Island] = []
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "exp.toml"
+    path.write_text(text)
+    return path
+
+
+def _error(tmp_path, text) -> str:
+    path = _write(tmp_path, text)
+    with pytest.raises(cfg.ConfigError) as err:
+        cfg.load(path, Experiment)
+    message = str(err.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message
+    return message[len(str(path)) + 2:]
+
+
+def test_valid_file(tmp_path):
+    conf = cfg.load(_write(tmp_path, 'name = "x"\n[island]\npopulation = 40\n'), Experiment)
+    assert conf.island.population == 40 and conf.island.algorithm == "de"
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('name = "x"\nsed = 1\n', "key 'sed': unknown key"),
+    ('name = "x"\n[island]\npopulaton = 3\n', "key 'island.populaton': unknown key"),
+    ('seed = 1\n', "key 'name': required key is missing"),
+    ('name = "x"\nseed = "one"\n', "key 'seed': expected int, got str"),
+    ('name = "x"\n[island]\npopulation = 2\n', "key 'island.population': expected a value in [4, 10000], got 2"),
+    ('name = "x"\n[island]\nalgorithm = "pso"\n', "key 'island.algorithm': expected one of 'de', 'jade', got 'pso'"),
+    ('name = "x"\n[[islands]]\n[[islands]]\nalgorithm = "pso"\n', "key 'islands[1].algorithm': expected one of"),
+])
+def test_errors_name_key_and_problem(tmp_path, text, expected):
+    assert _error(tmp_path, text).startswith(expected)
+
+
+def test_not_toml_and_missing_file(tmp_path):
+    assert _error(tmp_path, "name = \n").startswith("not valid TOML")
+    with pytest.raises(cfg.ConfigError, match="nope.toml: file not found"):
+        cfg.load(tmp_path / "nope.toml", Experiment)
+
+
+def test_flags_override_file(tmp_path):
+    parser = argparse.ArgumentParser()
+    cfg.add_arguments(parser, Experiment)
+    ns = parser.parse_args(["--seed", "7", "--models", "a", "--models", "b"])
+    conf = cfg.from_args(ns, Experiment, _write(tmp_path, 'name = "x"\nseed = 1\n'))
+    assert (conf.name, conf.seed, conf.models) == ("x", 7, ["a", "b"])
+
+
+def test_bad_config_exits_nonzero_with_one_line(tmp_path):
+    path = tmp_path / "relay.toml"
+    path.write_text("[relay]\ngain = 'high'\n")
+    out = subprocess.run([sys.executable, "-m", "mdb", "run", "tests.helpers.relay:SPEC",
+                          "--config", str(path)], cwd=REPO, env=child_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.strip() == f"error: {path} [relay]: key 'gain': expected float, got str"
+
+
+def test_unknown_service_exits_nonzero():
+    out = subprocess.run([sys.executable, "-m", "mdb", "run", "no_such_service"], cwd=REPO,
+                         env=child_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "unknown service 'no_such_service'" in out.stderr
+
+
+def test_burst_log_logs_first_then_a_summary(caplog):
+    clock = [0.0]
+    burst = BurstLog(logging.getLogger("t"), window_s=5.0, clock=lambda: clock[0])
+    with caplog.at_level(logging.WARNING):
+        for i in range(100):
+            burst.event("k", f"bad {i}")
+        clock[0] = 6.0
+        burst.flush()
+    assert [r.getMessage() for r in caplog.records] == [
+        "bad 0", "99 more like this on k in the last 5 s; last: bad 99"]
