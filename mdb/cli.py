@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="mdb run SERVICE [service flags]; mdb run SERVICE --help")
     p.add_argument("service", nargs="?", help="service name (omit to list them)")
 
+    sub.add_parser("sim", help="run the simulated robot (a TCP client of the gateway)", add_help=False)
+
     p = sub.add_parser("status", help="list the live services of a robot",
                        description="Every live service (from liveliness) with its status.")
     add_bus_arguments(p)
@@ -83,6 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
+    if argv[:1] == ["sim"]:
+        from sim.robot import main as sim_main
+
+        return sim_main(argv[1:])
     if argv[:1] == ["run"]:
         # Everything after the service name belongs to the service's own parser.
         ns, rest = parser.parse_known_args(argv[:2])

@@ -187,8 +187,14 @@ class Runtime:
     # --- bus entities -----------------------------------------------------------------
 
     def subscribe(self, key: str, schema: type[M], handler: Callable[[M, str], None],
-                  *, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> None:
-        """Decode and validate every sample on ``key`` as ``schema``; call ``handler(msg, key)``."""
+                  *, max_bytes: int = DEFAULT_MAX_PAYLOAD, inline: bool = False) -> None:
+        """Decode and validate every sample on ``key`` as ``schema``; call ``handler(msg, key)``.
+
+        The handler runs on the work thread. With ``inline=True`` decoding and the handler
+        run on Zenoh's callback thread instead: only for a handler that hands the message
+        on at once (a mailbox a latency-critical thread waits on); raising ``ValueError``
+        from it rejects the message.
+        """
 
         def deliver(payload: bytes, sample_key: str) -> None:
             try:
@@ -196,11 +202,23 @@ class Runtime:
             except MessageError as exc:
                 self.reject(sample_key, str(exc))
                 return
+            if inline:
+                try:
+                    handler(message, sample_key)
+                except ValueError as exc:
+                    self.reject(sample_key, str(exc))
+                    return
+                self.count(f"in.{schema.__name__}")
+                return
             self.count(f"in.{schema.__name__}")
             handler(message, sample_key)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            if inline:
+                deliver(sample.payload.to_bytes(), str(sample.key_expr))
+            else:
                 self.call_soon(deliver, sample.payload.to_bytes(), str(sample.key_expr))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))

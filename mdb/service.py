@@ -25,7 +25,9 @@ from mdb.runtime import Runtime
 log = logging.getLogger("mdb.service")
 
 # Services that ship with the project, by the name used in `mdb run` and deployment files.
-SERVICES: dict[str, str] = {}
+SERVICES: dict[str, str] = {
+    "robot_gateway": "services.robot_gateway.service:SPEC",
+}
 
 
 @dataclass(frozen=True)

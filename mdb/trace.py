@@ -1,0 +1,91 @@
+"""Live traces to Rerun: every process of a run logs into one recording.
+
+The launcher gives each process the run's recording id (``MDB_RUN_ID``) and where to send
+traces (``MDB_RERUN``): ``off`` (the default), ``file:DIR`` (each process writes
+``DIR/<process>.rrd``; ``mdb view`` merges them) or ``grpc:URL`` (stream to a running
+viewer, e.g. ``grpc://127.0.0.1:9876/proxy``). Each process logs under its own entity
+prefix, so the merged recording keeps them apart.
+
+Logging happens on a background thread fed by a bounded queue: tracing never slows the
+reactive path, and under overload it drops trace items (counted), never perceptions.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import uuid
+from pathlib import Path
+from typing import Callable
+
+import rerun as rr
+
+log = logging.getLogger("mdb.trace")
+
+APP_ID = "mdb"
+
+
+def run_id() -> str:
+    return os.environ.get("MDB_RUN_ID") or uuid.uuid4().hex[:12]
+
+
+def open_recording(process: str, spec: str | None = None) -> rr.RecordingStream | None:
+    """A recording stream for ``process`` per ``MDB_RERUN`` (None when tracing is off)."""
+    spec = spec if spec is not None else os.environ.get("MDB_RERUN", "off")
+    if spec in ("", "off"):
+        return None
+    rec = rr.RecordingStream(APP_ID, recording_id=run_id())
+    if spec.startswith("file:"):
+        directory = Path(spec[5:])
+        directory.mkdir(parents=True, exist_ok=True)
+        rec.save(directory / f"{process}.rrd")
+    elif spec.startswith("grpc:"):
+        rec.connect_grpc(spec[5:] if "://" in spec[5:] else spec)
+    else:
+        raise ValueError(f"MDB_RERUN: expected off, file:DIR or grpc:URL, got {spec!r}")
+    return rec
+
+
+class Tracer:
+    """Runs trace functions ``fn(rec)`` on one background thread."""
+
+    def __init__(self, rec: rr.RecordingStream | None, max_items: int = 256) -> None:
+        self.rec = rec
+        self.dropped = 0
+        self._q: queue.Queue = queue.Queue(max_items)
+        self._thread = None
+        if rec is not None:
+            self._thread = threading.Thread(target=self._loop, name="trace", daemon=True)
+            self._thread.start()
+
+    @property
+    def enabled(self) -> bool:
+        return self.rec is not None
+
+    def submit(self, fn: Callable[[rr.RecordingStream], None]) -> None:
+        if self.rec is None:
+            return
+        try:
+            self._q.put_nowait(fn)
+        except queue.Full:
+            self.dropped += 1
+
+    def _loop(self) -> None:
+        while True:
+            fn = self._q.get()
+            if fn is None:
+                return
+            try:
+                fn(self.rec)
+            except Exception:
+                log.exception("trace failed")
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join(timeout=10)
+            self.rec.flush()
+            self.rec.disconnect()
+            self._thread = None

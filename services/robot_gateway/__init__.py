@@ -1,0 +1,1 @@
+"""The robot gateway: TCP server for robots, perception package, reactive executor."""

@@ -1,0 +1,202 @@
+"""TCP server for robots: framing, handshake, heartbeats and timeouts; one thread per robot.
+
+It knows nothing of the bus: for a robot that completed its handshake it asks ``attach``
+for a link, hands it each sensor frame and sends back the action the link returns. Every
+protocol violation gets an error frame (where the socket still takes one), the connection
+is closed, ``on_error`` is told, and the server goes on serving the other robots.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from typing import Callable, Protocol
+
+from mdb.robot_config import RobotConfig
+from services.robot_gateway import protocol as proto
+
+log = logging.getLogger("mdb.robot_gateway.server")
+
+READ_CHUNK = 1 << 16
+POLL_S = 0.05
+
+
+class Link(Protocol):
+    def iteration(self, seq: int, stamp: float, image: bytes,
+                  sensors: dict[str, float]) -> tuple[dict[str, float], str]: ...
+
+    def detach(self) -> None: ...
+
+
+class GatewayServer:
+    def __init__(self, config: RobotConfig, attach: Callable[[str], Link],
+                 on_error: Callable[[str, proto.ProtocolError], None],
+                 bind: str | None = None, port: int | None = None) -> None:
+        self.config = config
+        self.settings = config.gateway
+        self._attach = attach
+        self._on_error = on_error
+        self._tokens = {r.id: r.token for r in config.robots}
+        self._ranges = config.raw_ranges()
+        self._connected: set[str] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._sock = socket.create_server(
+            (bind or self.settings.bind, self.settings.port if port is None else port), reuse_port=False)
+        self._sock.settimeout(POLL_S)
+        self.address = self._sock.getsockname()[:2]
+
+    # --- lifecycle ---------------------------------------------------------------------
+
+    def start(self) -> "GatewayServer":
+        t = threading.Thread(target=self._accept_loop, name="gateway-accept", daemon=True)
+        t.start()
+        self._threads.append(t)
+        log.info("serving robots on %s:%d", *self.address)
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5)
+        self._sock.close()
+
+    @property
+    def connected(self) -> list[str]:
+        with self._lock:
+            return sorted(self._connected)
+
+    def _accept_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, peer = self._sock.accept()
+            except (socket.timeout, TimeoutError):
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                raise
+            t = threading.Thread(target=self._serve, args=(conn, f"{peer[0]}:{peer[1]}"),
+                                 name=f"robot-{peer[1]}", daemon=True)
+            t.start()
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+
+    # --- one connection ----------------------------------------------------------------
+
+    def _serve(self, conn: socket.socket, peer: str) -> None:
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.settimeout(POLL_S)
+        robot: str | None = None
+        link: Link | None = None
+        try:
+            reader = _Reader(conn, proto.FrameDecoder(self.settings.max_frame_bytes), self.settings, self._stop)
+            hello = reader.next_frame()
+            if hello is None:
+                return
+            robot, _, token = proto.check_hello(hello)
+            self._admit(robot, token)
+            try:
+                link = self._attach(robot)
+            except Exception:
+                self._release(robot)
+                raise
+            s, c = self.settings, self.config.camera
+            conn.sendall(proto.encode_frame({
+                "type": "welcome", "protocol": proto.PROTOCOL_VERSION, "robot": robot,
+                "heartbeat_s": s.heartbeat_s, "max_frame_bytes": s.max_frame_bytes,
+                "camera": {"width": c.width, "height": c.height, "encoding": "rgb8"},
+                "sensors": sorted(self._ranges), "actuators": self.config.actuator_defaults()}))
+            log.info("robot %s connected from %s", robot, peer)
+            last_seq = -1
+            while not self._stop.is_set():
+                frame = reader.next_frame()
+                if frame is None:
+                    break
+                kind = frame["type"]
+                if kind == "sensors":
+                    seq, stamp, image, values = proto.check_sensors(frame, c.width, c.height, self._ranges)
+                    if seq <= last_seq:
+                        raise proto.ProtocolError(proto.BAD_MESSAGE,
+                                                  f"sensors.seq: {seq} after {last_seq}; seq must increase")
+                    last_seq = seq
+                    actuators, source = link.iteration(seq, stamp, image, values)
+                    conn.sendall(proto.encode_frame(
+                        {"type": "action", "seq": seq, "actuators": actuators, "source": source}))
+                elif kind == "heartbeat":
+                    conn.sendall(proto.encode_frame({"type": "heartbeat", "time": time.time()}))
+                elif kind == "bye":
+                    break
+                else:
+                    raise proto.ProtocolError(proto.BAD_MESSAGE, f"unexpected {kind!r} frame after the handshake")
+        except proto.ProtocolError as err:
+            self._on_error(robot or peer, err)
+            _send_error(conn, err)
+        except (ConnectionError, OSError) as exc:
+            log.info("robot %s (%s) connection lost: %s", robot or "?", peer, exc)
+        finally:
+            if link is not None:
+                link.detach()
+                self._release(robot)
+                log.info("robot %s disconnected", robot)
+            conn.close()
+
+    def _admit(self, robot: str, token: str) -> None:
+        if robot not in self._tokens:
+            raise proto.ProtocolError(proto.UNKNOWN_ROBOT, f"robot {robot!r} is not in the robot configuration")
+        if self._tokens[robot] and token != self._tokens[robot]:
+            raise proto.ProtocolError(proto.BAD_TOKEN, f"wrong token for robot {robot!r}")
+        with self._lock:
+            if robot in self._connected:
+                raise proto.ProtocolError(proto.DUPLICATE_ROBOT, f"robot {robot!r} is already connected")
+            self._connected.add(robot)
+
+    def _release(self, robot: str | None) -> None:
+        with self._lock:
+            self._connected.discard(robot)
+
+
+class _Reader:
+    """Frames from a socket, enforcing the stall and silence timeouts."""
+
+    def __init__(self, conn: socket.socket, decoder: proto.FrameDecoder, settings, stop: threading.Event) -> None:
+        self.conn, self.decoder, self.settings, self.stop = conn, decoder, settings, stop
+        self.frames: list[dict] = []
+        self.last_bytes = time.monotonic()
+
+    def next_frame(self) -> dict | None:
+        """The next frame; None when the peer closed or the server stops."""
+        while not self.frames:
+            if self.stop.is_set():
+                return None
+            try:
+                data = self.conn.recv(READ_CHUNK)
+            except (socket.timeout, TimeoutError):
+                self._check_timeouts()
+                continue
+            if not data:
+                if self.decoder.pending:
+                    raise proto.ProtocolError(proto.BAD_FRAME,
+                                              f"connection closed inside a frame ({self.decoder.pending} bytes pending)")
+                return None
+            self.last_bytes = time.monotonic()
+            self.frames.extend(self.decoder.feed(data))
+        return self.frames.pop(0)
+
+    def _check_timeouts(self) -> None:
+        idle = time.monotonic() - self.last_bytes
+        if self.decoder.pending and idle > self.settings.stall_timeout_s:
+            raise proto.ProtocolError(proto.TIMEOUT, f"frame stalled: {self.decoder.pending} bytes, "
+                                                     f"nothing more for {idle:.1f} s")
+        if idle > 3 * self.settings.heartbeat_s:
+            raise proto.ProtocolError(proto.TIMEOUT, f"silent for {idle:.1f} s (heartbeat is {self.settings.heartbeat_s} s)")
+
+
+def _send_error(conn: socket.socket, err: proto.ProtocolError) -> None:
+    try:
+        conn.settimeout(0.5)
+        conn.sendall(proto.encode_frame({"type": "error", "code": err.code, "message": err.message}))
+    except OSError:
+        pass  # the peer is gone or not reading: closing is all that is left

@@ -1,0 +1,156 @@
+"""The robot gateway process: robots over TCP in, perceptions and actions on the bus out,
+commands and behaviour networks from the bus in."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import rerun as rr
+
+from mdb import keys
+from mdb.bus import REPO_ROOT
+from mdb.config import Config, check_choice
+from mdb.messages import Action, BehaviorCurrent, Command, Perception
+from mdb.robot_config import FALLBACKS, RobotConfig, load_robot
+from mdb.runtime import Runtime
+from mdb.service import ServiceSpec
+from mdb.trace import Tracer, open_recording
+from services.robot_gateway import protocol as proto
+from services.robot_gateway.link import RobotLink
+from services.robot_gateway.perception import TargetReading
+from services.robot_gateway.server import GatewayServer
+
+NAME = "robot_gateway"
+BLOB_COLOURS = [(255, 60, 200), (40, 120, 255), (60, 220, 60), (250, 200, 0)]
+
+
+class GatewayConfig(Config):
+    robot_config: str = "deploy/robots/aibo.toml"
+    port: int = -1                  # -1: the robot configuration's port; 0: any free port
+    bind: str = ""                  # "": the robot configuration's address
+    fallback: str = ""              # "": the robot configuration's policy
+    command_timeout_ms: float = -1  # < 0: the robot configuration's deadline
+    trace_image_every: int = 1      # log every n-th camera image to Rerun
+
+    def __post_init__(self) -> None:
+        if self.fallback:
+            check_choice("fallback", self.fallback, FALLBACKS)
+
+
+def resolve(path: str) -> str:
+    """A path as given, or relative to the checkout when that is where it exists."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_absolute() or p.exists():
+        return str(p)
+    return str(REPO_ROOT / p) if (REPO_ROOT / p).exists() else str(p)
+
+
+def robot_config(conf: GatewayConfig) -> RobotConfig:
+    robot = load_robot(resolve(conf.robot_config))
+    g = robot.gateway
+    g = msgspec.structs.replace(
+        g,
+        port=g.port if conf.port < 0 else conf.port,
+        bind=conf.bind or g.bind,
+        fallback=conf.fallback or g.fallback,
+        command_timeout_ms=g.command_timeout_ms if conf.command_timeout_ms < 0 else conf.command_timeout_ms)
+    return msgspec.structs.replace(robot, gateway=g)
+
+
+class Gateway:
+    def __init__(self, rt: Runtime, conf: GatewayConfig) -> None:
+        self.rt, self.conf = rt, conf
+        self.robot = robot_config(conf)
+        self.tracer = Tracer(open_recording(f"{NAME}-{rt.instance}"))
+        self.links: dict[str, RobotLink] = {}
+        for entry in self.robot.robots:
+            self._add_robot(entry.id)
+        self.server = GatewayServer(self.robot, self._attach, self._on_protocol_error).start()
+        rt.set_status(address=f"{self.server.address[0]}:{self.server.address[1]}")
+        rt.every(1.0, self._report)
+
+    def _add_robot(self, robot: str) -> None:
+        rt = self.rt
+        keys.check_segment(robot, "robot id")
+        perception = rt.publisher(keys.perception(robot), express=True)
+        action = rt.publisher(keys.action(robot), express=True)
+
+        def publish_perception(p: Perception) -> None:
+            perception.put(p)
+            rt.count("perceptions")
+
+        def publish_action(a: Action) -> None:
+            action.put(a)
+            rt.count(f"actions.{a.source}")
+
+        link = RobotLink(robot, self.robot, publish_perception, publish_action,
+                         trace=self._trace if self.tracer.enabled else None)
+        self.links[robot] = link
+
+        def on_command(cmd: Command, key: str) -> None:
+            link.executor.check_command(cmd)  # ValueError: rejected, the executor falls back
+            link.mailbox.put(cmd)
+
+        def on_behavior(b: BehaviorCurrent, key: str) -> None:
+            try:
+                with link._lock:
+                    link.executor.set_behavior(b)
+            except ValueError as exc:
+                rt.reject(key, str(exc))
+                return
+            rt.log.info("robot %s: behaviour v%d installed (fitness %.4g)", robot, b.version, b.fitness)
+
+        rt.subscribe(keys.command(robot), Command, on_command, inline=True)
+        rt.subscribe(keys.behavior_current(robot), BehaviorCurrent, on_behavior)
+
+    def _attach(self, robot: str) -> RobotLink:
+        return self.links[robot].attach()
+
+    def _on_protocol_error(self, who: str, err: proto.ProtocolError) -> None:
+        self.rt.count(f"protocol.{err.code}")
+        self.rt.reject(f"robot:{who}", err.message)
+
+    def _report(self) -> None:
+        self.rt.set_status(robots={
+            robot: {**vars(link.stats),
+                    "stale_commands": link.mailbox.stale}
+            for robot, link in self.links.items()}, trace_dropped=self.tracer.dropped)
+
+    def _trace(self, robot: str, rgb: np.ndarray, readings: dict[str, TargetReading],
+               perception: Perception, action: Action) -> None:
+        every = max(1, self.conf.trace_image_every)
+        image = rgb.copy() if perception.seq % every == 0 else None
+
+        def log(rec: rr.RecordingStream) -> None:
+            base = f"gateway/{robot}"
+            rec.set_time("iteration", sequence=perception.seq)
+            rec.set_time("sim_time", duration=perception.stamp)
+            if image is not None:
+                rec.log(f"{base}/camera", rr.Image(image))
+                blobs = [(n, r.blob) for n, r in readings.items() if r.blob is not None]
+                rec.log(f"{base}/camera/blobs", rr.Boxes2D(
+                    mins=[(b.box[0], b.box[1]) for _, b in blobs] or np.zeros((0, 2)),
+                    sizes=[(b.box[2] - b.box[0] + 1, b.box[3] - b.box[1] + 1) for _, b in blobs] or np.zeros((0, 2)),
+                    labels=[f"{n} {readings[n].distance:.2f} m {np.degrees(readings[n].angle):+.0f}°" for n, _ in blobs],
+                    colors=[BLOB_COLOURS[i % len(BLOB_COLOURS)] for i in range(len(blobs))]))
+            for name, value in perception.sensors.items():
+                rec.log(f"{base}/perception/{name}", rr.Scalars(value))
+            for name, value in action.actuators.items():
+                rec.log(f"{base}/action/{name}", rr.Scalars(value))
+            rec.log(f"{base}/action/source", rr.TextLog(action.source))
+
+        self.tracer.submit(log)
+
+    def close(self) -> None:
+        self.server.close()
+        self.tracer.close()
+
+
+def setup(rt: Runtime, conf: GatewayConfig) -> Gateway:
+    return Gateway(rt, conf)
+
+
+SPEC = ServiceSpec(name=NAME, summary="TCP server for robots: perception, reactive executor, bus I/O",
+                   config=GatewayConfig, setup=setup)

@@ -1,0 +1,230 @@
+"""The simulated robot's own processor: it only senses and acts, over TCP, like hardware.
+
+It speaks the robot protocol of the README with nothing but ``socket`` and plain
+``msgpack`` (no MDB bus code), so a robot in any language can do the same: hello ->
+welcome, then one sensors frame per iteration answered by one action frame. When the
+gateway goes away it reconnects and resends the frame it was waiting on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import msgspec
+
+from mdb import config as cfg
+from mdb.logs import setup_logging
+from mdb.trace import open_recording
+from sim.world import World, WorldConfig
+
+log = logging.getLogger("mdb.sim")
+PROTOCOL = 1
+
+
+class RobotConfig(cfg.Config):
+    host: str = "127.0.0.1"
+    port: int = 7600
+    robot: str = "aibo"
+    token: str = ""
+    iterations: int = 0              # 0: run until stopped
+    seed: int = 0
+    connect_timeout_s: float = 30.0  # give up when no gateway answers for this long
+    summary: str = ""                # write the ground-truth summary (JSON) here
+    world: WorldConfig = WorldConfig()
+
+
+class GatewayError(Exception):
+    """The gateway sent an error frame."""
+
+
+class Connection:
+    """Length-prefixed MessagePack frames on a TCP socket (plain msgpack, as any robot)."""
+
+    def __init__(self, host: str, port: int, timeout: float = 30.0) -> None:
+        self.sock = socket.create_connection((host, port), timeout=5.0)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock.settimeout(timeout)
+
+    def send(self, message: dict[str, Any]) -> None:
+        body = msgpack.packb(message, use_bin_type=True)
+        self.sock.sendall(struct.pack(">I", len(body)) + body)
+
+    def _exactly(self, n: int) -> bytes:
+        chunks, got = [], 0
+        while got < n:
+            chunk = self.sock.recv(n - got)
+            if not chunk:
+                raise ConnectionError("gateway closed the connection")
+            chunks.append(chunk)
+            got += len(chunk)
+        return b"".join(chunks)
+
+    def receive(self) -> dict[str, Any]:
+        (length,) = struct.unpack(">I", self._exactly(4))
+        message = msgpack.unpackb(self._exactly(length), raw=False)
+        if message.get("type") == "error":
+            raise GatewayError(f"{message.get('code')}: {message.get('message')}")
+        return message
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class SimRobot:
+    def __init__(self, config: RobotConfig) -> None:
+        self.config = config
+        self.world = World(config.world)
+        self.stop = threading.Event()
+        self.rec = open_recording(f"sim-{config.robot}")
+        self.conn: Connection | None = None
+        self.reconnects = 0
+        self.sources: dict[str, int] = {}
+
+    def _connect(self) -> Connection:
+        c = self.config
+        deadline = time.monotonic() + c.connect_timeout_s
+        delay = 0.1
+        while not self.stop.is_set():
+            try:
+                conn = Connection(c.host, c.port)
+                conn.send({"type": "hello", "robot": c.robot, "protocol": PROTOCOL, "token": c.token})
+                welcome = conn.receive()
+                if welcome.get("type") != "welcome":
+                    raise ConnectionError(f"expected welcome, got {welcome.get('type')!r}")
+                log.info("connected to the gateway at %s:%d", c.host, c.port)
+                return conn
+            except (ConnectionError, OSError) as exc:
+                if time.monotonic() > deadline:
+                    raise ConnectionError(f"no gateway at {c.host}:{c.port} for {c.connect_timeout_s} s ({exc})")
+                time.sleep(delay)  # reconnect back-off: the gateway is (re)starting
+                delay = min(delay * 2, 1.0)
+        raise ConnectionError("stopped")
+
+    def _exchange(self, frame: dict[str, Any]) -> dict[str, Any]:
+        """Send one sensors frame, return the action for it (reconnecting as needed)."""
+        while True:
+            if self.conn is None:
+                self.conn = self._connect()
+            try:
+                self.conn.send({"type": "sensors", **frame})
+                while True:
+                    reply = self.conn.receive()
+                    if reply.get("type") == "action" and reply.get("seq") == frame["seq"]:
+                        return reply
+            except (ConnectionError, OSError) as exc:
+                log.warning("lost the gateway (%s); reconnecting", exc)
+                self.conn.close()
+                self.conn = None
+                self.reconnects += 1
+
+    def run(self) -> dict[str, Any]:
+        c = self.config
+        frame = self.world.reset(c.seed)
+        started = time.perf_counter()
+        try:
+            while not self.stop.is_set() and (c.iterations <= 0 or self.world.seq < c.iterations):
+                reply = self._exchange(frame)
+                source = reply.get("source", "?")
+                self.sources[source] = self.sources.get(source, 0) + 1
+                frame = self.world.step(reply.get("actuators", {}))
+                self._trace()
+            if self.conn is not None:
+                self.conn.send({"type": "bye"})
+        finally:
+            if self.conn is not None:
+                self.conn.close()
+        return self.summary(time.perf_counter() - started)
+
+    def summary(self, wall_s: float) -> dict[str, Any]:
+        w = self.world
+        events = w.events
+        return {
+            "robot": self.config.robot, "seed": self.config.seed, "iterations": w.seq,
+            "sim_time_s": round(w.time, 3), "wall_time_s": round(wall_s, 3),
+            "iterations_per_s": round(w.seq / wall_s, 2) if wall_s > 0 else 0.0,
+            "catches": w.truth.catches,
+            "lost": sum(e["event"] == "lost" for e in events),
+            "robot_moved": sum(e["event"] == "robot_moved" for e in events),
+            "battery": round(w.battery, 4), "upright": w.truth.upright,
+            "action_sources": self.sources, "reconnects": self.reconnects,
+            "events": events,
+        }
+
+    def _trace(self) -> None:
+        if self.rec is None:
+            return
+        import rerun as rr
+
+        t, rec, base = self.world.truth, self.rec, f"sim/{self.config.robot}"
+        rec.set_time("iteration", sequence=self.world.seq)
+        rec.set_time("sim_time", duration=t.time)
+        heading = (math.cos(t.robot_yaw) * 0.25, math.sin(t.robot_yaw) * 0.25)
+        rec.log(f"{base}/world/robot", rr.Arrows2D(origins=[t.robot_xy], vectors=[heading],
+                                                   colors=[(230, 230, 240)], labels=["robot"]))
+        rec.log(f"{base}/world/ball", rr.Points2D([t.ball_xy], radii=[self.config.world.ball_radius],
+                                                  colors=[(255, 102, 178)]))
+        rec.log(f"{base}/world/dock", rr.Points2D([t.dock_xy], radii=[self.config.world.dock_radius],
+                                                  colors=[(40, 90, 240)]))
+        rec.log(f"{base}/world/path", rr.LineStrips2D([t.path[-2000:]], colors=[(150, 150, 150)]))
+        rec.log(f"{base}/truth/catches", rr.Scalars(t.catches))
+        rec.log(f"{base}/truth/ball_distance", rr.Scalars(t.ball_distance))
+        rec.log(f"{base}/truth/ball_bearing", rr.Scalars(t.ball_bearing))
+        rec.log(f"{base}/truth/battery", rr.Scalars(self.world.battery))
+
+    def close(self) -> None:
+        self.world.close()
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mdb sim", description="The simulated AIBO-like robot (a TCP client of the gateway).")
+    parser.add_argument("--config", metavar="FILE", help="TOML file; its [sim] table (or the whole file)")
+    parser.add_argument("--gui", action="store_true", help="show the PyBullet window")
+    parser.add_argument("--log-level", default=None)
+    cfg.add_arguments(parser, RobotConfig)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    setup_logging("sim", ns.log_level)
+    try:
+        section = None
+        if ns.config:
+            section = "sim" if isinstance(cfg.read_toml(ns.config).get("sim"), dict) else None
+        conf = cfg.from_args(ns, RobotConfig, ns.config, section)
+        if ns.gui:
+            conf = msgspec.structs.replace(conf, world=msgspec.structs.replace(conf.world, gui=True))
+    except cfg.ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    robot = SimRobot(conf)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: robot.stop.set())
+    try:
+        summary = robot.run()
+    except (ConnectionError, GatewayError) as exc:
+        log.error("%s", exc)
+        return 1
+    finally:
+        robot.close()
+    log.info("done: %d iterations, %d catches, %.1f it/s", summary["iterations"], summary["catches"],
+             summary["iterations_per_s"])
+    if conf.summary:
+        Path(conf.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(conf.summary).write_text(json.dumps(summary, indent=2))
+    return 0
