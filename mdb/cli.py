@@ -72,6 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
                        description="mdb run SERVICE [service flags]; mdb run SERVICE --help")
     p.add_argument("service", nargs="?", help="service name (omit to list them)")
 
+    p = sub.add_parser("up", help="start this host's share of a deployment",
+                       description="Start the router and the processes of a deployment file, "
+                                   "restart crashed ones, stop all on Ctrl-C, print a summary.")
+    p.add_argument("deployment", help="deployment file, e.g. deploy/local.toml")
+    p.add_argument("--host", help="start only this host's share of a multi-host file")
+    p.add_argument("--run-id", help="recording id shared by every host of the run (default: name-date)")
+    p.add_argument("--rerun", help="off | file | grpc:URL (stream to a running viewer); overrides the file")
+    p.add_argument("--log-level", default=None)
+
     sub.add_parser("sim", help="run the simulated robot (a TCP client of the gateway)", add_help=False)
 
     p = sub.add_parser("status", help="list the live services of a robot",
@@ -102,7 +111,12 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_router(ns)
         if ns.command == "status":
             return _cmd_status(ns)
-    except (BusError, ConfigError) as exc:
+        if ns.command == "up":
+            from mdb.launcher import up
+
+            setup_logging("up", ns.log_level)
+            return up(ns.deployment, ns.host, ns.run_id, ns.rerun)
+    except (BusError, ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     parser.error(f"unknown command {ns.command}")

@@ -166,3 +166,16 @@ def from_args(ns: argparse.Namespace, schema: type[C], path: str | Path | None =
     if path is not None:
         return load(path, schema, section, given)
     return convert(given, schema, "command line")
+
+
+def resolve_path(path: str | Path) -> str:
+    """``path`` as given when it exists (or is absolute), else relative to the checkout.
+
+    Deployment and robot files name shipped files like ``deploy/robots/aibo.toml``; this
+    lets them work from any working directory.
+    """
+    p = Path(path)
+    if p.is_absolute() or p.exists():
+        return str(p)
+    repo = Path(__file__).resolve().parents[1]
+    return str(repo / p) if (repo / p).exists() else str(p)

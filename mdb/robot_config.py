@@ -55,6 +55,11 @@ class CameraConfig(Config):
     hfov_deg: float = 60.0
     mount_height: float = 0.25     # m, lens above the floor
     pitch_deg: float = 15.0        # looking down by this much
+    # Sensors that orient the camera: the head's pan joint, and the body's attitude from
+    # an IMU (a trotting body rocks a few degrees, which would bias the bearing). "" = none.
+    pan_sensor: str = "head_angle"
+    roll_sensor: str = ""
+    pitch_sensor: str = ""
 
     def __post_init__(self) -> None:
         check_range("width", self.width, 8, 4096)

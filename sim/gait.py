@@ -28,7 +28,7 @@ class GaitParams:
     stride_per_mps: float = 1.2   # rad of hip swing amplitude per m/s of linear speed
     max_stride: float = 0.2       # rad
     knee_lift: float = 0.25       # rad, extra knee bend at mid-swing
-    max_roll: float = 0.2         # rad, largest sideways sweep
+    max_roll: float = 0.12        # rad, largest sideways sweep (larger ones slip, turning less)
     roll_ff: float = 0.05         # rad of sweep per rad/s commanded (feed-forward)
     roll_kp: float = 0.15         # rad per rad/s of yaw-rate error
     roll_ki: float = 0.15         # rad per rad of integrated yaw error

@@ -12,6 +12,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import signal
 import socket
 import struct
@@ -224,7 +225,10 @@ def main(argv: list[str] | None = None) -> int:
         robot.close()
     log.info("done: %d iterations, %d catches, %.1f it/s", summary["iterations"], summary["catches"],
              summary["iterations_per_s"])
-    if conf.summary:
-        Path(conf.summary).parent.mkdir(parents=True, exist_ok=True)
-        Path(conf.summary).write_text(json.dumps(summary, indent=2))
+    path = conf.summary
+    if not path and os.environ.get("MDB_RUN_DIR"):  # started by the launcher
+        path = str(Path(os.environ["MDB_RUN_DIR"]) / f"{os.environ.get('MDB_INSTANCE', 'robot')}-summary.json")
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(summary, indent=2))
     return 0

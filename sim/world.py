@@ -3,8 +3,8 @@ charging dock, a battery, and a scripted teacher.
 
 ``World`` follows the gymnasium shape: ``reset(seed)`` returns the first sensor frame and
 ``step(action)`` applies an action for one iteration and returns the next frame. A frame
-holds only what the robot's own processor senses (raw camera bytes, head angle, battery,
-bump); ground truth (poses, catches, teacher moves) is kept in ``truth`` and ``events``
+holds only what the robot's own processor senses (raw camera bytes, head angle, IMU
+attitude, battery, bump); ground truth (poses, catches, teacher moves) is kept in ``truth`` and ``events``
 for evaluation, outside what the robot perceives. Same seed and same actions give the
 same trajectory.
 """
@@ -37,7 +37,7 @@ class WorldConfig(Config):
     seed: int = 0
     iteration_s: float = 0.8          # sim seconds one action is applied for (one gait cycle)
     linear_speed: float = 0.1         # m/s; the paper fixes it, the MDB picks the turn
-    max_angular_speed: float = 0.5    # rad/s
+    max_angular_speed: float = 0.25   # rad/s, about the most this trot can turn
     arena_size: float = 5.0           # m, square, walled
     ball_radius: float = 0.08         # m
     dock_xy: tuple[float, float] = (-2.0, 0.0)
@@ -51,6 +51,7 @@ class WorldConfig(Config):
     battery_charge: float = 0.05         # per second while at the dock
     battery_start: float = 1.0
     motor_force: float = 10.0
+    floor_friction: float = 0.3         # times the feet's 1.0: a smooth floor (more grip makes the feet stick and turn less)
     gui: bool = False
     teacher: TeacherConfig = TeacherConfig()
 
@@ -159,7 +160,7 @@ class World:
                                   physicsClientId=c)
         self.floor = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c),
                                        vis, physicsClientId=c)
-        p.changeDynamics(self.floor, -1, lateralFriction=1.0, physicsClientId=c)
+        p.changeDynamics(self.floor, -1, lateralFriction=cfg.floor_friction, physicsClientId=c)
         t, h = 0.05, 0.3
         self.walls = [
             self._box((half + t, t, h / 2), (0, half + t, h / 2), WALL_RGBA),
@@ -328,15 +329,22 @@ class World:
         half_fov = math.radians(self.config.camera_hfov_deg) / 2
         return abs(self.truth.ball_bearing) < half_fov and self.truth.ball_distance < 4.0
 
+    def sensors(self, bump: bool = False) -> dict[str, float]:
+        """The robot's own non-camera sensors: head joint, IMU attitude, battery, bump."""
+        c = self.client
+        head = p.getJointState(self.robot, self._head_link, physicsClientId=c)[0]
+        _, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        roll, pitch, _ = p.getEulerFromQuaternion(orn)
+        return {"head_angle": float(head), "body_roll": float(roll), "body_pitch": float(pitch),
+                "battery": float(self.battery), "bump": 1.0 if bump else 0.0}
+
     def _frame(self, bump: bool) -> dict[str, Any]:
         """The raw sensor frame of the robot protocol (what the robot itself senses)."""
         image = self.render()
-        head = p.getJointState(self.robot, self._head_link, physicsClientId=self.client)[0]
         return {
             "seq": self.seq,
             "time": round(self.time, 6),
             "camera": {"width": image.shape[1], "height": image.shape[0], "encoding": "rgb8",
                        "data": image.tobytes()},
-            "sensors": {"head_angle": float(head), "battery": float(self.battery),
-                        "bump": 1.0 if bump else 0.0},
+            "sensors": self.sensors(bump),
         }

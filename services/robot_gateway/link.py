@@ -55,7 +55,7 @@ class RobotLink:
                   sensors: dict[str, float]) -> tuple[dict[str, float], str]:
         cam = self.config.camera
         rgb = np.frombuffer(image, dtype=np.uint8).reshape(cam.height, cam.width, 3)
-        readings = perceive(rgb, self.camera, self.config.targets, sensors.get("head_angle", 0.0))
+        readings = perceive(rgb, self.camera, self.config.targets, sensors)
         values, visible = dict(sensors), {}
         for name, r in readings.items():
             self._unseen[name] = 0 if r.visible else self._unseen[name] + 1

@@ -2,8 +2,8 @@
 
 A target is found by colour rules on the RGB pixels (a minimum on one channel and ratios
 between channels, e.g. pink: r > 90, r > 1.5 g, b > 1.2 g, r > b). Its bearing comes from
-the blob's centroid ray through the camera model (pitched camera, pan head: the head angle
-is added so the angle is relative to the body). Its distance comes from its known size:
+the blob's centroid ray through the camera model (pitched camera on a pan head, on a body
+whose roll and pitch the robot may report), so the angle is relative to the heading. Its distance comes from its known size:
 
 - sphere of radius R: the blob's area gives the angular diameter. Off the optical axis a
   sphere's image is an ellipse stretched by 1/cos^2(theta) radially and 1/cos(theta)
@@ -15,8 +15,7 @@ is added so the angle is relative to the body). Its distance comes from its know
   H / (tan(-e_bottom) - tan(-e_top)), which does not depend on the camera's height and
   little on its pitch; the reported distance adds R_c (to the axis).
 
-A blob cut by the image border keeps its bearing; its size is then read from the uncut
-extent. Everything here is numpy only: the gateway calls it per frame.
+A ball cut by the image border is measured on the circle through its visible outline. Everything here is numpy only: the gateway calls it per frame.
 """
 
 from __future__ import annotations
@@ -36,6 +35,7 @@ class Blob:
     cy: float                      # centroid row (px)
     box: tuple[int, int, int, int]  # x0, y0, x1, y1 inclusive
     clipped: bool
+    radius_px: float | None = None  # from the outline, for a ball cut by the border
 
 
 @dataclass
@@ -46,9 +46,29 @@ class TargetReading:
     blob: Blob | None = None
 
 
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 @dataclass
 class Camera:
-    """Pinhole model of the robot's head camera, pitched down by ``pitch``."""
+    """Pinhole model of the robot's head camera, pitched down by ``pitch``.
+
+    Rays are expressed in the level frame that turns with the body's heading (x forward,
+    y left, z up): camera -> head (fixed pitch) -> body (pan joint) -> level (the body's
+    roll and pitch, when the robot reports them).
+    """
 
     config: CameraConfig
     f: float = field(init=False)
@@ -58,17 +78,17 @@ class Camera:
         self.f = (c.width / 2) / math.tan(math.radians(c.hfov_deg) / 2)
         self.pitch = math.radians(c.pitch_deg)
         self.cu, self.cv = c.width / 2 - 0.5, c.height / 2 - 0.5
+        self.orient(0.0, 0.0, 0.0)
+
+    def orient(self, pan: float, roll: float, pitch: float) -> None:
+        """Set the head pan and body attitude of the current frame."""
+        self._rot = _rot_y(pitch) @ _rot_x(roll) @ _rot_z(pan) @ _rot_y(self.pitch)
 
     def ray(self, u: float, v: float) -> tuple[float, float, float]:
-        """Unit ray (forward, left, up) of pixel (u, v) in the level head frame."""
-        left = -(u - self.cu) / self.f
-        up = -(v - self.cv) / self.f
-        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
-        # camera forward = (cos p, 0, -sin p); camera up = (sin p, 0, cos p)
-        x = cp + up * sp
-        z = -sp + up * cp
-        n = math.sqrt(x * x + left * left + z * z)
-        return x / n, left / n, z / n
+        """Unit ray (forward, left, up) of pixel (u, v) in the level frame."""
+        r = self._rot @ np.array([1.0, -(u - self.cu) / self.f, -(v - self.cv) / self.f])
+        r /= np.linalg.norm(r)
+        return float(r[0]), float(r[1]), float(r[2])
 
     def bearing(self, u: float, v: float) -> float:
         x, y, _ = self.ray(u, v)
@@ -91,6 +111,33 @@ def colour_mask(image: np.ndarray, target: TargetConfig) -> np.ndarray:
     return mask
 
 
+def fit_circle(mask: np.ndarray) -> tuple[float, float, float] | None:
+    """(cx, cy, r) of the circle through the blob's outline, ignoring the image border.
+
+    For a ball cut by the border, the centroid and area of what is left are biased; the
+    visible arc of its outline still determines the circle (algebraic least squares).
+    """
+    h, w = mask.shape
+    inner = mask.copy()
+    inner[1:-1, 1:-1] = (mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1]
+                         & mask[1:-1, :-2] & mask[1:-1, 2:])
+    edge = mask & ~inner
+    edge[0, :] = edge[-1, :] = False
+    edge[:, 0] = edge[:, -1] = False
+    ys, xs = np.nonzero(edge)
+    if len(xs) < 8:
+        return None
+    x, y = xs.astype(np.float64), ys.astype(np.float64)
+    a = np.column_stack([x, y, np.ones_like(x)])
+    sol, *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    cx, cy = sol[0] / 2, sol[1] / 2
+    r2 = sol[2] + cx * cx + cy * cy
+    if r2 <= 0:
+        return None
+    # Outline pixels sit half a pixel inside the true edge.
+    return float(cx), float(cy), float(math.sqrt(r2)) + 0.5
+
+
 def find_blob(image: np.ndarray, target: TargetConfig) -> Blob | None:
     mask = colour_mask(image, target)
     ys, xs = np.nonzero(mask)
@@ -99,13 +146,20 @@ def find_blob(image: np.ndarray, target: TargetConfig) -> Blob | None:
     h, w = mask.shape
     x0, x1, y0, y1 = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
     clipped = x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1
-    return Blob(target.name, int(len(xs)), float(xs.mean()), float(ys.mean()), (x0, y0, x1, y1), clipped)
+    cx, cy, radius = float(xs.mean()), float(ys.mean()), None
+    if clipped and target.shape == "sphere":
+        circle = fit_circle(mask)
+        if circle is not None:
+            cx, cy, radius = circle
+    return Blob(target.name, int(len(xs)), cx, cy, (x0, y0, x1, y1), clipped, radius)
 
 
 def _sphere_distance(cam: Camera, blob: Blob, radius: float, mount_height: float) -> float:
     x0, y0, x1, y1 = blob.box
-    if blob.clipped:
-        # Cut by the border: the uncut extent is the diameter (it is never smaller).
+    if blob.radius_px is not None:
+        diameter_px = 2.0 * blob.radius_px
+    elif blob.clipped:
+        # Cut by the border and no usable outline: the uncut extent (never too large).
         diameter_px = float(max(x1 - x0 + 1, y1 - y0 + 1))
     else:
         diameter_px = 2.0 * math.sqrt(blob.pixels / math.pi)
@@ -136,17 +190,23 @@ def _cylinder_distance(cam: Camera, blob: Blob, mask_cols: np.ndarray, target: T
 
 
 def perceive(image: np.ndarray, camera: Camera, targets: list[TargetConfig],
-             head_angle: float = 0.0) -> dict[str, TargetReading]:
+             sensors: dict[str, float] | None = None) -> dict[str, TargetReading]:
     """Distance (m, horizontal from the lens) and angle (rad, from the body's heading,
-    positive to the left) to every target in ``image`` (``height x width x 3`` uint8)."""
+    positive to the left) to every target in ``image`` (``height x width x 3`` uint8).
+
+    ``sensors`` are the frame's raw sensors: the camera's pan/roll/pitch sensors orient it.
+    """
     out: dict[str, TargetReading] = {}
-    mount = camera.config.mount_height
+    cfg, sensors = camera.config, sensors or {}
+    camera.orient(sensors.get(cfg.pan_sensor, 0.0), sensors.get(cfg.roll_sensor, 0.0),
+                  sensors.get(cfg.pitch_sensor, 0.0))
+    mount = cfg.mount_height
     for target in targets:
         blob = find_blob(image, target)
         if blob is None:
             out[target.name] = TargetReading(visible=False)
             continue
-        angle = camera.bearing(blob.cx, blob.cy) + head_angle
+        angle = camera.bearing(blob.cx, blob.cy)
         if target.shape == "sphere":
             distance = _sphere_distance(camera, blob, target.radius, mount)
         else:

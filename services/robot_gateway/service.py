@@ -8,8 +8,7 @@ import numpy as np
 import rerun as rr
 
 from mdb import keys
-from mdb.bus import REPO_ROOT
-from mdb.config import Config, check_choice
+from mdb.config import Config, check_choice, resolve_path
 from mdb.messages import Action, BehaviorCurrent, Command, Perception
 from mdb.robot_config import FALLBACKS, RobotConfig, load_robot
 from mdb.runtime import Runtime
@@ -37,18 +36,8 @@ class GatewayConfig(Config):
             check_choice("fallback", self.fallback, FALLBACKS)
 
 
-def resolve(path: str) -> str:
-    """A path as given, or relative to the checkout when that is where it exists."""
-    from pathlib import Path
-
-    p = Path(path)
-    if p.is_absolute() or p.exists():
-        return str(p)
-    return str(REPO_ROOT / p) if (REPO_ROOT / p).exists() else str(p)
-
-
 def robot_config(conf: GatewayConfig) -> RobotConfig:
-    robot = load_robot(resolve(conf.robot_config))
+    robot = load_robot(resolve_path(conf.robot_config))
     g = robot.gateway
     g = msgspec.structs.replace(
         g,

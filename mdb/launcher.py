@@ -1,0 +1,292 @@
+"""``mdb up``: start this host's share of a deployment, keep it running, stop it cleanly.
+
+The router starts first (its "listening" line is the readiness event); then every process
+of the host, each as its own ``python -m mdb ...`` process in its own session (so that a
+Ctrl-C reaches the launcher only, which then stops them in reverse order). A process that
+exits is restarted by its policy with exponential back-off; a ``main`` process that exits
+with 0 ends the run. Logs, Rerun recordings and the summary go to the run directory.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import msgspec
+
+from mdb import keys
+from mdb.bus import BusOptions, open_session
+from mdb.config import resolve_path
+from mdb.deployment import Deployment, HostConfig, ProcessConfig
+from mdb.messages import Action, MessageError, decode
+
+log = logging.getLogger("mdb.launcher")
+
+BACKOFF_START_S, BACKOFF_MAX_S = 0.5, 5.0
+
+
+@dataclass
+class Child:
+    config: ProcessConfig
+    proc: subprocess.Popen | None = None
+    log_file: IO | None = None
+    restarts: int = 0
+    started_at: float = 0.0
+    next_start: float = 0.0
+    exit_codes: list[int] = field(default_factory=list)
+    done: bool = False             # will not be started again
+
+    @property
+    def state(self) -> str:
+        if self.proc is not None and self.proc.poll() is None:
+            return "up"
+        return "done" if self.done else "restarting"
+
+
+class Progress:
+    """Counts the robot's iterations from the bus for the progress line."""
+
+    def __init__(self) -> None:
+        self.iterations = 0
+        self.last_seq = -1
+        self.sources: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def on_action(self, sample) -> None:
+        try:
+            a = decode(Action, sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            self.iterations += 1
+            self.last_seq = a.seq
+            self.sources[a.source] = self.sources.get(a.source, 0) + 1
+
+
+def _client_endpoint(host: HostConfig) -> list[str]:
+    if host.router:
+        listen = host.listen or ["tcp/127.0.0.1:7447"]
+        return [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1").split("#")[0] for e in listen[:1]]
+    return list(host.connect)
+
+
+class Launcher:
+    def __init__(self, deployment: Deployment, host: HostConfig, run_id: str, run_dir: Path,
+                 rerun: str | None = None) -> None:
+        self.d, self.host, self.run_id, self.run_dir = deployment, host, run_id, run_dir
+        self.rerun = rerun or deployment.rerun
+        self.children = [Child(p) for p in deployment.processes_of(host.name)]
+        self.router: subprocess.Popen | None = None
+        self.stopping = threading.Event()
+        self.failed = False
+        self.progress = Progress()
+        self.started = time.monotonic()
+
+    # --- environment ---------------------------------------------------------------------
+
+    def _env(self, child: Child | None = None) -> dict[str, str]:
+        env = dict(os.environ)
+        env.update(BusOptions(connect=_client_endpoint(self.host), robot=self.d.robot,
+                              zenoh_config=None).to_env())
+        env.pop("MDB_ZENOH_CONFIG", None)
+        env["MDB_RUN_ID"] = self.run_id
+        env["MDB_RUN_DIR"] = str(self.run_dir)
+        env["MDB_RERUN"] = {"off": "off", "file": f"file:{self.run_dir / 'rrd'}"}.get(self.rerun, self.rerun)
+        env["PYTHONUNBUFFERED"] = "1"
+        if child is not None:
+            env["MDB_INSTANCE"] = child.config.name
+            env.update(child.config.env)
+        return env
+
+    # --- router --------------------------------------------------------------------------
+
+    def start_router(self, timeout: float = 30.0) -> None:
+        h = self.host
+        cmd = [sys.executable, "-m", "mdb", "router", "--zenoh-config", resolve_path(h.router_config)]
+        for e in h.listen:
+            cmd += ["--listen", e]
+        for e in h.connect:
+            cmd += ["--connect", e]
+        env = self._env()
+        for k in ("MDB_CONNECT", "MDB_LISTEN", "MDB_MODE"):
+            env.pop(k, None)
+        self.router = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                       text=True, start_new_session=True)
+        ready = threading.Event()
+        out = open(self.run_dir / "router.log", "a")
+
+        def pump() -> None:
+            for line in self.router.stderr:
+                out.write(line)
+                out.flush()
+                if "listening on" in line:
+                    ready.set()
+            out.close()
+
+        threading.Thread(target=pump, daemon=True).start()
+        if not ready.wait(timeout):
+            self.router.kill()
+            raise RuntimeError(f"the router did not start; see {self.run_dir / 'router.log'}")
+        log.info("router up (%s)", ", ".join(h.listen) or "endpoints of " + h.router_config)
+
+    # --- processes ------------------------------------------------------------------------
+
+    def _start(self, child: Child) -> None:
+        c = child.config
+        if child.log_file is None:
+            child.log_file = open(self.run_dir / f"{c.name}.log", "a")
+        cmd = [sys.executable, "-m", "mdb", *c.command]
+        child.proc = subprocess.Popen(cmd, env=self._env(child), stdout=child.log_file,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+        child.started_at = time.monotonic()
+        log.info("started %s (pid %d): mdb %s", c.name, child.proc.pid, " ".join(c.command))
+
+    def _check(self, child: Child, now: float) -> None:
+        if child.done or self.stopping.is_set():
+            return
+        if child.proc is None:
+            if now >= child.next_start:
+                self._start(child)
+            return
+        rc = child.proc.poll()
+        if rc is None:
+            return
+        child.exit_codes.append(rc)
+        child.proc = None
+        c = child.config
+        if c.main and rc == 0:
+            log.info("%s finished", c.name)
+            child.done = True
+            self.stopping.set()
+            return
+        again = c.restart == "always" or (c.restart == "on-failure" and rc != 0)
+        if not again:
+            log.info("%s exited with %d (restart policy %s)", c.name, rc, c.restart)
+            child.done = True
+            return
+        if child.restarts >= c.max_restarts:
+            log.error("%s exited with %d and has used its %d restarts; see %s", c.name, rc,
+                      c.max_restarts, self.run_dir / f"{c.name}.log")
+            child.done = True
+            self.failed = True
+            if c.main:
+                self.stopping.set()
+            return
+        # Quickly failing processes back off; one that ran a while restarts at once.
+        ran = now - child.started_at
+        delay = 0.0 if ran > 30 else min(BACKOFF_MAX_S, BACKOFF_START_S * 2 ** child.restarts)
+        child.restarts += 1
+        child.next_start = now + delay
+        log.warning("%s exited with %d; restart %d/%d in %.1f s", c.name, rc, child.restarts, c.max_restarts, delay)
+
+    def stop_all(self) -> None:
+        for child in reversed(self.children):
+            if child.proc is not None and child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.d.stop_timeout_s
+        for child in reversed(self.children):
+            if child.proc is None:
+                continue
+            try:
+                child.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s; killing it", child.config.name, self.d.stop_timeout_s)
+                child.proc.kill()
+                child.proc.wait()
+            child.exit_codes.append(child.proc.returncode)
+        for child in self.children:
+            if child.log_file is not None:
+                child.log_file.close()
+        if self.router is not None and self.router.poll() is None:
+            self.router.send_signal(signal.SIGINT)
+            try:
+                self.router.wait(10)
+            except subprocess.TimeoutExpired:
+                self.router.kill()
+
+    # --- the loop -----------------------------------------------------------------------
+
+    def progress_line(self) -> str:
+        p = self.progress
+        elapsed = time.monotonic() - self.started
+        procs = " ".join(f"{c.config.name}:{c.state}{'(r' + str(c.restarts) + ')' if c.restarts else ''}"
+                         for c in self.children)
+        src = ",".join(f"{k}={v}" for k, v in sorted(p.sources.items()))
+        return f"[{elapsed:6.1f}s] iterations {p.iterations} ({p.iterations / max(elapsed, 1e-9):.1f}/s) [{src}] | {procs}"
+
+    def run(self, progress_every: float = 2.0) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stopping.set())
+        if self.host.router:
+            self.start_router()
+        with open_session(BusOptions(connect=_client_endpoint(self.host), robot=self.d.robot)) as session:
+            sub = session.declare_subscriber(keys.action(self.d.robot), self.progress.on_action)
+            next_progress = time.monotonic() + progress_every
+            try:
+                while not self.stopping.is_set():
+                    now = time.monotonic()
+                    for child in self.children:
+                        self._check(child, now)
+                    if all(c.done for c in self.children) and self.children:
+                        break
+                    if now >= next_progress:
+                        print(self.progress_line(), flush=True)
+                        next_progress = now + progress_every
+                    self.stopping.wait(0.05)
+            finally:
+                print(self.progress_line(), flush=True)
+                self.stop_all()
+                sub.undeclare()
+        return self.finish()
+
+    def finish(self) -> int:
+        summary = {
+            "run_id": self.run_id, "host": self.host.name, "run_dir": str(self.run_dir),
+            "wall_time_s": round(time.monotonic() - self.started, 2), "failed": self.failed,
+            "iterations_seen": self.progress.iterations, "action_sources": self.progress.sources,
+            "processes": {c.config.name: {"restarts": c.restarts, "exit_codes": c.exit_codes} for c in self.children},
+        }
+        for child in self.children:  # a process may leave its own summary in the run dir
+            path = self.run_dir / f"{child.config.name}-summary.json"
+            if path.exists():
+                data = json.loads(path.read_text())
+                data.pop("events", None)
+                summary[child.config.name] = data
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(format_summary(summary))
+        return 1 if self.failed else 0
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"run {summary['run_id']} on {summary['host']}: {summary['wall_time_s']} s, "
+             f"{'FAILED' if summary['failed'] else 'ok'}; files in {summary['run_dir']}",
+             f"{'PROCESS':<16} {'RESTARTS':>8}  EXIT CODES"]
+    for name, p in summary["processes"].items():
+        lines.append(f"{name:<16} {p['restarts']:>8}  {p['exit_codes']}")
+    for name, data in summary.items():
+        if isinstance(data, dict) and "iterations" in data and "catches" in data:
+            lines.append(f"{name}: {data['iterations']} iterations, {data['catches']} catches, "
+                         f"{data.get('lost', 0)} lost, {data.get('iterations_per_s', 0)} it/s, "
+                         f"battery {data.get('battery')}")
+    return "\n".join(lines)
+
+
+def up(path: str, host_name: str | None, run_id: str | None = None, rerun: str | None = None) -> int:
+    from mdb.deployment import load_deployment
+
+    d = load_deployment(resolve_path(path))
+    host = d.host(host_name)
+    run_id = run_id or f"{d.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = Path(d.run_dir) / (run_id if len(d.hosts) == 1 else f"{run_id}-{host.name}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "deployment.json").write_text(json.dumps(msgspec.to_builtins(d), indent=2))
+    return Launcher(d, host, run_id, run_dir, rerun).run()
