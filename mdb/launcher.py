@@ -189,15 +189,14 @@ class Launcher:
         log.warning("%s exited with %d; restart %d/%d in %.1f s", c.name, rc, child.restarts, c.max_restarts, delay)
 
     def stop_all(self) -> None:
-        for child in reversed(self.children):
-            if child.proc is not None and child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + self.d.stop_timeout_s
+        """Stop in reverse start order, each before the next: the robot before its gateway."""
         for child in reversed(self.children):
             if child.proc is None:
                 continue
+            if child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
             try:
-                child.proc.wait(max(0.1, deadline - time.monotonic()))
+                child.proc.wait(self.d.stop_timeout_s)
             except subprocess.TimeoutExpired:
                 log.warning("%s did not stop in %.0f s; killing it", child.config.name, self.d.stop_timeout_s)
                 child.proc.kill()

@@ -3,7 +3,7 @@
 The launcher gives each process the run's recording id (``MDB_RUN_ID``) and where to send
 traces (``MDB_RERUN``): ``off`` (the default), ``file:DIR`` (each process writes
 ``DIR/<process>.rrd``; ``mdb view`` merges them) or ``grpc:URL`` (stream to a running
-viewer, e.g. ``grpc://127.0.0.1:9876/proxy``). Each process logs under its own entity
+viewer: ``grpc:`` for the default ``rerun+http://127.0.0.1:9876/proxy``, or ``grpc:URL``). Each process logs under its own entity
 prefix, so the merged recording keeps them apart.
 
 Logging happens on a background thread fed by a bounded queue: tracing never slows the
@@ -42,7 +42,11 @@ def open_recording(process: str, spec: str | None = None) -> rr.RecordingStream 
         directory.mkdir(parents=True, exist_ok=True)
         rec.save(directory / f"{process}.rrd")
     elif spec.startswith("grpc:"):
-        rec.connect_grpc(spec[5:] if "://" in spec[5:] else spec)
+        url = spec[5:]
+        if url:
+            rec.connect_grpc(url)
+        else:
+            rec.connect_grpc()  # the viewer's default address
     else:
         raise ValueError(f"MDB_RERUN: expected off, file:DIR or grpc:URL, got {spec!r}")
     return rec

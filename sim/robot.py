@@ -50,6 +50,10 @@ class GatewayError(Exception):
     """The gateway sent an error frame."""
 
 
+class Stopped(Exception):
+    """SIGINT/SIGTERM arrived while waiting for the gateway."""
+
+
 class Connection:
     """Length-prefixed MessagePack frames on a TCP socket (plain msgpack, as any robot)."""
 
@@ -84,10 +88,10 @@ class Connection:
 
 
 class SimRobot:
-    def __init__(self, config: RobotConfig) -> None:
+    def __init__(self, config: RobotConfig, stop: threading.Event | None = None) -> None:
         self.config = config
         self.world = World(config.world)
-        self.stop = threading.Event()
+        self.stop = stop or threading.Event()
         self.rec = open_recording(f"sim-{config.robot}")
         self.conn: Connection | None = None
         self.reconnects = 0
@@ -111,7 +115,7 @@ class SimRobot:
                     raise ConnectionError(f"no gateway at {c.host}:{c.port} for {c.connect_timeout_s} s ({exc})")
                 time.sleep(delay)  # reconnect back-off: the gateway is (re)starting
                 delay = min(delay * 2, 1.0)
-        raise ConnectionError("stopped")
+        raise Stopped()
 
     def _exchange(self, frame: dict[str, Any]) -> dict[str, Any]:
         """Send one sensors frame, return the action for it (reconnecting as needed)."""
@@ -136,13 +140,19 @@ class SimRobot:
         started = time.perf_counter()
         try:
             while not self.stop.is_set() and (c.iterations <= 0 or self.world.seq < c.iterations):
-                reply = self._exchange(frame)
+                try:
+                    reply = self._exchange(frame)
+                except Stopped:
+                    break
                 source = reply.get("source", "?")
                 self.sources[source] = self.sources.get(source, 0) + 1
                 frame = self.world.step(reply.get("actuators", {}))
                 self._trace()
             if self.conn is not None:
-                self.conn.send({"type": "bye"})
+                try:
+                    self.conn.send({"type": "bye"})
+                except OSError:
+                    pass  # the gateway is already gone
         finally:
             if self.conn is not None:
                 self.conn.close()
@@ -213,9 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     except cfg.ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    robot = SimRobot(conf)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: robot.stop.set())
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # before the world is built: that takes a while
+        signal.signal(sig, lambda *_: stop.set())
+    robot = SimRobot(conf, stop)
     try:
         summary = robot.run()
     except (ConnectionError, GatewayError) as exc:

@@ -103,11 +103,21 @@ class Camera:
         return self.f / math.sqrt(self.f * self.f + du * du + dv * dv)
 
 
-def colour_mask(image: np.ndarray, target: TargetConfig) -> np.ndarray:
-    rgb = image.astype(np.int16)
-    mask = rgb[:, :, CHANNELS[target.channel]] > target.min_value
+RATIO_SCALE = 16  # ratios compared in integers: a * 16 > round(k * 16) * b
+
+
+def split_channels(image: np.ndarray) -> list[np.ndarray]:
+    """The r, g, b planes as contiguous int16 arrays (once per frame, for every target)."""
+    return [np.ascontiguousarray(image[:, :, i], dtype=np.int16) for i in range(3)]
+
+
+def colour_mask(image: np.ndarray, target: TargetConfig,
+                channels: list[np.ndarray] | None = None) -> np.ndarray:
+    ch = channels if channels is not None else split_channels(image)
+    mask = ch[CHANNELS[target.channel]] > target.min_value
     for r in target.ratios:
-        mask &= rgb[:, :, CHANNELS[r.a]] > r.k * rgb[:, :, CHANNELS[r.b]]
+        # Integer arithmetic: float ratios of uint8 planes cost several times more.
+        mask &= ch[CHANNELS[r.a]] * RATIO_SCALE > ch[CHANNELS[r.b]] * int(round(r.k * RATIO_SCALE))
     return mask
 
 
@@ -138,20 +148,27 @@ def fit_circle(mask: np.ndarray) -> tuple[float, float, float] | None:
     return float(cx), float(cy), float(math.sqrt(r2)) + 0.5
 
 
-def find_blob(image: np.ndarray, target: TargetConfig) -> Blob | None:
-    mask = colour_mask(image, target)
-    ys, xs = np.nonzero(mask)
-    if len(xs) < target.min_pixels:
+def find_blob(image: np.ndarray, target: TargetConfig,
+              channels: list[np.ndarray] | None = None) -> Blob | None:
+    mask = colour_mask(image, target, channels)
+    # Row and column projections give area, centroid and box without listing pixels.
+    cols = np.count_nonzero(mask, axis=0)
+    pixels = int(cols.sum())
+    if pixels < target.min_pixels:
         return None
+    rows = np.count_nonzero(mask, axis=1)
     h, w = mask.shape
-    x0, x1, y0, y1 = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
+    xs, ys = np.flatnonzero(cols), np.flatnonzero(rows)
+    x0, x1, y0, y1 = int(xs[0]), int(xs[-1]), int(ys[0]), int(ys[-1])
     clipped = x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1
-    cx, cy, radius = float(xs.mean()), float(ys.mean()), None
+    cx = float(cols @ np.arange(w)) / pixels
+    cy = float(rows @ np.arange(h)) / pixels
+    radius = None
     if clipped and target.shape == "sphere":
         circle = fit_circle(mask)
         if circle is not None:
             cx, cy, radius = circle
-    return Blob(target.name, int(len(xs)), cx, cy, (x0, y0, x1, y1), clipped, radius)
+    return Blob(target.name, pixels, cx, cy, (x0, y0, x1, y1), clipped, radius)
 
 
 def _sphere_distance(cam: Camera, blob: Blob, radius: float, mount_height: float) -> float:
@@ -201,8 +218,9 @@ def perceive(image: np.ndarray, camera: Camera, targets: list[TargetConfig],
     camera.orient(sensors.get(cfg.pan_sensor, 0.0), sensors.get(cfg.roll_sensor, 0.0),
                   sensors.get(cfg.pitch_sensor, 0.0))
     mount = cfg.mount_height
+    channels = split_channels(image)
     for target in targets:
-        blob = find_blob(image, target)
+        blob = find_blob(image, target, channels)
         if blob is None:
             out[target.name] = TargetReading(visible=False)
             continue
@@ -211,7 +229,8 @@ def perceive(image: np.ndarray, camera: Camera, targets: list[TargetConfig],
             distance = _sphere_distance(camera, blob, target.radius, mount)
         else:
             c = int(round(blob.cx))
-            cols = colour_mask(image[:, max(c - 2, 0):c + 3], target).any(axis=1)
+            lo = max(c - 2, 0)
+            cols = colour_mask(image[:, lo:c + 3], target, [x[:, lo:c + 3] for x in channels]).any(axis=1)
             distance = _cylinder_distance(camera, blob, cols, target, mount)
         distance = min(distance, target.max_distance)
         out[target.name] = TargetReading(True, float(distance), float(angle), blob)

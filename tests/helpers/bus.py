@@ -81,11 +81,10 @@ def _pump(stream, lines: queue.Queue) -> None:
         sys.stderr.write(line)
 
 
-def spawn(args: list[str], router: Router, robot: str = "aibo", **popen) -> subprocess.Popen:
-    """``python -m mdb <args>`` connected to ``router``."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "mdb", *args, "--connect", router.endpoint, "--robot", robot],
-        cwd=REPO, env=child_env(), **popen)
+def spawn(args: list[str], router: Router | None, robot: str = "aibo", **popen) -> subprocess.Popen:
+    """``python -m mdb <args>``, connected to ``router`` (None: a process with no bus, the sim)."""
+    bus = ["--connect", router.endpoint, "--robot", robot] if router is not None else []
+    return subprocess.Popen([sys.executable, "-m", "mdb", *args, *bus], cwd=REPO, env=child_env(), **popen)
 
 
 class AliveWatch:

@@ -1,0 +1,147 @@
+"""`mdb up`, the real launcher, with tiny budgets: a whole run, restarts, host shares,
+a clean Ctrl-C, and the Rerun recordings it leaves."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+
+import pytest
+from rerun.chunk import RrdReader
+
+from mdb import keys
+from mdb.bus import DEFAULT_CLIENT_CONFIG, BusOptions, open_session
+from tests.helpers.bus import REPO, AliveWatch, child_env, query_status
+from tests.helpers.deploy import tiny_deployment
+
+pytestmark = pytest.mark.system
+
+
+def up(path, *args, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "mdb", "up", str(path), *args], cwd=REPO,
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def run_dir(tmp_path):
+    (d,) = list((tmp_path / "runs").iterdir())
+    return d
+
+
+def test_a_whole_run_finishes_and_prints_its_summary(tmp_path):
+    path, _, _ = tiny_deployment(tmp_path, iterations=15, rerun="file")
+    proc = up(path)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    assert "robot: 15 iterations" in out
+    d = run_dir(tmp_path)
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["processes"]["robot"]["exit_codes"] == [0]
+    assert summary["robot"]["iterations"] == 15
+    assert summary["iterations_seen"] == 15
+    # Every process logged into the same recording, each under its own prefix.
+    entities, recordings = set(), set()
+    for rrd in (d / "rrd").glob("*.rrd"):
+        reader = RrdReader(rrd)
+        entities |= {c.entity_path for c in reader.stream().to_chunks()}
+        recordings |= {r.recording_id for r in reader.recordings()}
+    for entity in ["/gateway/aibo/camera", "/gateway/aibo/camera/blobs", "/gateway/aibo/perception/ball_angle",
+                   "/gateway/aibo/action/angular_speed", "/sim/aibo/world/robot", "/sim/aibo/world/ball",
+                   "/sim/aibo/world/path"]:
+        assert entity in entities, entity
+    assert recordings == {summary["run_id"]}
+
+
+def test_a_killed_gateway_is_restarted_and_the_robot_reconnects(tmp_path):
+    path, zport, _ = tiny_deployment(tmp_path, iterations=150)
+    proc = up(path)
+    try:
+        opts = BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[f"tcp/127.0.0.1:{zport}"])
+        with open_session_retry(opts) as s:
+            watch = AliveWatch(s, keys.alive("aibo"))
+            key = watch.wait_join("robot_gateway", timeout=60)
+            seen = threading.Semaphore(0)
+            sub = s.declare_subscriber(keys.action("aibo"), lambda _: seen.release())
+            for _ in range(10):  # the robot is connected and iterating
+                assert seen.acquire(timeout=60)
+            sub.undeclare()
+            (st,) = query_status(s, "aibo", "robot_gateway")
+            os.kill(st.pid, signal.SIGKILL)
+            assert watch.wait(lambda w: key not in w.present, timeout=10)
+            assert watch.wait(lambda w: key in w.present, timeout=60)  # restarted
+            watch.close()
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads((run_dir(tmp_path) / "summary.json").read_text())
+    assert summary["processes"]["gateway"]["restarts"] == 1
+    assert summary["robot"]["iterations"] == 150
+    assert summary["robot"]["reconnects"] >= 1
+
+
+def open_session_retry(opts, attempts: int = 100):
+    """The launcher's router may still be starting: retry opening until it answers."""
+    import time
+
+    from mdb.bus import BusError
+
+    for _ in range(attempts):
+        try:
+            return open_session(opts)
+        except BusError:
+            time.sleep(0.1)
+    return open_session(opts)
+
+
+def test_ctrl_c_stops_every_process_cleanly(tmp_path):
+    path, zport, _ = tiny_deployment(tmp_path, iterations=0)  # the robot would run forever
+    proc = up(path)
+    opts = BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[f"tcp/127.0.0.1:{zport}"])
+    with open_session_retry(opts) as s:
+        seen = threading.Semaphore(0)
+        sub = s.declare_subscriber(keys.action("aibo"), lambda _: seen.release())
+        assert seen.acquire(timeout=60)  # the robot is iterating
+        sub.undeclare()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    summary = json.loads((run_dir(tmp_path) / "summary.json").read_text())
+    assert summary["processes"]["gateway"]["exit_codes"] == [0]
+    assert summary["processes"]["robot"]["exit_codes"] == [0]
+
+
+def test_host_share_of_a_multi_host_file(tmp_path):
+    path, _, _ = tiny_deployment(tmp_path, iterations=5, extra="""
+[[hosts]]
+name = "elsewhere"
+router = false
+connect = ["tcp/127.0.0.1:1"]
+
+[[process]]
+name = "far_gateway"
+host = "elsewhere"
+command = ["run", "robot_gateway", "--port", "1"]
+""")
+    out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO, env=child_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "choose one with --host" in out.stderr
+    proc = up(path, "--host", "local")
+    stdout, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    summary = json.loads((tmp_path / "runs").glob("*-local").__next__().joinpath("summary.json").read_text())
+    assert set(summary["processes"]) == {"gateway", "robot"}
+
+
+def test_bad_deployment_file_is_one_clear_line(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[[hosts]]\nname = "a"\n[[process]]\nname = "x"\ncommand = ["run"]\nrestart = "sometimes"\n')
+    out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO, env=child_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1
+    assert out.stderr.strip() == (f"error: {path}: key 'process[0].restart': expected one of "
+                                  "'always', 'on-failure', 'never', got 'sometimes'")
