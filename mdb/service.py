@@ -27,6 +27,7 @@ log = logging.getLogger("mdb.service")
 # Services that ship with the project, by the name used in `mdb run` and deployment files.
 SERVICES: dict[str, str] = {
     "robot_gateway": "services.robot_gateway.service:SPEC",
+    "memory": "services.memory.service:SPEC",
 }
 
 

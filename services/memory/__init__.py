@@ -1,0 +1,1 @@
+"""The memory service: action-perception pairs, one STM per model, LTM in SQLite."""

@@ -1,0 +1,142 @@
+"""Automatic model division (seed 000, section III.3): which models exist and what they see.
+
+Independent sensor groups give separate world models with one output each: every
+coloured target of the robot is a group (``<target>_distance``, ``<target>_angle``), so
+for the AIBO the world models are ball distance(t+1) and ball angle(t+1) from (ball
+distance, ball angle, angular speed)(t), and the same for the dock. Each internal sensor
+(``internal = true`` in the robot file, e.g. battery) gets an internal model from itself
+and the action. One satisfaction model maps the world models' outputs (at t+1) to the
+satisfaction at t+1. An experiment can override any of this with explicit model lists.
+
+A sample enters a model's STM only when its inputs are valid: for a group's sensors that
+means the target was visible at t (and at t+1 for its target). Values are normalized to
+[-1, 1] with the configured ranges so that every model sees the same scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mdb.config import Config, check_choice
+from mdb.keys import check_segment
+from mdb.robot_config import RobotConfig
+
+SATISFACTION = "satisfaction"
+KINDS = ("world", "internal", "satisfaction")
+
+
+class ModelOverride(Config):
+    """One model given explicitly in the experiment file."""
+
+    id: str
+    kind: str
+    inputs: list[str]
+    target: str
+
+    def __post_init__(self) -> None:
+        check_choice("kind", self.kind, KINDS)
+        check_segment(self.id, "id")
+
+
+class DivisionConfig(Config):
+    action_inputs: list[str] = []          # [] = every actuator of the robot
+    groups: list[list[str]] = []           # [] = one group per coloured target
+    targets: list[str] = []                # [] = every target of the robot; else only these
+    internal: bool = True                  # internal models for internal sensors
+    satisfaction_inputs: list[str] = []    # [] = every world-model output
+    models: list[ModelOverride] = []       # non-empty: exactly these models, nothing automatic
+    ranges: dict[str, list[float]] = {}    # per sensor [low, high], overriding the robot file
+    satisfaction_range: tuple[float, float] = (0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """One model: its inputs at t, its target at t+1, and when a sample is valid."""
+
+    id: str
+    kind: str
+    inputs: tuple[str, ...]
+    target: str
+    # Targets whose visibility gates the sample: (at t, at t+1).
+    needs_visible_t: tuple[str, ...]
+    needs_visible_t1: tuple[str, ...]
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.inputs)
+
+
+@dataclass
+class Division:
+    models: dict[str, ModelSpec]
+    ranges: dict[str, tuple[float, float]]
+    actions: tuple[str, ...]
+
+    def normalize(self, name: str, value: float) -> float:
+        lo, hi = self.ranges[name]
+        return float(np.clip(2.0 * (value - lo) / (hi - lo) - 1.0, -1.0, 1.0))
+
+    def denormalize(self, name: str, value: float) -> float:
+        lo, hi = self.ranges[name]
+        return float(lo + (value + 1.0) * (hi - lo) / 2.0)
+
+
+def _target_of(sensor: str, targets: list[str]) -> str | None:
+    for t in targets:
+        if sensor in (f"{t}_distance", f"{t}_angle"):
+            return t
+    return None
+
+
+def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Division:
+    """The models of ``robot`` per the automatic division (or the experiment's override)."""
+    ranges = dict(robot.perception_ranges())
+    ranges.update(robot.actuator_ranges())
+    ranges[SATISFACTION] = tuple(conf.satisfaction_range)
+    for name, (lo, hi) in conf.ranges.items():
+        if not lo < hi:
+            raise ValueError(f"ranges[{name!r}]: low must be below high, got [{lo}, {hi}]")
+        ranges[name] = (lo, hi)
+    actions = tuple(conf.action_inputs or [a.name for a in robot.actuators])
+    for a in actions:
+        if a not in robot.actuator_ranges():
+            raise ValueError(f"action_inputs: {a!r} is not an actuator of the robot")
+    all_targets = [t.name for t in robot.targets]
+    targets = conf.targets or all_targets
+    for t in targets:
+        if t not in all_targets:
+            raise ValueError(f"targets: {t!r} is not a target of the robot ({all_targets})")
+    known = set(ranges)
+    models: dict[str, ModelSpec] = {}
+
+    def add(spec: ModelSpec) -> None:
+        for name in (*spec.inputs, spec.target):
+            if name not in known:
+                raise ValueError(f"models[{spec.id!r}]: unknown sensor {name!r}")
+        models[spec.id] = spec
+
+    if conf.models:
+        for m in conf.models:
+            vis_t = tuple(sorted({t for n in m.inputs if (t := _target_of(n, all_targets))}))
+            vis_t1 = tuple(sorted({t for n in [m.target] if (t := _target_of(n, all_targets))}))
+            if m.kind == "satisfaction":  # inputs are predictions of t+1
+                vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
+            add(ModelSpec(m.id, m.kind, tuple(m.inputs), m.target, vis_t, vis_t1))
+        return Division(models, ranges, actions)
+
+    groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
+    world_outputs: list[str] = []
+    for group in groups:
+        group_targets = tuple(sorted({t for n in group if (t := _target_of(n, all_targets))}))
+        for sensor in group:
+            add(ModelSpec(f"w_{sensor}", "world", (*group, *actions), sensor, group_targets, group_targets))
+            world_outputs.append(sensor)
+    if conf.internal:
+        for sensor in robot.internal_sensors():
+            add(ModelSpec(f"i_{sensor}", "internal", (sensor, *actions), sensor, (), ()))
+    sat_inputs = tuple(conf.satisfaction_inputs or world_outputs)
+    sat_targets = tuple(sorted({t for n in sat_inputs if (t := _target_of(n, all_targets))}))
+    add(ModelSpec("s_satisfaction", "satisfaction", sat_inputs, SATISFACTION, (), sat_targets))
+    return Division(models, ranges, actions)

@@ -1,0 +1,146 @@
+"""Long-term memory in SQLite: models that proved successful and stable, with their context.
+
+One database file per memory service (WAL journal, ``synchronous=FULL``: an entry whose
+``store`` returned is on disk and survives a SIGKILL or a power cut). Retrieval re-scores
+every stored model of a model id on the current STM and returns the best ``k``. Each model
+id keeps at most ``max_per_model`` entries; when full, the entry with the worst stored
+fitness makes room (unless the newcomer is worse still).
+
+The STM state is kept in the same database (table ``stm``) so that a restarted memory
+service resumes with the samples it had.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mdb.genome import Genome, forward
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS ltm (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    model TEXT NOT NULL,
+    motivation TEXT NOT NULL,
+    layers TEXT NOT NULL,
+    activation TEXT NOT NULL,
+    output_activation TEXT NOT NULL,
+    weights BLOB NOT NULL,
+    fitness REAL NOT NULL,
+    fitness_history TEXT NOT NULL,
+    stm_summary TEXT NOT NULL,
+    created REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS ltm_model ON ltm (model, fitness);
+CREATE TABLE IF NOT EXISTS stm (
+    model TEXT PRIMARY KEY,
+    state BLOB NOT NULL,
+    saved REAL NOT NULL
+);
+"""
+
+
+@dataclass
+class Entry:
+    model: str
+    genome: Genome
+    fitness: float
+    motivation: str = ""
+    fitness_history: tuple[float, ...] = ()
+    stm_summary: dict | None = None
+    created: float = 0.0
+    entry_id: int = 0
+    score: float | None = None     # MSE on the STM it was retrieved for
+
+
+def mse(genome: Genome, inputs: np.ndarray, targets: np.ndarray) -> float:
+    if len(inputs) == 0:
+        return float("inf")
+    with np.errstate(all="ignore"):
+        err = forward(genome, inputs) - targets
+        value = float(np.mean(err * err))
+    return value if np.isfinite(value) else float("inf")
+
+
+class Ltm:
+    def __init__(self, path: str | Path, max_per_model: int = 20) -> None:
+        self.path = str(path)
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        self.max_per_model = max_per_model
+        self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=FULL")
+        self.db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        self.db.close()
+
+    def store(self, entry: Entry) -> int | None:
+        """Store ``entry``; its id, or None when it is worse than a full model's every entry."""
+        g = entry.genome
+        with self.db:  # one transaction: the bound and the insert together
+            self.db.execute("BEGIN IMMEDIATE")
+            rows = self.db.execute("SELECT id, fitness FROM ltm WHERE model = ? ORDER BY fitness DESC",
+                                   (entry.model,)).fetchall()
+            if len(rows) >= self.max_per_model:
+                worst_id, worst_fitness = rows[0]
+                if entry.fitness >= worst_fitness:
+                    self.db.execute("ROLLBACK")
+                    return None
+                self.db.execute("DELETE FROM ltm WHERE id = ?", (worst_id,))
+            cur = self.db.execute(
+                "INSERT INTO ltm (model, motivation, layers, activation, output_activation, weights,"
+                " fitness, fitness_history, stm_summary, created) VALUES (?,?,?,?,?,?,?,?,?,?)",
+                (entry.model, entry.motivation, json.dumps(g.layers), g.activation, g.output_activation,
+                 g.weights, entry.fitness, json.dumps(list(entry.fitness_history)),
+                 json.dumps(entry.stm_summary or {}), entry.created or time.time()))
+            self.db.execute("COMMIT")
+            return int(cur.lastrowid)
+
+    def entries(self, model: str) -> list[Entry]:
+        rows = self.db.execute(
+            "SELECT id, model, motivation, layers, activation, output_activation, weights, fitness,"
+            " fitness_history, stm_summary, created FROM ltm WHERE model = ? ORDER BY fitness ASC",
+            (model,)).fetchall()
+        out = []
+        for r in rows:
+            genome = Genome(layers=json.loads(r[3]), activation=r[4], output_activation=r[5], weights=r[6])
+            out.append(Entry(model=r[1], genome=genome, fitness=r[7], motivation=r[2],
+                             fitness_history=tuple(json.loads(r[8])), stm_summary=json.loads(r[9]),
+                             created=r[10], entry_id=r[0]))
+        return out
+
+    def best(self, model: str, k: int, inputs: np.ndarray, targets: np.ndarray) -> list[Entry]:
+        """The ``k`` entries of ``model`` with the lowest MSE on the given STM."""
+        scored = []
+        for e in self.entries(model):
+            if e.genome.n_inputs != inputs.shape[1] or e.genome.n_outputs != targets.shape[1]:
+                continue  # an older division with other inputs: it cannot serve this STM
+            e.score = mse(e.genome, inputs, targets)
+            scored.append(e)
+        scored.sort(key=lambda e: e.score)
+        return scored[:k]
+
+    def count(self, model: str | None = None) -> int:
+        if model is None:
+            return self.db.execute("SELECT COUNT(*) FROM ltm").fetchone()[0]
+        return self.db.execute("SELECT COUNT(*) FROM ltm WHERE model = ?", (model,)).fetchone()[0]
+
+    # --- the STM journal ---------------------------------------------------------------
+
+    def save_stm(self, states: dict[str, bytes]) -> None:
+        with self.db:
+            self.db.execute("BEGIN")
+            now = time.time()
+            self.db.executemany("INSERT OR REPLACE INTO stm (model, state, saved) VALUES (?,?,?)",
+                                [(m, s, now) for m, s in states.items()])
+            self.db.execute("COMMIT")
+
+    def load_stm(self) -> dict[str, bytes]:
+        return {m: s for m, s in self.db.execute("SELECT model, state FROM stm")}

@@ -1,0 +1,143 @@
+"""The memory process: perceptions, actions and satisfactions in; STM versions out; STM
+snapshots and LTM entries served by queryables."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import zenoh
+
+from mdb import keys
+from mdb.config import resolve_path
+from mdb.messages import Action, LtmEntry, ModelBest, Motivation, Perception, Satisfaction, StmVersion
+from mdb.robot_config import load_robot
+from mdb.runtime import QueryError, Runtime
+from mdb.service import ServiceSpec
+from services.memory.core import Memory, MemoryConfig, MemoryError_
+from services.memory.ltm import Ltm
+
+NAME = "memory"
+
+
+def parameters(query: zenoh.Query, allowed: dict[str, tuple[int, int]]) -> dict[str, int]:
+    """Integer selector parameters, each within its (low, high); anything else is an error."""
+    out = {}
+    for name, value in dict(query.parameters).items():
+        if name not in allowed:
+            raise QueryError(f"unknown parameter {name!r}; allowed: {sorted(allowed)}")
+        try:
+            number = int(value)
+        except ValueError:
+            raise QueryError(f"parameter {name}={value!r}: expected an integer") from None
+        low, high = allowed[name]
+        if not low <= number <= high:
+            raise QueryError(f"parameter {name}={number}: expected {low}..{high}")
+        out[name] = number
+    return out
+
+
+def ltm_path(conf: MemoryConfig, robot: str) -> str:
+    if conf.ltm_path:
+        return conf.ltm_path
+    run_dir = os.environ.get("MDB_RUN_DIR")
+    return str(Path(run_dir) / "memory.sqlite") if run_dir else f"memory-{robot}.sqlite"
+
+
+class MemoryService:
+    def __init__(self, rt: Runtime, conf: MemoryConfig) -> None:
+        self.rt = rt
+        robot = load_robot(resolve_path(conf.robot_config))
+        self.ltm = Ltm(ltm_path(conf, rt.robot), conf.ltm_max_per_model)
+        try:
+            self.memory = Memory(conf, robot, self.ltm)
+        except ValueError:
+            self.ltm.close()
+            raise
+        r = rt.robot
+        self.version_pubs = {m: rt.publisher(keys.stm_version(r, m)) for m in self.memory.models}
+        rt.subscribe(keys.perception(r), Perception, self._part(self.memory.add_perception))
+        rt.subscribe(keys.action(r), Action, self._part(self.memory.add_action))
+        rt.subscribe(keys.satisfaction(r), Satisfaction, self._part(self.memory.add_satisfaction))
+        rt.subscribe(keys.motivation(r), Motivation, self._on_motivation)
+        rt.subscribe(keys.model_best(r, "*", "*"), ModelBest, self._on_best)
+        rt.subscribe(keys.ltm_store(r, "*"), LtmEntry, self._on_store)
+        rt.queryable(keys.stm(r, "*"), self._on_stm_query)
+        rt.queryable(keys.ltm(r, "*"), self._on_ltm_query)
+        rt.every(1.0, self._tick)
+        rt.every(conf.stm_flush_s, self.memory.flush)
+        rt.set_status(models=sorted(self.memory.models), ltm=self.ltm.path)
+        rt.log.info("models: %s", ", ".join(f"{m.id}({', '.join(m.inputs)} -> {m.target})"
+                                            for m in self.memory.models.values()))
+
+    def _part(self, add):
+        def handler(message, key: str) -> None:
+            try:
+                changed = add(message)
+            except MemoryError_ as exc:
+                self.rt.reject(key, str(exc))
+                return
+            for model in sorted(changed):
+                stm = self.memory.stms[model]
+                self.version_pubs[model].put(StmVersion(model=model, version=stm.version, size=stm.size))
+        return handler
+
+    def _on_motivation(self, m: Motivation, key: str) -> None:
+        self.memory.motivation = m.motivation
+
+    def _on_best(self, best: ModelBest, key: str) -> None:
+        if best.model != keys.last_segment(key.rsplit("/best/", 1)[0]):
+            self.rt.reject(key, f"ModelBest: model {best.model!r} published on another model's key")
+            return
+        try:
+            if self.memory.on_model_best(best):
+                self.rt.log.info("LTM: stored %s (fitness %.3g, motivation %r)", best.model, best.fitness,
+                                 self.memory.motivation)
+        except MemoryError_ as exc:
+            self.rt.reject(key, str(exc))
+
+    def _on_store(self, entry: LtmEntry, key: str) -> None:
+        try:
+            if entry.model != key.rsplit("/", 2)[-2]:
+                raise MemoryError_(f"LtmEntry: model {entry.model!r} sent to another model's key")
+            self.memory.store_message(entry)
+        except MemoryError_ as exc:
+            self.rt.reject(key, str(exc))
+
+    def _on_stm_query(self, query: zenoh.Query):
+        model = keys.last_segment(str(query.key_expr))
+        params = parameters(query, {"max": (1, self.memory.config.max_snapshot_samples)})
+        try:
+            return self.memory.snapshot(model, params.get("max"))
+        except MemoryError_ as exc:
+            raise QueryError(str(exc)) from None
+
+    def _on_ltm_query(self, query: zenoh.Query):
+        model = keys.last_segment(str(query.key_expr))
+        params = parameters(query, {"k": (1, 1000)})
+        try:
+            return self.memory.ltm_best(model, params.get("k", 5))
+        except MemoryError_ as exc:
+            raise QueryError(str(exc)) from None
+
+    def _tick(self) -> None:
+        m = self.memory
+        m.joiner.expire()
+        for reason, n in m.joiner.dropped.items():
+            self.rt.set_status(**{f"dropped_{reason}": n})
+        self.rt.set_status(
+            stm={k: {"size": s.size, "version": s.version, "strategy": s.config.strategy}
+                 for k, s in m.stms.items()},
+            counters=dict(m.counters), ltm_entries=self.ltm.count(), motivation=m.motivation)
+
+    def close(self) -> None:
+        self.memory.flush()
+        self.ltm.close()
+
+
+def setup(rt: Runtime, conf: MemoryConfig) -> MemoryService:
+    return MemoryService(rt, conf)
+
+
+SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite",
+                   config=MemoryConfig, setup=setup, nice=5)

@@ -1,0 +1,151 @@
+"""Short-term memory: a bounded set of (inputs, target) samples with a replacement strategy.
+
+Strategies, chosen by name:
+
+- ``fifo``: the oldest sample leaves (the paper's AIBO experiment).
+- ``saliency``: every sample (the stored ones and the candidate) gets a saliency score and
+  the least salient leaves; if that is the candidate, it is not stored. With ``S`` the
+  samples in the joint (inputs, target) space, for sample ``i``::
+
+      distance_i   = mean_j ||s_i - s_j|| / max_k mean_j ||s_k - s_j||      (rarity, in [0, 1])
+      complexity_i = |f(x_i) - y_i| / max_k |f(x_k) - y_k|                  (how badly the current
+                                                                             model predicts it; 0
+                                                                             without a model)
+      relevance_i  = the initial relevance given when it was stored, in [0, 1]
+      age_i        = min(1, (now - t_i) / capacity)                         (in iterations)
+
+      saliency_i   = w_d * distance_i + w_c * complexity_i + w_r * relevance_i - w_t * age_i
+
+  so a rare sample survives a flood of repetitive ones (they are close to each other,
+  hence low distance), a badly predicted one is kept for the evolver to learn, and old
+  ones slowly give way.
+
+Every change of content increments ``version``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from mdb.config import Config, check_choice, check_range
+
+STRATEGIES = ("fifo", "saliency")
+
+
+class StmConfig(Config):
+    capacity: int = 20
+    strategy: str = "fifo"
+    w_distance: float = 1.0
+    w_complexity: float = 1.0
+    w_relevance: float = 0.5
+    w_age: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_range("capacity", self.capacity, 1, 100_000)
+        check_choice("strategy", self.strategy, STRATEGIES)
+
+
+Predictor = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class Snapshot:
+    version: int
+    inputs: np.ndarray   # (n, n_inputs) float32
+    targets: np.ndarray  # (n, 1) float32
+
+
+class Stm:
+    def __init__(self, config: StmConfig, n_inputs: int) -> None:
+        self.config = config
+        self.n_inputs = n_inputs
+        cap = config.capacity
+        self._x = np.zeros((cap, n_inputs), np.float32)
+        self._y = np.zeros((cap, 1), np.float32)
+        self._time = np.zeros(cap, np.int64)
+        self._relevance = np.zeros(cap, np.float32)
+        self.size = 0
+        self.version = 0
+        self._next = 0          # FIFO ring position
+        self.predictor: Predictor | None = None
+
+    def add(self, x: np.ndarray, y: float, t: int, relevance: float = 1.0) -> bool:
+        """Offer a sample seen at iteration ``t``; return whether it was stored."""
+        x = np.asarray(x, np.float32).reshape(-1)
+        if x.shape[0] != self.n_inputs:
+            raise ValueError(f"inputs: {x.shape[0]} values, this STM holds {self.n_inputs}")
+        if not (np.isfinite(x).all() and np.isfinite(y)):
+            raise ValueError("sample: contains NaN or infinity")
+        if self.size < self.config.capacity:
+            slot = self.size
+            self.size += 1
+        elif self.config.strategy == "fifo":
+            slot = self._next
+            self._next = (self._next + 1) % self.config.capacity
+        else:
+            slot = self._least_salient(x, float(y), t, float(relevance))
+            if slot is None:
+                return False
+        self._x[slot], self._y[slot, 0] = x, y
+        self._time[slot], self._relevance[slot] = t, np.clip(relevance, 0.0, 1.0)
+        self.version += 1
+        return True
+
+    def saliency(self, x: np.ndarray, y: np.ndarray, times: np.ndarray, relevance: np.ndarray,
+                 now: int) -> np.ndarray:
+        """Saliency of samples ``(x, y)`` among themselves (the formula of the module doc)."""
+        c = self.config
+        joint = np.concatenate([x, y], axis=1).astype(np.float64)
+        d = np.sqrt(((joint[:, None, :] - joint[None, :, :]) ** 2).sum(-1))
+        mean_d = d.sum(1) / max(len(joint) - 1, 1)
+        distance = mean_d / mean_d.max() if mean_d.max() > 0 else np.zeros_like(mean_d)
+        complexity = np.zeros(len(joint))
+        if self.predictor is not None and c.w_complexity:
+            err = np.abs(np.asarray(self.predictor(x), np.float64).reshape(-1) - y.reshape(-1))
+            err = np.where(np.isfinite(err), err, 0.0)
+            complexity = err / err.max() if err.max() > 0 else complexity
+        age = np.minimum(1.0, (now - times) / c.capacity)
+        return c.w_distance * distance + c.w_complexity * complexity + c.w_relevance * relevance - c.w_age * age
+
+    def _least_salient(self, x: np.ndarray, y: float, t: int, relevance: float) -> int | None:
+        n = self.size
+        xs = np.concatenate([self._x[:n], x[None, :]])
+        ys = np.concatenate([self._y[:n], [[y]]]).astype(np.float32)
+        times = np.concatenate([self._time[:n], [t]])
+        rel = np.concatenate([self._relevance[:n], [relevance]])
+        score = self.saliency(xs, ys, times, rel, t)
+        worst = int(np.argmin(score))
+        return None if worst == n else worst
+
+    def snapshot(self) -> Snapshot:
+        """Samples in insertion order for FIFO, in slot order for saliency."""
+        n = self.size
+        if self.config.strategy == "fifo" and n == self.config.capacity:
+            order = np.r_[self._next:n, 0:self._next]
+        else:
+            order = np.arange(n)
+        return Snapshot(self.version, self._x[order].copy(), self._y[order].copy())
+
+    def times(self) -> np.ndarray:
+        return self._time[:self.size].copy()
+
+    # --- persistence -------------------------------------------------------------------
+
+    def state(self) -> dict:
+        n = self.size
+        return {"version": self.version, "next": self._next, "size": n,
+                "x": self._x[:n].tobytes(), "y": self._y[:n].tobytes(),
+                "time": self._time[:n].tobytes(), "relevance": self._relevance[:n].tobytes()}
+
+    def restore(self, state: dict) -> None:
+        n = min(int(state["size"]), self.config.capacity)
+        x = np.frombuffer(state["x"], np.float32).reshape(-1, self.n_inputs)[:n]
+        self._x[:n] = x
+        self._y[:n, 0] = np.frombuffer(state["y"], np.float32)[:n]
+        self._time[:n] = np.frombuffer(state["time"], np.int64)[:n]
+        self._relevance[:n] = np.frombuffer(state["relevance"], np.float32)[:n]
+        self.size, self.version = n, int(state["version"])
+        self._next = int(state["next"]) % self.config.capacity

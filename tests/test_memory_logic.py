@@ -1,0 +1,168 @@
+"""Model division, the LTM store criterion, and the LTM database (real SQLite)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mdb.config import resolve_path
+from mdb.genome import Genome
+from mdb.messages import Action, Perception, Satisfaction
+from mdb.robot_config import load_robot
+from services.memory.core import Memory, MemoryConfig, MemoryError_
+from services.memory.criterion import StoreCriterion, Tracker
+from services.memory.division import DivisionConfig, ModelOverride, divide
+from services.memory.ltm import Entry, Ltm, mse
+
+ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
+
+
+def test_automatic_division_is_the_papers():
+    d = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"]))
+    m = d.models
+    assert m["w_ball_distance"].inputs == ("ball_distance", "ball_angle", "angular_speed")
+    assert m["w_ball_angle"].inputs == ("ball_distance", "ball_angle", "angular_speed")
+    assert m["w_ball_angle"].target == "ball_angle"
+    assert m["w_dock_distance"].needs_visible_t == ("dock",)
+    assert m["i_battery"].inputs == ("battery", "angular_speed") and m["i_battery"].kind == "internal"
+    assert m["s_satisfaction"].inputs == ("ball_distance", "ball_angle", "dock_distance", "dock_angle")
+    assert set(m) == {"w_ball_distance", "w_ball_angle", "w_dock_distance", "w_dock_angle",
+                      "i_battery", "s_satisfaction"}
+
+
+def test_paper_faithful_ball_only_division():
+    d = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False))
+    assert set(d.models) == {"w_ball_distance", "w_ball_angle", "s_satisfaction"}
+    assert d.models["s_satisfaction"].inputs == ("ball_distance", "ball_angle")
+
+
+def test_explicit_models_override_the_division():
+    d = divide(ROBOT, DivisionConfig(models=[ModelOverride(id="w_turn", kind="world",
+                                                             inputs=["ball_angle", "angular_speed"],
+                                                             target="ball_angle")]))
+    assert list(d.models) == ["w_turn"] and d.models["w_turn"].needs_visible_t == ("ball",)
+
+
+@pytest.mark.parametrize("conf, message", [
+    (DivisionConfig(action_inputs=["jump"]), "action_inputs: 'jump' is not an actuator"),
+    (DivisionConfig(targets=["cat"]), "targets: 'cat' is not a target"),
+    (DivisionConfig(models=[ModelOverride(id="x", kind="world", inputs=["sonar"], target="ball_angle")]),
+     "unknown sensor 'sonar'"),
+    (DivisionConfig(ranges={"ball_distance": [2.0, 1.0]}), "low must be below high"),
+])
+def test_bad_division(conf, message):
+    with pytest.raises(ValueError, match=message):
+        divide(ROBOT, conf)
+
+
+def test_normalization_uses_the_ranges():
+    d = divide(ROBOT, DivisionConfig(ranges={"ball_distance": [0.0, 3.0]}))
+    assert d.normalize("ball_distance", 0.0) == -1.0 and d.normalize("ball_distance", 1.5) == 0.0
+    assert d.normalize("ball_distance", 9.0) == 1.0  # clipped
+    assert d.denormalize("ball_distance", 0.0) == pytest.approx(1.5)
+
+
+def test_store_criterion_needs_success_and_stability():
+    t = Tracker(StoreCriterion(success_mse=0.01, stable_versions=3, stability=0.5, improve_factor=0.5))
+    assert not t.observe(1, 0.008, "play")
+    assert not t.observe(2, 0.02, "play")     # not successful
+    assert not t.observe(3, 0.008, "play")
+    assert not t.observe(4, 0.009, "play")
+    assert t.observe(5, 0.008, "play")        # 3 versions in a row <= 0.01 and stable
+    assert not t.observe(6, 0.007, "play")    # not clearly better than the stored one
+    assert t.observe(7, 0.007, "rest")        # the motivation changed: a new context
+
+
+def _genome(seed: int) -> Genome:
+    return Genome.random([3, 4, 1], np.random.default_rng(seed), scale=0.5)
+
+
+def test_ltm_retrieval_rescored_on_the_current_stm(tmp_path):
+    ltm = Ltm(tmp_path / "m.sqlite", max_per_model=10)
+    x = np.random.default_rng(0).uniform(-1, 1, (30, 3)).astype(np.float32)
+    genomes = [_genome(i) for i in range(6)]
+    target_genome = genomes[4]
+    from mdb.genome import forward
+    y = forward(target_genome, x)
+    for i, g in enumerate(genomes):  # stored fitness says nothing about this STM
+        ltm.store(Entry(model="w", genome=g, fitness=0.1 + i * 0.01))
+    best = ltm.best("w", 2, x, y)
+    assert best[0].genome == target_genome and best[0].score == pytest.approx(0.0, abs=1e-10)
+    assert best[1].score == pytest.approx(mse(best[1].genome, x, y))
+    ltm.close()
+
+
+def test_ltm_size_bound_replaces_the_worst(tmp_path):
+    ltm = Ltm(tmp_path / "m.sqlite", max_per_model=3)
+    for i, f in enumerate([0.5, 0.3, 0.4]):
+        ltm.store(Entry(model="w", genome=_genome(i), fitness=f))
+    assert ltm.store(Entry(model="w", genome=_genome(9), fitness=0.9)) is None  # worse than all
+    assert ltm.store(Entry(model="w", genome=_genome(8), fitness=0.1)) is not None
+    assert sorted(e.fitness for e in ltm.entries("w")) == [0.1, 0.3, 0.4]
+    ltm.close()
+    again = Ltm(tmp_path / "m.sqlite", max_per_model=3)  # survives a restart
+    assert again.count("w") == 3
+    again.close()
+
+
+def _memory(tmp_path, **conf) -> Memory:
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"],
+                                                  internal=False), **conf)
+    return Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+
+
+def _perception(seq, d=1.0, a=0.1, visible=True):
+    return Perception(seq=seq, stamp=seq * 0.8, visible={"ball": visible, "dock": False},
+                      sensors={"ball_distance": d, "ball_angle": a, "dock_distance": 0.0, "dock_angle": 0.0,
+                               "battery": 0.9, "head_angle": 0.0, "bump": 0.0})
+
+
+def test_memory_turns_parts_into_normalized_samples(tmp_path):
+    m = _memory(tmp_path)
+    m.add_perception(_perception(0, d=1.2, a=0.2))
+    m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.25, "linear_speed": 0.1}))
+    changed = m.add_perception(_perception(1, d=1.1, a=0.1))
+    assert changed == {"w_ball_distance", "w_ball_angle"}
+    snap = m.snapshot("w_ball_distance")
+    np.testing.assert_allclose(snap.inputs.array()[0], [2 * 1.2 / 6 - 1, 0.2 / np.pi, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(snap.targets.array()[0], [2 * 1.1 / 6 - 1], rtol=1e-6)
+    assert m.add_satisfaction(Satisfaction(seq=1, value=0.8, motivation="play")) == {"s_satisfaction"}
+    s = m.snapshot("s_satisfaction")
+    np.testing.assert_allclose(s.inputs.array()[0], [2 * 1.1 / 6 - 1, 0.1 / np.pi], rtol=1e-6)
+    np.testing.assert_allclose(s.targets.array()[0], [0.6], rtol=1e-6)
+
+
+def test_invisible_targets_give_no_world_sample(tmp_path):
+    m = _memory(tmp_path)
+    m.add_perception(_perception(0, visible=False))
+    m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    assert m.add_perception(_perception(1)) == set()
+    assert m.counters["invalid.w_ball_distance"] == 1
+
+
+def test_memory_refuses_what_it_cannot_use(tmp_path):
+    m = _memory(tmp_path)
+    with pytest.raises(MemoryError_, match="unknown model 'w_sonar'"):
+        m.snapshot("w_sonar")
+    with pytest.raises(MemoryError_, match="outside the configured range"):
+        m.add_satisfaction(Satisfaction(seq=1, value=7.0, motivation="play"))
+    with pytest.raises(MemoryError_, match=r"network \[2, 1\] does not fit model w_ball_angle"):
+        m.check_genome("w_ball_angle", Genome.random([2, 1], np.random.default_rng(0)), "ModelBest")
+    m.add_perception(Perception(seq=0, stamp=0.0, visible={"ball": True}, sensors={"ball_distance": 1.0}))
+    m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0}))
+    with pytest.raises(MemoryError_, match="needs 'ball_angle'"):
+        m.add_perception(_perception(1))
+    assert m.stms["w_ball_distance"].size == 0
+
+
+def test_stm_journal_survives_a_restart(tmp_path):
+    m = _memory(tmp_path)
+    for seq in range(6):
+        m.add_perception(_perception(seq, d=1.0 + seq / 10))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    m.flush()
+    before = m.snapshot("w_ball_distance")
+    m.ltm.close()
+    again = _memory(tmp_path)
+    after = again.snapshot("w_ball_distance")
+    assert after.version == before.version and after.inputs == before.inputs and after.targets == before.targets

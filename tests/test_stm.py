@@ -1,0 +1,87 @@
+"""STM replacement strategies: FIFO and saliency, on streams where they must differ."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.memory.stm import Stm, StmConfig
+
+
+def flood_with_rare(stm: Stm, rare_every: int = 0, n: int = 200, seed: int = 0) -> list[int]:
+    """A stream of near-identical samples with one rare sample first; the iterations at
+    which the rare sample is still in the STM."""
+    rng = np.random.default_rng(seed)
+    stm.add(np.array([0.9, -0.9, 0.8]), -0.9, t=0)          # the rare one
+    alive = []
+    for t in range(1, n):
+        x = np.array([0.0, 0.0, 0.0]) + rng.normal(0, 0.01, 3)
+        stm.add(x, 0.0 + rng.normal(0, 0.01), t=t)
+        if (np.abs(stm.snapshot().inputs - [0.9, -0.9, 0.8]) < 1e-6).all(axis=1).any():
+            alive.append(t)
+    return alive
+
+
+def test_fifo_keeps_the_newest_in_order():
+    stm = Stm(StmConfig(capacity=3, strategy="fifo"), 1)
+    for t in range(5):
+        assert stm.add(np.array([t]), float(t), t)
+    snap = stm.snapshot()
+    assert snap.inputs[:, 0].tolist() == [2, 3, 4] and snap.version == 5
+
+
+def test_under_saliency_a_rare_sample_survives_a_flood_far_longer_than_under_fifo():
+    fifo = flood_with_rare(Stm(StmConfig(capacity=20, strategy="fifo"), 3))
+    salient = flood_with_rare(Stm(StmConfig(capacity=20, strategy="saliency"), 3))
+    assert max(fifo) == 19                 # pushed out after exactly one capacity
+    assert len(salient) == 199             # still there after the whole flood
+    assert len(salient) > 5 * len(fifo)
+
+
+def test_saliency_keeps_what_the_current_model_predicts_badly():
+    stm = Stm(StmConfig(capacity=10, strategy="saliency", w_distance=0.0, w_relevance=0.0, w_age=0.0), 1)
+    stm.predictor = lambda x: np.zeros(len(x))         # predicts 0 everywhere
+    for t in range(10):
+        stm.add(np.array([t / 10]), 0.0, t)             # all well predicted
+    stm.add(np.array([0.5]), 1.0, 10)                   # badly predicted: replaces one
+    assert 1.0 in stm.snapshot().targets[:, 0]
+    stm.add(np.array([0.5]), 0.0, 11)                   # another well-predicted one
+    assert 1.0 in stm.snapshot().targets[:, 0]
+
+
+def test_age_makes_old_samples_give_way():
+    stm = Stm(StmConfig(capacity=5, strategy="saliency", w_distance=0.0, w_complexity=0.0,
+                        w_relevance=0.0, w_age=1.0), 1)
+    for t in range(5):
+        stm.add(np.array([0.0]), 0.0, t)
+    stm.add(np.array([0.0]), 0.0, 100)
+    assert sorted(stm.times().tolist()) == [1, 2, 3, 4, 100]
+
+
+@pytest.mark.parametrize("x, y, message", [
+    (np.zeros(2), 0.0, "inputs: 2 values, this STM holds 3"),
+    (np.array([0.0, np.nan, 0.0]), 0.0, "NaN or infinity"),
+    (np.zeros(3), float("inf"), "NaN or infinity"),
+])
+def test_bad_samples_are_refused_and_nothing_changes(x, y, message):
+    stm = Stm(StmConfig(capacity=4), 3)
+    with pytest.raises(ValueError, match=message):
+        stm.add(x, y, 0)
+    assert stm.size == 0 and stm.version == 0
+
+
+@pytest.mark.parametrize("strategy", ["fifo", "saliency"])
+def test_state_round_trip(strategy):
+    a = Stm(StmConfig(capacity=6, strategy=strategy), 2)
+    rng = np.random.default_rng(1)
+    for t in range(9):
+        a.add(rng.normal(size=2), float(rng.normal()), t)
+    b = Stm(StmConfig(capacity=6, strategy=strategy), 2)
+    b.restore(a.state())
+    sa, sb = a.snapshot(), b.snapshot()
+    assert sa.version == sb.version
+    np.testing.assert_array_equal(sa.inputs, sb.inputs)
+    np.testing.assert_array_equal(sa.targets, sb.targets)
+    a.add(np.zeros(2), 0.0, 9)
+    b.add(np.zeros(2), 0.0, 9)
+    np.testing.assert_array_equal(a.snapshot().inputs, b.snapshot().inputs)
