@@ -85,3 +85,14 @@ def test_state_round_trip(strategy):
     a.add(np.zeros(2), 0.0, 9)
     b.add(np.zeros(2), 0.0, 9)
     np.testing.assert_array_equal(a.snapshot().inputs, b.snapshot().inputs)
+
+
+def test_incremental_distances_match_a_full_recomputation():
+    stm = Stm(StmConfig(capacity=12, strategy="saliency"), 2)
+    rng = np.random.default_rng(5)
+    for t in range(60):
+        stm.add(rng.normal(size=2), float(rng.normal()), t)
+    n = stm.size
+    joint = np.concatenate([stm._x[:n], stm._y[:n]], axis=1).astype(np.float64)
+    full = np.sqrt(((joint[:, None] - joint[None]) ** 2).sum(-1))
+    np.testing.assert_allclose(stm._dist[:n, :n], full, atol=1e-9)

@@ -67,6 +67,9 @@ class Stm:
         self._y = np.zeros((cap, 1), np.float32)
         self._time = np.zeros(cap, np.int64)
         self._relevance = np.zeros(cap, np.float32)
+        # Pairwise distances between stored samples, kept up to date one row at a time, so
+        # that a saliency decision costs O(capacity), not O(capacity^2).
+        self._dist = np.zeros((cap, cap), np.float64) if config.strategy == "saliency" else None
         self.size = 0
         self.version = 0
         self._next = 0          # FIFO ring position
@@ -91,18 +94,32 @@ class Stm:
                 return False
         self._x[slot], self._y[slot, 0] = x, y
         self._time[slot], self._relevance[slot] = t, np.clip(relevance, 0.0, 1.0)
+        if self._dist is not None:
+            self._update_distances(slot)
         self.version += 1
         return True
 
+    def _joint(self, n: int) -> np.ndarray:
+        return np.concatenate([self._x[:n], self._y[:n]], axis=1).astype(np.float64)
+
+    def _distances_to(self, x: np.ndarray, y: float, n: int) -> np.ndarray:
+        joint = self._joint(n)
+        point = np.concatenate([x, [y]]).astype(np.float64)
+        return np.sqrt(((joint - point) ** 2).sum(1))
+
+    def _update_distances(self, slot: int) -> None:
+        n = self.size
+        row = self._distances_to(self._x[slot], float(self._y[slot, 0]), n)
+        row[slot] = 0.0
+        self._dist[slot, :n] = row
+        self._dist[:n, slot] = row
+
     def saliency(self, x: np.ndarray, y: np.ndarray, times: np.ndarray, relevance: np.ndarray,
-                 now: int) -> np.ndarray:
-        """Saliency of samples ``(x, y)`` among themselves (the formula of the module doc)."""
+                 now: int, mean_d: np.ndarray) -> np.ndarray:
+        """Saliency of samples ``(x, y)`` with mean distances ``mean_d`` (the module doc's formula)."""
         c = self.config
-        joint = np.concatenate([x, y], axis=1).astype(np.float64)
-        d = np.sqrt(((joint[:, None, :] - joint[None, :, :]) ** 2).sum(-1))
-        mean_d = d.sum(1) / max(len(joint) - 1, 1)
         distance = mean_d / mean_d.max() if mean_d.max() > 0 else np.zeros_like(mean_d)
-        complexity = np.zeros(len(joint))
+        complexity = np.zeros(len(mean_d))
         if self.predictor is not None and c.w_complexity:
             err = np.abs(np.asarray(self.predictor(x), np.float64).reshape(-1) - y.reshape(-1))
             err = np.where(np.isfinite(err), err, 0.0)
@@ -116,7 +133,9 @@ class Stm:
         ys = np.concatenate([self._y[:n], [[y]]]).astype(np.float32)
         times = np.concatenate([self._time[:n], [t]])
         rel = np.concatenate([self._relevance[:n], [relevance]])
-        score = self.saliency(xs, ys, times, rel, t)
+        to_candidate = self._distances_to(x, y, n)
+        sums = np.concatenate([self._dist[:n, :n].sum(1) + to_candidate, [to_candidate.sum()]])
+        score = self.saliency(xs, ys, times, rel, t, sums / n)
         worst = int(np.argmin(score))
         return None if worst == n else worst
 
@@ -149,3 +168,6 @@ class Stm:
         self._relevance[:n] = np.frombuffer(state["relevance"], np.float32)[:n]
         self.size, self.version = n, int(state["version"])
         self._next = int(state["next"]) % self.config.capacity
+        if self._dist is not None:
+            for slot in range(n):
+                self._update_distances(slot)
