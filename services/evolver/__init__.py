@@ -1,0 +1,1 @@
+"""The evolver: persistent populations of neural models, one island per process."""
