@@ -88,6 +88,11 @@ def model_migrants(robot: str, model: str, worker: str) -> str:
     )
 
 
+def island(robot: str, model: str, worker: str = "*") -> str:
+    """Liveliness token of an evolver island: siblings of one model find each other here."""
+    return f"{robot_root(robot)}/models/{_seg(model, 'model')}/islands/{_seg(worker, 'worker')}"
+
+
 def alive(robot: str, service: str = "*", instance: str = "*") -> str:
     return f"{robot_root(robot)}/alive/{_seg(service, 'service')}/{_seg(instance, 'instance')}"
 

@@ -28,6 +28,7 @@ log = logging.getLogger("mdb.service")
 SERVICES: dict[str, str] = {
     "robot_gateway": "services.robot_gateway.service:SPEC",
     "memory": "services.memory.service:SPEC",
+    "evolver": "services.evolver.service:SPEC",
 }
 
 

@@ -21,7 +21,7 @@ from services.evolver.population import BatchedMLP
 
 
 class IslandConfig(Config):
-    hidden: list[int] = [8]
+    hidden: tuple[int, ...] = (8,)
     activation: str = "tanh"
     output_activation: str = "linear"
     algorithm: AlgorithmConfig = AlgorithmConfig()

@@ -1,0 +1,273 @@
+"""The evolver process: one island evolving one model, wherever there is a processor.
+
+It pulls its model's STM snapshot when a new version is announced, evolves (a configured
+few generations per version in ``lockstep`` mode, continuously in ``free`` mode),
+publishes its best with the STM version it was scored on, exchanges migrants with the
+sibling islands of the same model (found by liveliness, no coordinator), seeds from the
+LTM when the data change sharply or the motivation changes, and checkpoints so that a
+restarted worker resumes where it was.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mdb import keys
+from mdb.config import Config, check_choice, check_range
+from mdb.messages import LtmReply, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion, MessageError, decode
+from mdb.runtime import Runtime
+from mdb.service import ServiceSpec
+from services.evolver.island import Island, IslandConfig
+from services.evolver.population import configure_threads
+
+NAME = "evolver"
+CHUNK_S = 0.02  # evolve in slices this long, so bus messages are handled in between
+
+
+class EvolverConfig(Config):
+    model: str = ""                   # the model id this island evolves (required)
+    island: IslandConfig = IslandConfig()
+    timing: str = "lockstep"          # lockstep: generations_per_version per STM version; free: never stop
+    generations_per_version: int = 20
+    checkpoint_dir: str = ""          # "": <run dir>/checkpoints, or ./checkpoints
+    checkpoint_every: int = 50        # generations
+    device: str = "cpu"               # "cuda" where a GPU is configured
+    threads: int = 1
+    ltm_seeds: int = 3
+    seed_on_collapse: bool = True
+    seed_on_motivation: bool = True
+    query_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not self.model:
+            raise ValueError("model: the model id to evolve is required (e.g. w_ball_angle)")
+        keys.check_segment(self.model, "model")
+        check_choice("timing", self.timing, ["lockstep", "free"])
+        check_range("generations_per_version", self.generations_per_version, 1)
+        check_range("checkpoint_every", self.checkpoint_every, 1)
+        check_range("threads", self.threads, 1, 256)
+
+
+class Evolver:
+    def __init__(self, rt: Runtime, conf: EvolverConfig) -> None:
+        self.rt, self.conf = rt, conf
+        configure_threads(conf.threads)
+        self.worker = rt.instance
+        self.island: Island | None = None
+        self.budget = 0
+        self.siblings: set[str] = set()
+        self.motivation: str | None = None
+        self.last_checkpoint = 0
+        self.last_published = (-1, -1)
+        self.scheduled = False
+        r, m = rt.robot, conf.model
+        self.ckpt_path = self._checkpoint_path()
+        self.best_pub = rt.publisher(keys.model_best(r, m, self.worker))
+        self.migrant_pub = rt.publisher(keys.model_migrants(r, m, self.worker))
+        self.token = rt.session.liveliness().declare_token(keys.island(r, m, self.worker))
+        rt.subscribe_liveliness(keys.island(r, m), self._sibling_joined, self._sibling_left)
+        rt.subscribe(keys.stm_version(r, m), StmVersion, self._on_version)
+        rt.subscribe(keys.model_migrants(r, m, "*"), Migrants, self._on_migrants)
+        rt.subscribe(keys.motivation(r), Motivation, self._on_motivation)
+        rt.call_soon(self._fetch_stm)      # the memory may already hold data
+        rt.set_status(model=m, timing=conf.timing)
+
+    # --- STM ------------------------------------------------------------------------
+
+    def _checkpoint_path(self) -> Path:
+        base = self.conf.checkpoint_dir or (
+            str(Path(os.environ["MDB_RUN_DIR"]) / "checkpoints") if os.environ.get("MDB_RUN_DIR") else "checkpoints")
+        return Path(base) / f"{self.conf.model}-{self.worker}.ckpt"
+
+    def _on_version(self, v: StmVersion, key: str) -> None:
+        if v.model != self.conf.model:
+            self.rt.reject(key, f"StmVersion: model {v.model!r} on {self.conf.model}'s key")
+            return
+        if self.island is None or v.version != self.island.stm_version:
+            self._fetch_stm()
+
+    def _fetch_stm(self) -> None:
+        replies = list(self.rt.session.get(keys.stm(self.rt.robot, self.conf.model),
+                                           timeout=self.conf.query_timeout_s))
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                snap = decode(StmSnapshot, reply.ok.payload.to_bytes())
+            except MessageError as exc:
+                self.rt.reject(keys.stm(self.rt.robot, self.conf.model), str(exc))
+                continue
+            self._take(snap)
+            return
+
+    def _take(self, snap: StmSnapshot) -> None:
+        where = keys.stm(self.rt.robot, self.conf.model)
+        if snap.model != self.conf.model:
+            self.rt.reject(where, f"StmSnapshot: model {snap.model!r}, expected {self.conf.model!r}")
+            return
+        if snap.targets.cols != 1 or snap.inputs.cols < 1:
+            self.rt.reject(where, f"StmSnapshot: {snap.inputs.cols} inputs -> {snap.targets.cols} targets; "
+                                  "an island models one output")
+            return
+        if self.island is None:
+            self.island = Island(self.conf.island, snap.inputs.cols, 1, self.conf.device)
+            self._restore()
+        elif snap.inputs.cols != self.island.layers[0]:
+            self.rt.reject(where, f"StmSnapshot: {snap.inputs.cols} input columns, the island's networks "
+                                  f"take {self.island.layers[0]}")
+            return
+        if snap.inputs.rows == 0 or (snap.version == self.island.stm_version and self.island.ready):
+            return
+        weights = snap.weights.array() if snap.weights is not None else None
+        self.island.set_stm(snap.version, snap.inputs.array(), snap.targets.array(), weights)
+        self.rt.count("stm_versions")
+        self.budget = self.conf.generations_per_version
+        self._schedule()
+
+    # --- evolution ------------------------------------------------------------------
+
+    def _schedule(self) -> None:
+        if not self.scheduled:
+            self.scheduled = True
+            self.rt.call_soon(self._evolve)
+
+    def _evolve(self) -> None:
+        self.scheduled = False
+        island = self.island
+        if island is None or not island.ready:
+            return
+        free = self.conf.timing == "free"
+        deadline = time.monotonic() + CHUNK_S
+        while (free or self.budget > 0) and time.monotonic() < deadline:
+            step = island.step()
+            self.budget -= 1
+            self.rt.count("generations")
+            if step.collapsed and self.conf.seed_on_collapse:
+                self.rt.log.info("best fitness collapsed on STM v%d (%.3g): seeding from the LTM",
+                                 island.stm_version, step.best_fitness)
+                self._seed_from_ltm("collapse")
+            c = self.conf.island
+            if c.migrants and self.siblings and step.generation % c.migrate_every == 0:
+                genomes, fitness = island.emigrants(c.migrants)
+                self.migrant_pub.put(Migrants(model=self.conf.model, worker=self.worker,
+                                              generation=step.generation, genomes=genomes, fitness=fitness))
+                self.rt.count("migrants_out", len(genomes))
+            if step.generation - self.last_checkpoint >= self.conf.checkpoint_every:
+                self.checkpoint()
+            if free and step.improved:
+                self._publish()
+        if not free and self.budget <= 0:
+            self._publish()
+        if free or self.budget > 0:
+            self._schedule()
+
+    def _publish(self) -> None:
+        island = self.island
+        if (island.stm_version, island.generation) == self.last_published:
+            return
+        genome, fitness = island.best()
+        if not np.isfinite(fitness):
+            return
+        self.best_pub.put(ModelBest(model=self.conf.model, worker=self.worker, genome=genome,
+                                    fitness=fitness, stm_version=island.stm_version,
+                                    generation=island.generation, stamp=time.time()))
+        self.last_published = (island.stm_version, island.generation)
+        self.rt.count("bests")
+        self.rt.set_status(generation=island.generation, best_fitness=fitness, stm_version=island.stm_version,
+                           siblings=sorted(self.siblings))
+
+    # --- islands, LTM, motivation ------------------------------------------------------
+
+    def _sibling_joined(self, key: str) -> None:
+        worker = keys.last_segment(key)
+        if worker != self.worker:
+            self.siblings.add(worker)
+            self.rt.log.info("island %s joined", worker)
+
+    def _sibling_left(self, key: str) -> None:
+        worker = keys.last_segment(key)
+        if worker in self.siblings:
+            self.siblings.discard(worker)
+            self.rt.log.info("island %s left", worker)
+
+    def _on_migrants(self, m: Migrants, key: str) -> None:
+        if m.worker == self.worker:
+            return
+        if m.model != self.conf.model or keys.last_segment(key) != m.worker:
+            self.rt.reject(key, f"Migrants: model {m.model!r} from {m.worker!r} on {key}")
+            return
+        if self.island is None or self.island.state is None:
+            return  # nothing to replace yet
+        fits = [g for g in m.genomes if self.island.fits(g) is None]
+        if len(fits) < len(m.genomes):
+            bad = next(g for g in m.genomes if self.island.fits(g) is not None)
+            self.rt.reject(key, f"Migrants: {self.island.fits(bad)}")
+        self.rt.count("migrants_in", self.island.replace_worst(fits))
+
+    def _on_motivation(self, m: Motivation, key: str) -> None:
+        changed = self.motivation is not None and m.motivation != self.motivation
+        self.motivation = m.motivation
+        if changed and self.conf.seed_on_motivation and self.island is not None and self.island.ready:
+            self.rt.log.info("motivation changed to %r: seeding from the LTM", m.motivation)
+            self._seed_from_ltm("motivation")
+
+    def _seed_from_ltm(self, why: str) -> None:
+        selector = f"{keys.ltm(self.rt.robot, self.conf.model)}?k={self.conf.ltm_seeds}"
+        genomes = []
+        for reply in self.rt.session.get(selector, timeout=self.conf.query_timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                ltm = decode(LtmReply, reply.ok.payload.to_bytes())
+            except MessageError as exc:
+                self.rt.reject(selector, str(exc))
+                continue
+            for entry in ltm.entries:
+                problem = self.island.fits(entry.genome)
+                if problem:
+                    self.rt.reject(selector, f"LtmEntry {entry.entry_id}: {problem}")
+                else:
+                    genomes.append(entry.genome)
+        n = self.island.seed(genomes)
+        self.rt.count(f"ltm_seeded.{why}", len(genomes))
+        self.rt.log.info("seeded %d LTM models and %d random immigrants", len(genomes), n - len(genomes))
+
+    # --- checkpoints -----------------------------------------------------------------
+
+    def _restore(self) -> None:
+        if not self.ckpt_path.exists():
+            return
+        try:
+            self.island.restore(self.ckpt_path.read_bytes())
+        except (ValueError, KeyError) as exc:
+            self.rt.log.warning("checkpoint %s not used: %s", self.ckpt_path, exc)
+            return
+        self.last_checkpoint = self.island.generation
+        self.rt.log.info("resumed from %s at generation %d", self.ckpt_path, self.island.generation)
+        self.rt.set_status(resumed_generation=self.island.generation)
+
+    def checkpoint(self) -> None:
+        if self.island is None or self.island.state is None:
+            return
+        self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.ckpt_path.with_suffix(".tmp")
+        tmp.write_bytes(self.island.checkpoint())
+        os.replace(tmp, self.ckpt_path)  # atomic: a crash never leaves half a checkpoint
+        self.last_checkpoint = self.island.generation
+        self.rt.count("checkpoints")
+
+    def close(self) -> None:
+        self.checkpoint()
+        self.token.undeclare()
+
+
+def setup(rt: Runtime, conf: EvolverConfig) -> Evolver:
+    return Evolver(rt, conf)
+
+
+SPEC = ServiceSpec(name=NAME, summary="one island evolving one model from its STM", config=EvolverConfig,
+                   setup=setup, nice=10)
