@@ -31,7 +31,7 @@ from mdb.config import resolve_path
 from mdb.messages import Action, Matrix, Perception, Satisfaction, StmSnapshot, StmVersion, decode, encode
 from mdb.robot_config import load_robot
 from services.memory.core import Memory, MemoryConfig
-from services.memory.division import DivisionConfig
+from mdb.division import DivisionConfig
 from services.memory.ltm import Ltm
 from services.memory.stm import StmConfig
 

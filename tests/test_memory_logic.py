@@ -11,7 +11,7 @@ from mdb.messages import Action, Perception, Satisfaction
 from mdb.robot_config import load_robot
 from services.memory.core import Memory, MemoryConfig, MemoryError_
 from services.memory.criterion import StoreCriterion, Tracker
-from services.memory.division import DivisionConfig, ModelOverride, divide
+from mdb.division import DivisionConfig, ModelOverride, divide
 from services.memory.ltm import Entry, Ltm, mse
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))

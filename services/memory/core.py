@@ -16,7 +16,7 @@ from mdb.messages import (Action, LtmEntry, LtmReply, Matrix, ModelBest, Percept
                           StmSnapshot)
 from mdb.robot_config import RobotConfig
 from services.memory.criterion import StoreCriterion, Tracker
-from services.memory.division import Division, DivisionConfig, ModelSpec, divide
+from mdb.division import Division, DivisionConfig, ModelSpec, divide
 from services.memory.ltm import Entry, Ltm
 from services.memory.pairs import Joiner, Pair
 from services.memory.stm import Stm, StmConfig

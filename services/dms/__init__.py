@@ -1,0 +1,1 @@
+"""The decision-making system: drives, wellbeing, motivation, object Q-learning."""

@@ -1,0 +1,91 @@
+"""Object Q-learning (seed 001, Algorithm 3.1) on an environment no one here wrote, and the
+collateral term changing the learned choice."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from services.dms.qlearning import ObjectQLearning, QConfig
+
+
+def train_frozenlake(map_name: str, episodes: int, seed: int = 0):
+    env = gym.make("FrozenLake-v1", map_name=map_name, is_slippery=False)
+    n_s, n_a = env.observation_space.n, env.action_space.n
+    ql = ObjectQLearning(QConfig(gamma=0.95, alpha_start=0.9, alpha_min=0.1, alpha_decay=0.9999,
+                                 temperature=0.5, temperature_min=0.01, temperature_decay=0.9995, initial_q=1.0),
+                         {"lake": n_s}, {"lake": n_a})
+    rng = np.random.default_rng(seed)
+    for episode in range(episodes):
+        s, _ = env.reset(seed=seed + episode)
+        for _ in range(200):
+            _, a = ql.choose({"lake": s}, rng)
+            s2, r, terminated, truncated, _ = env.step(a)
+            if terminated:  # no future beyond the end of an episode
+                ql.q["lake"][s2] = 0.0
+            ql.update("lake", a, {"lake": s}, {"lake": s2}, float(r))
+            s = s2
+            if terminated or truncated:
+                break
+    return env, ql
+
+
+@pytest.mark.parametrize("map_name, optimal_steps, episodes", [("4x4", 6, 3000), ("8x8", 14, 6000)])
+def test_single_target_solves_frozenlake_to_its_optimum(map_name, optimal_steps, episodes):
+    env, ql = train_frozenlake(map_name, episodes)
+    s, _ = env.reset(seed=123)
+    for steps in range(1, 100):
+        _, a = ql.greedy({"lake": s})
+        s, r, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            break
+    assert r == 1.0 and steps == optimal_steps  # the shortest path to the goal
+
+
+def test_update_is_algorithm_3_1():
+    ql = ObjectQLearning(QConfig(gamma=0.5, alpha_start=0.5, alpha_decay=1.0), {"ball": 2, "dock": 2},
+                         {"ball": 2, "dock": 2})
+    ql.q["dock"][:] = [[3.0, 1.0], [0.5, 2.0]]
+    ql.q["ball"][1] = [4.0, 0.0]
+    # executed action 0 with the ball in state 0 -> 1; the dock's state went 0 -> 1
+    new = ql.update("ball", 0, {"ball": 0, "dock": 0}, {"ball": 1, "dock": 1}, reward=0.2)
+    collateral = 2.0 - 3.0
+    assert new == pytest.approx(0.5 * 1.0 + 0.5 * (0.2 + 0.5 * (4.0 + collateral)))
+
+
+def test_the_collateral_term_changes_the_learned_choice():
+    """Two ways to play with the ball give the same reward, but one of them also moves the
+    dock into a state whose best value is low (say, it knocks the dock out of reach). The
+    collateral term must make the learner prefer the other; without the dock's table (the
+    term is zero) both look the same."""
+    def learn(with_dock: bool):
+        n_states = {"ball": 1, "dock": 2} if with_dock else {"ball": 1}
+        n_actions = {"ball": 2, "dock": 1} if with_dock else {"ball": 2}
+        ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=0.5, alpha_decay=1.0), n_states, n_actions)
+        if with_dock:
+            ql.q["dock"][:] = [[1.0], [-5.0]]   # dock state 1 is bad for everything dock-related
+        for _ in range(200):
+            for action in (0, 1):
+                dock_after = 1 if action == 1 else 0
+                state, nxt = {"ball": 0, "dock": 0}, {"ball": 0, "dock": dock_after}
+                ql.update("ball", action, state, nxt, reward=1.0)
+        return ql.q["ball"][0]
+
+    without = learn(with_dock=False)
+    assert without[0] == pytest.approx(without[1])
+    q = learn(with_dock=True)
+    assert q[0] > q[1] + 1.0
+
+
+def test_boltzmann_prefers_higher_values_and_alpha_decays_to_its_minimum():
+    ql = ObjectQLearning(QConfig(temperature=0.1, alpha_start=0.9, alpha_min=0.2, alpha_decay=0.5),
+                         {"ball": 1, "dock": 1}, {"ball": 2, "dock": 1})
+    ql.q["ball"][0] = [2.0, 1.0]
+    picks = [ql.choose({"ball": 0, "dock": 0}, np.random.default_rng(i)) for i in range(200)]
+    assert picks.count(("ball", 0)) > 180
+    for _ in range(10):
+        ql.update("dock", 0, {"ball": 0, "dock": 0}, {"ball": 0, "dock": 0}, 0.0)
+    assert ql.alpha == 0.2
+    with pytest.raises(ValueError, match="reward: must be finite"):
+        ql.update("dock", 0, {"ball": 0, "dock": 0}, {"ball": 0, "dock": 0}, float("nan"))
