@@ -29,6 +29,8 @@ SERVICES: dict[str, str] = {
     "robot_gateway": "services.robot_gateway.service:SPEC",
     "memory": "services.memory.service:SPEC",
     "evolver": "services.evolver.service:SPEC",
+    "dms": "services.dms.service:SPEC",
+    "behavior": "services.behavior.service:SPEC",
 }
 
 

@@ -43,6 +43,7 @@ class RobotConfig(cfg.Config):
     seed: int = 0
     connect_timeout_s: float = 30.0  # give up when no gateway answers for this long
     summary: str = ""                # write the ground-truth summary (JSON) here
+    period_s: float = 0.0            # the robot's own period: at least this long per iteration (wall time)
     world: WorldConfig = WorldConfig()
 
 
@@ -148,6 +149,10 @@ class SimRobot:
                 self.sources[source] = self.sources.get(source, 0) + 1
                 frame = self.world.step(reply.get("actuators", {}))
                 self._trace()
+                if c.period_s > 0:  # a real robot iterates at its own pace, not as fast as it can
+                    next_at = getattr(self, "_next_at", time.monotonic()) + c.period_s
+                    self.stop.wait(max(0.0, next_at - time.monotonic()))
+                    self._next_at = max(next_at, time.monotonic() - c.period_s)
             if self.conn is not None:
                 try:
                     self.conn.send({"type": "bye"})

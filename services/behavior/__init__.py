@@ -1,0 +1,1 @@
+"""The behaviour service: acting by imagination with the current models."""

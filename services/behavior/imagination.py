@@ -1,0 +1,78 @@
+"""Acting by imagination (seed 000, II.B): every candidate action is applied in the
+current world and internal models, the satisfaction model scores the predicted
+perceptions, and the best candidate wins.
+
+All model inputs and outputs are in the memory's normalized units ([-1, 1] with the
+configured ranges); the division says which sensors each model reads and predicts.
+Sensors no model predicts (or whose model cannot run because its target is not seen)
+are assumed unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mdb.division import Division, ModelSpec
+from mdb.genome import forward
+from mdb.messages import Perception
+from services.behavior.models import CurrentModels
+
+
+@dataclass
+class Imagined:
+    actions: np.ndarray            # (K,) candidate values of the actuator
+    satisfaction: np.ndarray       # (K,) predicted, in the satisfaction's own units
+    predicted: dict[str, np.ndarray]  # sensor -> (K,) predicted values, real units
+
+    @property
+    def best(self) -> int:
+        # Ties go to the gentlest action.
+        order = np.lexsort((np.abs(self.actions), -self.satisfaction))
+        return int(order[0])
+
+
+class Imagination:
+    def __init__(self, division: Division, models: CurrentModels, actuator: str) -> None:
+        self.d, self.models, self.actuator = division, models, actuator
+        specs = list(division.models.values())
+        self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
+        self.satisfaction = next((s for s in specs if s.kind == "satisfaction"), None)
+
+    def _inputs(self, spec: ModelSpec, sensors: dict[str, np.ndarray], actions: np.ndarray,
+                other_actions: dict[str, float]) -> np.ndarray:
+        cols = []
+        for name in spec.inputs:
+            if name == self.actuator:
+                cols.append(np.array([self.d.normalize(name, a) for a in actions]))
+            elif name in self.d.actions:
+                cols.append(np.full(len(actions), self.d.normalize(name, other_actions.get(name, 0.0))))
+            else:
+                cols.append(np.array([self.d.normalize(name, v) for v in np.broadcast_to(sensors[name], actions.shape)]))
+        return np.stack(cols, axis=1).astype(np.float32)
+
+    def imagine(self, p: Perception, actions: np.ndarray, other_actions: dict[str, float]) -> Imagined | None:
+        """Predicted satisfaction of each candidate, or None when the models cannot tell
+        (a model missing, or the satisfaction's target not in view)."""
+        if self.satisfaction is None or self.models.get(self.satisfaction.id) is None:
+            return None
+        now = {k: np.full(len(actions), v) for k, v in p.sensors.items()}
+        predicted = dict(now)
+        for spec in self.dynamics:
+            genome = self.models.get(spec.id)
+            if genome is None or not all(p.visible.get(t, False) for t in spec.needs_visible_t):
+                continue
+            try:
+                y = forward(genome, self._inputs(spec, now, actions, other_actions))[:, 0]
+            except KeyError:
+                return None
+            lo, hi = self.d.ranges[spec.target]
+            predicted[spec.target] = lo + (np.clip(y, -1, 1) + 1) * (hi - lo) / 2
+        s = self.satisfaction
+        if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
+            return None
+        x = np.stack([np.array([self.d.normalize(n, v) for v in predicted[n]]) for n in s.inputs], axis=1)
+        sat = forward(self.models.get(s.id), x.astype(np.float32))[:, 0]
+        lo, hi = self.d.ranges[s.target]
+        return Imagined(actions, lo + (np.clip(sat, -1, 1) + 1) * (hi - lo) / 2, predicted)

@@ -1,0 +1,50 @@
+"""Q tables in SQLite, so that what the DMS learned survives restarts."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+from services.dms.qlearning import ObjectQLearning
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS q (target TEXT, state INTEGER, action INTEGER, value REAL,
+                              PRIMARY KEY (target, state, action));
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value REAL);
+"""
+
+
+class QStore:
+    def __init__(self, path: str | Path) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(str(path), isolation_level=None)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.executescript(SCHEMA)
+
+    def save(self, ql: ObjectQLearning) -> None:
+        rows = [(t, s, a, float(table[s, a])) for t, table in ql.q.items()
+                for s in range(table.shape[0]) for a in range(table.shape[1])]
+        with self.db:
+            self.db.execute("BEGIN")
+            self.db.executemany("INSERT OR REPLACE INTO q VALUES (?,?,?,?)", rows)
+            self.db.executemany("INSERT OR REPLACE INTO meta VALUES (?,?)",
+                                [("alpha", ql.alpha), ("temperature", ql.temperature), ("updates", ql.updates)])
+            self.db.execute("COMMIT")
+
+    def load(self, ql: ObjectQLearning) -> bool:
+        """Fill ``ql`` from the database; False when nothing was stored yet."""
+        rows = self.db.execute("SELECT target, state, action, value FROM q").fetchall()
+        if not rows:
+            return False
+        for t, s, a, v in rows:
+            table = ql.q.get(t)
+            if table is not None and s < table.shape[0] and a < table.shape[1]:
+                table[s, a] = v
+        meta = dict(self.db.execute("SELECT key, value FROM meta").fetchall())
+        ql.alpha = meta.get("alpha", ql.alpha)
+        ql.temperature = meta.get("temperature", ql.temperature)
+        ql.updates = int(meta.get("updates", ql.updates))
+        return True
+
+    def close(self) -> None:
+        self.db.close()
