@@ -1,0 +1,72 @@
+"""The DMS as a real process: a satisfaction for every perception's seq, the motivation
+state on the bus, bad perceptions rejected, Q tables kept across a restart."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+import zenoh
+
+from mdb import keys
+from mdb.bus import MSGPACK
+from mdb.messages import Motivation, Perception, Satisfaction, decode, encode
+from tests.helpers.bus import AliveWatch, spawn, terminate, wait_status
+
+pytestmark = pytest.mark.integration
+
+
+class Inbox:
+    def __init__(self, session, key, schema):
+        self.items, self.cv, self.schema = [], threading.Condition(), schema
+        self.sub = session.declare_subscriber(key, self.on)
+
+    def on(self, sample):
+        with self.cv:
+            self.items.append(decode(self.schema, sample.payload.to_bytes()))
+            self.cv.notify_all()
+
+    def wait_len(self, n, timeout=20):
+        with self.cv:
+            return self.cv.wait_for(lambda: len(self.items) >= n, timeout)
+
+
+def perception(seq, battery):
+    return Perception(seq=seq, stamp=seq * 0.8, visible={"ball": True, "dock": False},
+                      sensors={"ball_distance": 1.0, "ball_angle": 0.1, "dock_distance": 0.0, "dock_angle": 0.0,
+                               "battery": battery, "head_angle": 0.0, "bump": 0.0})
+
+
+def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router, session, tmp_path):
+    conf = tmp_path / "dms.toml"
+    conf.write_text(f'[dms]\ndb_path = "{tmp_path / "q.sqlite"}"\ndecision_every = 2\n')
+    watch = AliveWatch(session, keys.alive("aibo"))
+    proc = spawn(["run", "dms", "--config", str(conf)], router)
+    try:
+        watch.wait_join("dms")
+        sats = Inbox(session, keys.satisfaction("aibo"), Satisfaction)
+        mots = Inbox(session, keys.motivation("aibo"), Motivation)
+        pub = session.declare_publisher(keys.perception("aibo"), encoding=MSGPACK,
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        for seq in range(40):  # the battery runs down: energy becomes the dominant drive
+            pub.put(encode(perception(seq, battery=1.0 - 0.02 * seq)))
+        pub.put(encode(Perception(seq=40, stamp=32.0, sensors={"ball_distance": 1.0})))  # no battery
+        assert sats.wait_len(40) and mots.wait_len(40)
+        assert [s.seq for s in sats.items] == list(range(40))
+        assert all(0.0 <= s.value <= 1.0 for s in sats.items)
+        assert mots.items[-1].drives["energy"] == pytest.approx(0.78, abs=1e-6)
+        assert set(mots.items[-1].q_values) == {"ball", "dock"}
+        st = wait_status(session, "aibo", "dms", lambda st: st.counters.get("rejected", 0) >= 1)
+        assert "missing sensor 'battery'" in st.last_error
+        updates = st.extra["q_updates"]
+        assert updates > 0
+        assert terminate(proc) == 0
+        proc = spawn(["run", "dms", "--config", str(conf)], router)
+        watch.wait_join("dms")
+        st = wait_status(session, "aibo", "dms", lambda st: True)
+        pub.put(encode(perception(41, battery=0.2)))
+        st = wait_status(session, "aibo", "dms", lambda st: st.extra.get("q_updates", 0) >= updates)
+        assert st.extra["q_updates"] >= updates  # restored, not started from scratch
+    finally:
+        terminate(proc)
+        watch.close()
