@@ -46,6 +46,9 @@ class DivisionConfig(Config):
     targets: list[str] = []                # [] = every target of the robot; else only these
     internal: bool = True                  # internal models for internal sensors
     satisfaction_inputs: list[str] = []    # [] = every world-model output
+    # True: a satisfaction sample needs its inputs' targets in view. False: every sample
+    # counts (give the model the <target>_visible flags as inputs, then it can tell).
+    satisfaction_gating: bool = True
     models: list[ModelOverride] = []       # non-empty: exactly these models, nothing automatic
     ranges: dict[str, list[float]] = {}    # per sensor [low, high], overriding the robot file
     satisfaction_range: tuple[float, float] = (0.0, 1.0)
@@ -138,5 +141,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             add(ModelSpec(f"i_{sensor}", "internal", (sensor, *actions), sensor, (), ()))
     sat_inputs = tuple(conf.satisfaction_inputs or world_outputs)
     sat_targets = tuple(sorted({t for n in sat_inputs if (t := _target_of(n, all_targets))}))
+    if not conf.satisfaction_gating:
+        sat_targets = ()
     add(ModelSpec("s_satisfaction", "satisfaction", sat_inputs, SATISFACTION, (), sat_targets))
     return Division(models, ranges, actions)
