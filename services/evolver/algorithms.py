@@ -15,6 +15,7 @@ so a checkpoint holds the population and the algorithm's adaptation together.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -84,18 +85,15 @@ def _others(u: np.ndarray, n: int) -> np.ndarray:
     times more per generation.
     """
     k = u.shape[1]
-    picks: list[np.ndarray] = []
-    for j in range(k):
-        v = (u[:, j] * (n - 1 - j)).astype(np.int64)
-        if len(picks) == 1:
-            v += v >= picks[0]
-        elif len(picks) == 2:
-            lo, hi = np.minimum(picks[0], picks[1]), np.maximum(picks[0], picks[1])
-            v += v >= lo
-            v += v >= hi
-        picks.append(v)
-    out = np.stack(picks, axis=1)
-    return out + (out >= np.arange(n)[:, None])
+    v = (u * (n - 1 - np.arange(k))).astype(np.int64)   # column j in [0, n-1-j)
+    if k >= 2:
+        v[:, 1] += v[:, 1] >= v[:, 0]
+    if k == 3:
+        lo, hi = np.minimum(v[:, 0], v[:, 1]), np.maximum(v[:, 0], v[:, 1])
+        v[:, 2] += v[:, 2] >= lo
+        v[:, 2] += v[:, 2] >= hi
+    v += v >= np.arange(n)[:, None]
+    return v
 
 
 def _binomial(u: np.ndarray, target: np.ndarray, mutant: np.ndarray, cr: np.ndarray) -> np.ndarray:
@@ -109,9 +107,11 @@ def _binomial(u: np.ndarray, target: np.ndarray, mutant: np.ndarray, cr: np.ndar
 
 def _select(state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> tuple[np.ndarray, State]:
     better = trial_fitness <= state.fitness
-    pop = np.where(better[:, None], trials, state.population).astype(np.float32)
-    fit = np.where(better, trial_fitness, state.fitness)
-    return better, dataclasses.replace(state, population=pop, fitness=fit, generation=state.generation + 1)
+    new = copy.copy(state)  # a new value; the arrays below are new too (dataclasses.replace costs more)
+    new.population = np.where(better[:, None], trials, state.population).astype(np.float32, copy=False)
+    new.fitness = np.where(better, trial_fitness, state.fitness)
+    new.generation = state.generation + 1
+    return better, new
 
 
 class DE:
