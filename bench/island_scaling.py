@@ -12,10 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -23,30 +19,17 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from benchlib import free_port, start
 
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, MSGPACK, BusOptions, open_session
 from mdb.messages import Action, ModelBest, Perception, StmVersion, decode, encode
 
-REPO = Path(__file__).resolve().parents[1]
 SAMPLES = 150
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def start(args: list[str], ready: str | None = None) -> subprocess.Popen:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
-    proc = subprocess.Popen([sys.executable, "-m", "mdb", *args], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
-    if ready:
-        for line in proc.stderr:
-            if ready in line:
-                break
-    threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
-    return proc
 
 
 def world(n: int):

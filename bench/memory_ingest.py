@@ -13,10 +13,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -24,18 +20,18 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from benchlib import free_port, percentiles, start
 
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, MSGPACK, BusOptions, open_session
 from mdb.config import resolve_path
+from mdb.division import DivisionConfig
 from mdb.messages import Action, Matrix, Perception, Satisfaction, StmSnapshot, StmVersion, decode, encode
 from mdb.robot_config import load_robot
 from services.memory.core import Memory, MemoryConfig
-from mdb.division import DivisionConfig
 from services.memory.ltm import Ltm
 from services.memory.stm import StmConfig
 
-REPO = Path(__file__).resolve().parents[1]
 DIVISION = DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False)
 
 
@@ -79,25 +75,10 @@ def naive_snapshot_ms(n: int) -> float:
     return (time.perf_counter() - t0) / n * 1000
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def start(args: list[str], ready: str) -> subprocess.Popen:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
-    proc = subprocess.Popen([sys.executable, "-m", "mdb", *args], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
-    for line in proc.stderr:
-        if ready in line:
-            break
-    threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
-    return proc
 
 
-def pct(samples_s: list[float]) -> dict[str, float]:
-    a = np.array(samples_s) * 1000
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
 
 
 def bus_figures(n: int, queries: int) -> dict:
@@ -152,7 +133,7 @@ def bus_figures(n: int, queries: int) -> dict:
         for p in (memory, router):
             p.terminate()
             p.wait(10)
-    return {"ingest": ingest, "snapshot": pct(lat), "bare": pct(bare), "snapshot_bytes": len(payload)}
+    return {"ingest": ingest, "snapshot": percentiles(lat), "bare": percentiles(bare), "snapshot_bytes": len(payload)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     saliency = logic_rate("saliency", n // 2)  # past the capacity: every pair is a replacement decision
     bus = bus_figures(n, queries)
     naive = naive_snapshot_ms(500)
-    print(f"\nMemory, 200-sample STMs (3 models: ball distance, ball angle, satisfaction)")
+    print("\nMemory, 200-sample STMs (3 models: ball distance, ball angle, satisfaction)")
     print(f"{'what':<58} {'value':>12}")
     print(f"{'pairs/s, memory logic, FIFO':<58} {fifo:>12.0f}")
     print(f"{'pairs/s, memory logic, saliency':<58} {saliency:>12.0f}")

@@ -10,7 +10,6 @@ test checks that both forward passes agree.
 
 from __future__ import annotations
 
-import math
 from typing import Callable, Sequence
 
 import msgspec
@@ -123,5 +122,12 @@ def forward(genome: Genome, x: np.ndarray) -> np.ndarray:
     return h[0] if single else h
 
 
-def is_finite_number(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+def mse(genome: Genome, inputs: np.ndarray, targets: np.ndarray) -> float:
+    """Mean squared error of ``genome`` on a data set; ``inf`` for no data or non-finite outputs."""
+    if len(inputs) == 0:
+        return float("inf")
+    with np.errstate(all="ignore"):
+        err = forward(genome, inputs) - targets
+        value = float(np.mean(err * err))
+    return value if np.isfinite(value) else float("inf")
+

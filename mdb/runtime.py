@@ -32,8 +32,7 @@ import zenoh
 from mdb import keys
 from mdb.bus import MSGPACK, BusOptions, open_session
 from mdb.logs import BurstLog
-from mdb.messages import (DEFAULT_MAX_PAYLOAD, ErrorReply, Message, MessageError, Status,
-                          decode, encode)
+from mdb.messages import DEFAULT_MAX_PAYLOAD, ErrorReply, Message, MessageError, Status, decode, encode
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("mdb.runtime")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import signal
 import threading
-import time
 
 import msgspec
 import numpy as np
@@ -15,8 +14,19 @@ import zenoh
 from mdb import keys
 from mdb.bus import MSGPACK
 from mdb.genome import Genome
-from mdb.messages import (Action, ErrorReply, LtmEntry, LtmReply, ModelBest, Perception, Satisfaction,
-                          StmSnapshot, StmVersion, decode, encode)
+from mdb.messages import (
+    Action,
+    ErrorReply,
+    LtmEntry,
+    LtmReply,
+    ModelBest,
+    Perception,
+    Satisfaction,
+    StmSnapshot,
+    StmVersion,
+    decode,
+    encode,
+)
 from tests.helpers.bus import AliveWatch, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from mdb.config import resolve_path
-from mdb.genome import Genome
+from mdb.division import DivisionConfig, ModelOverride, divide
+from mdb.genome import Genome, mse
 from mdb.messages import Action, Perception, Satisfaction
 from mdb.robot_config import load_robot
 from services.memory.core import Memory, MemoryConfig, MemoryError_
 from services.memory.criterion import StoreCriterion, Tracker
-from mdb.division import DivisionConfig, ModelOverride, divide
-from services.memory.ltm import Entry, Ltm, mse
+from services.memory.ltm import Entry, Ltm
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
 

@@ -7,9 +7,24 @@ import numpy as np
 import pytest
 
 from mdb.genome import Genome
-from mdb.messages import (Action, BehaviorCurrent, Command, LtmEntry, Matrix, MessageError,
-                          Migrants, ModelBest, Motivation, Perception, Satisfaction, Status,
-                          StmSnapshot, StmVersion, decode, encode)
+from mdb.messages import (
+    Action,
+    BehaviorCurrent,
+    Command,
+    LtmEntry,
+    Matrix,
+    MessageError,
+    Migrants,
+    ModelBest,
+    Motivation,
+    Perception,
+    Satisfaction,
+    Status,
+    StmSnapshot,
+    StmVersion,
+    decode,
+    encode,
+)
 
 RNG = np.random.default_rng(0)
 G = Genome.random([3, 4, 1], RNG)

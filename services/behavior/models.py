@@ -14,18 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mdb.genome import Genome, forward
+from mdb.genome import Genome, mse
 
 POOL = 4  # recent candidates kept per model, re-scored on every new snapshot
-
-
-def mse(genome: Genome, x: np.ndarray, y: np.ndarray) -> float:
-    if len(x) == 0:
-        return float("inf")
-    with np.errstate(all="ignore"):
-        e = forward(genome, x) - y
-        v = float(np.mean(e * e))
-    return v if np.isfinite(v) else float("inf")
 
 
 @dataclass

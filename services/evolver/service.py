@@ -18,7 +18,7 @@ import numpy as np
 
 from mdb import keys
 from mdb.config import Config, check_choice, check_range
-from mdb.messages import LtmReply, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion, MessageError, decode
+from mdb.messages import LtmReply, MessageError, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion, decode
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
 from services.evolver.island import Island, IslandConfig

@@ -11,12 +11,11 @@ import msgpack
 import numpy as np
 
 from mdb.config import Config, check_range
+from mdb.division import Division, DivisionConfig, ModelSpec, divide
 from mdb.genome import Genome, forward
-from mdb.messages import (Action, LtmEntry, LtmReply, Matrix, ModelBest, Perception, Satisfaction,
-                          StmSnapshot)
+from mdb.messages import Action, LtmEntry, LtmReply, Matrix, ModelBest, Perception, Satisfaction, StmSnapshot
 from mdb.robot_config import RobotConfig
 from services.memory.criterion import StoreCriterion, Tracker
-from mdb.division import Division, DivisionConfig, ModelSpec, divide
 from services.memory.ltm import Entry, Ltm
 from services.memory.pairs import Joiner, Pair
 from services.memory.stm import Stm, StmConfig

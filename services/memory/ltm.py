@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mdb.genome import Genome, forward
+from mdb.genome import Genome, mse
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS ltm (
@@ -56,15 +56,6 @@ class Entry:
     created: float = 0.0
     entry_id: int = 0
     score: float | None = None     # MSE on the STM it was retrieved for
-
-
-def mse(genome: Genome, inputs: np.ndarray, targets: np.ndarray) -> float:
-    if len(inputs) == 0:
-        return float("inf")
-    with np.errstate(all="ignore"):
-        err = forward(genome, inputs) - targets
-        value = float(np.mean(err * err))
-    return value if np.isfinite(value) else float("inf")
 
 
 class Ltm:

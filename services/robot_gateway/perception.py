@@ -27,6 +27,7 @@ import numpy as np
 
 from mdb.robot_config import CHANNELS, CameraConfig, TargetConfig
 
+
 @dataclass(frozen=True)
 class Blob:
     target: str

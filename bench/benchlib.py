@@ -1,0 +1,42 @@
+"""What the benchmarks share: free ports, `mdb` processes started and waited for, percentiles.
+
+Benchmarks run as scripts (``python bench/NAME.py``), so this module is found beside them.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(args: list[str], ready: str | None = None) -> subprocess.Popen:
+    """``python -m mdb <args>``; with ``ready``, wait for that text on its stderr."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
+    proc = subprocess.Popen([sys.executable, "-m", "mdb", *args], cwd=REPO, env=env,
+                            stderr=subprocess.PIPE, text=True)
+    if ready:
+        for line in proc.stderr:
+            if ready in line:
+                break
+    threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()  # keep draining
+    return proc
+
+
+def percentiles(samples_s: list[float]) -> dict[str, float]:
+    a = np.array(samples_s) * 1000
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "mean_ms": float(a.mean())}
