@@ -126,3 +126,38 @@ class Lockstep:
 
 def _fields(config) -> dict:
     return {f: getattr(config, f) for f in config.__struct_fields__}
+
+
+def reference_catches(controller: str, seed: int, iterations: int, max_w: float = 0.25) -> list[int]:
+    """Catch iterations of a reference controller on the same seeded world: ``oracle``
+    (steers with the ground-truth bearing) or ``random``."""
+    rng = np.random.default_rng(seed)
+    with World(WorldConfig(seed=seed)) as w:
+        w.reset(seed)
+        for _ in range(iterations):
+            if controller == "oracle":
+                a = float(np.clip(w.truth.ball_bearing, -max_w, max_w))
+            else:
+                a = float(rng.uniform(-max_w, max_w))
+            w.step({"angular_speed": a})
+        return [e["iteration"] for e in w.events if e["event"] == "catch"]
+
+
+def iterations_to_first_catch(controller, seed: int, cap: int) -> int:
+    """Iterations until the first catch of a fresh seeded world's first ball (capped).
+
+    ``controller(world, perception) -> angular speed``; the perception comes from the
+    gateway's perception package, as the learner sees it."""
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    seen: list[Perception] = []
+    link = RobotLink("eval", robot, seen.append, lambda a: None, command_timeout_s=0.0)
+    with World(WorldConfig(seed=seed)) as w:
+        frame = w.reset(seed)
+        for i in range(1, cap + 1):
+            link.iteration(frame["seq"], frame["time"], frame["camera"]["data"], frame["sensors"])
+            frame = w.step({"angular_speed": controller(w, seen[-1])})
+            if w.truth.catches:
+                return i
+            if any(e["event"] == "lost" for e in w.events):
+                return cap
+    return cap
