@@ -81,6 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", help="off | file | grpc:URL (stream to a running viewer); overrides the file")
     p.add_argument("--log-level", default=None)
 
+    p = sub.add_parser("view", help="merge a run's recordings and open them in Rerun",
+                       description="Merge runs/<run>/rrd/*.rrd with the default blueprint into "
+                                   "runs/<run>/all.rrd and open the Rerun viewer on it.")
+    p.add_argument("run", help="the run directory, e.g. runs/paper-20261213-120000")
+    p.add_argument("--no-open", action="store_true", help="only merge")
+    p.add_argument("--web", action="store_true", help="serve the web viewer instead of the native one")
+
     sub.add_parser("sim", help="run the simulated robot (a TCP client of the gateway)", add_help=False)
 
     p = sub.add_parser("status", help="list the live services of a robot",
@@ -111,12 +118,16 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_router(ns)
         if ns.command == "status":
             return _cmd_status(ns)
+        if ns.command == "view":
+            from mdb.dashboard import view
+
+            return view(ns.run, open_viewer=not ns.no_open, web=ns.web)
         if ns.command == "up":
             from mdb.launcher import up
 
             setup_logging("up", ns.log_level)
             return up(ns.deployment, ns.host, ns.run_id, ns.rerun)
-    except (BusError, ConfigError, ValueError) as exc:
+    except (BusError, ConfigError, ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     parser.error(f"unknown command {ns.command}")

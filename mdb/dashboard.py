@@ -7,6 +7,7 @@ merges them (with the blueprint) into ``<run>/all.rrd`` and opens the viewer on 
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -66,9 +67,12 @@ def merge(run_dir: Path, robot: str = "aibo") -> Path:
     if not parts:
         raise FileNotFoundError(f"{run_dir}: no recordings in {run_dir / 'rrd'} (was the run started with --rerun off?)")
     out = run_dir / "all.rrd"
+    env = {**os.environ, "RUST_LOG": "warn"}
     with open(out, "wb") as f:
-        subprocess.run([rerun_cli(), "rrd", "merge", *map(str, parts), str(save_blueprint(run_dir, robot))],
-                       stdout=f, check=True)
+        done = subprocess.run([rerun_cli(), "rrd", "merge", *map(str, parts), str(save_blueprint(run_dir, robot))],
+                              stdout=f, stderr=subprocess.PIPE, text=True, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"rerun rrd merge failed: {done.stderr.strip()[-500:]}")
     return out
 
 

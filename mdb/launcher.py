@@ -288,4 +288,8 @@ def up(path: str, host_name: str | None, run_id: str | None = None, rerun: str |
     run_dir = Path(d.run_dir) / (run_id if len(d.hosts) == 1 else f"{run_id}-{host.name}")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "deployment.json").write_text(json.dumps(msgspec.to_builtins(d), indent=2))
+    if d.rerun != "off":
+        from mdb.dashboard import save_blueprint
+
+        save_blueprint(run_dir, d.robot)
     return Launcher(d, host, run_id, run_dir, rerun).run()

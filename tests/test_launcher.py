@@ -53,6 +53,13 @@ def test_a_whole_run_finishes_and_prints_its_summary(tmp_path):
                    "/sim/aibo/world/path"]:
         assert entity in entities, entity
     assert recordings == {summary["run_id"]}
+    # `mdb view` merges the run's recordings with the default blueprint.
+    merged = subprocess.run([sys.executable, "-m", "mdb", "view", str(d), "--no-open"], cwd=REPO, env=child_env(),
+                            capture_output=True, text=True, timeout=120)
+    assert merged.returncode == 0, merged.stderr
+    reader = RrdReader(d / "all.rrd")
+    assert entities <= {c.entity_path for c in reader.stream().to_chunks()}
+    assert reader.blueprints()
 
 
 def test_a_killed_gateway_is_restarted_and_the_robot_reconnects(tmp_path):

@@ -98,8 +98,27 @@ class Behavior:
                                          f"{self.division.models[model].n_inputs}")
                 continue
             self.models.new_snapshot(model, snap.version, snap.inputs.array(), snap.targets.array())
+            self._trace_fig3(model, snap.version)
         self.rt.set_status(models={m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
                                        "swaps": s.swaps} for m, s in self.models.slots.items()})
+
+    def _trace_fig3(self, model: str, version: int) -> None:
+        """The paper's Fig. 3: the STM's targets against the current model's outputs."""
+        slot = self.models.slots[model]
+        if slot.current is None or not self.tracer.enabled:
+            return
+        from mdb.genome import forward
+
+        idx = np.arange(len(slot.y), dtype=np.float32)
+        stm = np.column_stack([idx, slot.y[:, 0]])
+        pred = np.column_stack([idx, forward(slot.current, slot.x)[:, 0]])
+
+        def log(rec: rr.RecordingStream) -> None:
+            rec.set_time("stm_version", sequence=version)
+            rec.log(f"behavior/stm_vs_model/{model}", rr.LineStrips2D(
+                [stm, pred], colors=[(200, 200, 200), (40, 40, 40)], labels=["STM", "model"]))
+
+        self.tracer.submit(log)
 
     # --- direct action selection -----------------------------------------------------
 

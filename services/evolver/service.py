@@ -21,6 +21,7 @@ from mdb.config import Config, check_choice, check_range
 from mdb.messages import LtmReply, MessageError, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion, decode
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
+from mdb.trace import Tracer, open_recording
 from services.evolver.island import Island, IslandConfig
 from services.evolver.population import configure_threads
 
@@ -69,6 +70,7 @@ class Evolver:
         self.best_pub = rt.publisher(keys.model_best(r, m, self.worker))
         self.migrant_pub = rt.publisher(keys.model_migrants(r, m, self.worker))
         self.token = rt.session.liveliness().declare_token(keys.island(r, m, self.worker))
+        self.tracer = Tracer(open_recording(f"{NAME}-{m}-{self.worker}"))
         rt.subscribe_liveliness(keys.island(r, m), self._sibling_joined, self._sibling_left)
         rt.subscribe(keys.stm_version(r, m), StmVersion, self._on_version)
         rt.subscribe(keys.model_migrants(r, m, "*"), Migrants, self._on_migrants)
@@ -177,6 +179,16 @@ class Evolver:
                                     generation=island.generation, stamp=time.time()))
         self.last_published = (island.stm_version, island.generation)
         self.rt.count("bests")
+        entity, version, generation = f"evolver/{self.conf.model}/{self.worker}", island.stm_version, island.generation
+
+        def log(rec) -> None:
+            import rerun as rr
+
+            rec.set_time("stm_version", sequence=version)
+            rec.set_time("generation", sequence=generation)
+            rec.log(f"{entity}/best_fitness", rr.Scalars(fitness))
+
+        self.tracer.submit(log)
         self.rt.set_status(generation=island.generation, best_fitness=fitness, stm_version=island.stm_version,
                            siblings=sorted(self.siblings))
 
@@ -263,6 +275,7 @@ class Evolver:
     def close(self) -> None:
         self.checkpoint()
         self.token.undeclare()
+        self.tracer.close()
 
 
 def setup(rt: Runtime, conf: EvolverConfig) -> Evolver:
