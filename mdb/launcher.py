@@ -86,6 +86,7 @@ class Launcher:
         self.rerun = rerun or deployment.rerun
         self.children = [Child(p) for p in deployment.processes_of(host.name)]
         self.router: subprocess.Popen | None = None
+        self.router_restarts = 0
         self.stopping = threading.Event()
         self.failed = False
         self.progress = Progress()
@@ -188,6 +189,15 @@ class Launcher:
         child.next_start = now + delay
         log.warning("%s exited with %d; restart %d/%d in %.1f s", c.name, rc, child.restarts, c.max_restarts, delay)
 
+    def _check_router(self) -> None:
+        """A dead router is started again on the same endpoints; Zenoh clients reconnect
+        by themselves and restore their subscriptions, so the services carry on."""
+        if self.router is None or self.router.poll() is None or self.stopping.is_set():
+            return
+        log.warning("the router exited with %s; starting it again", self.router.returncode)
+        self.router_restarts += 1
+        self.start_router()
+
     def stop_all(self) -> None:
         """Stop in reverse start order, each before the next: the robot before its gateway."""
         for child in reversed(self.children):
@@ -233,6 +243,7 @@ class Launcher:
             try:
                 while not self.stopping.is_set():
                     now = time.monotonic()
+                    self._check_router()
                     for child in self.children:
                         self._check(child, now)
                     if all(c.done for c in self.children) and self.children:
@@ -252,6 +263,7 @@ class Launcher:
             "run_id": self.run_id, "host": self.host.name, "run_dir": str(self.run_dir),
             "wall_time_s": round(time.monotonic() - self.started, 2), "failed": self.failed,
             "iterations_seen": self.progress.iterations, "action_sources": self.progress.sources,
+            "router_restarts": self.router_restarts,
             "processes": {c.config.name: {"restarts": c.restarts, "exit_codes": c.exit_codes} for c in self.children},
         }
         for child in self.children:  # a process may leave its own summary in the run dir
