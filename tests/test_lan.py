@@ -14,12 +14,14 @@ import time
 
 import pytest
 
+from services.lockstep import reference_catches
+from tests.helpers.baselines import iterations_per_catch
 from tests.helpers.bus import REPO, child_env
 
 pytestmark = pytest.mark.system
 
 HOSTS = {"robot": "10.231.0.10", "brain": "10.231.0.11", "evolvers": "10.231.0.12"}
-ITERATIONS = 150
+ITERATIONS = 200
 
 
 def sh(*args: str) -> None:
@@ -110,7 +112,8 @@ def test_three_hosts_learn_together_and_a_worker_joins(lan, tmp_path):
             time.sleep(0.5)
         assert '"behavior"' in listing and '"evolver"' in listing, listing  # the robot host sees the others
         extra = in_ns(lan["brain"], ["run", "evolver", "--config", str(tmp_path / "paper.toml"), "--model",
-                                     "w_ball_angle", "--instance", "joined", "--connect", "tcp/127.0.0.1:7447"])
+                                     "w_ball_angle", "--instance", "joined", "--checkpoint-dir", str(tmp_path / "ckpt"),
+                                     "--connect", "tcp/127.0.0.1:7447"])
         joined = False
         while time.monotonic() < deadline and not joined:
             out = subprocess.run(["ip", "netns", "exec", lan["robot"], sys.executable, "-m", "mdb", "status", "--json",
@@ -138,4 +141,9 @@ def test_three_hosts_learn_together_and_a_worker_joins(lan, tmp_path):
     summary = json.loads((robot_dir / "robot-summary.json").read_text())
     assert summary["iterations"] == ITERATIONS
     assert summary["action_sources"].get("command", 0) >= 0.9 * ITERATIONS  # decided on the brain host
-    assert summary["catches"] >= 6  # learned with models evolved on the third host
+    # Learned, with models evolved on the third host: in the second half it catches far more
+    # often than a random controller does on the same seeded world.
+    learner = [e["iteration"] for e in summary["events"] if e["event"] == "catch"]
+    half = ITERATIONS // 2
+    random = reference_catches("random", 0, ITERATIONS)
+    assert iterations_per_catch(learner, half, ITERATIONS) < iterations_per_catch(random, 0, ITERATIONS) / 1.5

@@ -54,7 +54,8 @@ class BatchedMLP:
             raise ValueError(f"inputs: shape {inputs.shape}, the network takes {self.layers[0]} inputs")
         if targets.shape != (inputs.shape[0], self.layers[-1]):
             raise ValueError(f"targets: shape {targets.shape}, expected ({inputs.shape[0]}, {self.layers[-1]})")
-        self._x = torch.as_tensor(np.ascontiguousarray(inputs, np.float32), device=self.device)
+        # A copy: snapshots are read-only views of the message's bytes.
+        self._x = torch.as_tensor(np.array(inputs, np.float32), device=self.device)
         self._xt = self._x.T.contiguous()                         # (n_in, N)
         self._yt = torch.as_tensor(np.ascontiguousarray(targets.T, np.float32), device=self.device).unsqueeze(0)
         if weights is None:
