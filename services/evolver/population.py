@@ -47,6 +47,8 @@ class BatchedMLP:
         self._index_t = [(torch.as_tensor(w, device=self.device), torch.as_tensor(bi, device=self.device), a, b)
                          for w, bi, a, b in self._index]
         self._x = self._xt = self._yt = self._w = None
+        self._buffers: dict[int, list] = {}
+        self._tensors: dict[int, list] = {}
 
     def set_data(self, inputs: np.ndarray, targets: np.ndarray, weights: np.ndarray | None = None) -> None:
         """The STM snapshot every evaluation uses until the next call."""
@@ -91,12 +93,24 @@ class BatchedMLP:
         p = np.asarray(population, dtype=np.float32)
         if p.ndim != 2 or p.shape[1] != self.n_weights:
             raise ValueError(f"population: shape {p.shape}, expected (P, {self.n_weights})")
-        out = []
-        for w_idx, b_idx, a, b in self._index:
-            w = torch.from_numpy(np.take(p, w_idx, axis=1).reshape(len(p), b, a))
-            bias = torch.from_numpy(np.take(p, b_idx, axis=1).reshape(len(p), b, 1))
-            out.append((w.to(self.device), bias.to(self.device)) if self.device.type != "cpu" else (w, bias))
-        return out
+        if self.device.type != "cpu":
+            out = []
+            for w_idx, b_idx, a, b in self._index:
+                w = torch.from_numpy(np.take(p, w_idx, axis=1).reshape(len(p), b, a))
+                bias = torch.from_numpy(np.take(p, b_idx, axis=1).reshape(len(p), b, 1))
+                out.append((w.to(self.device), bias.to(self.device)))
+            return out
+        # CPU: gather into buffers that stay allocated, each shared with a torch tensor,
+        # so a generation allocates nothing for the parameters.
+        buffers = self._buffers.get(len(p))
+        if buffers is None:
+            buffers = self._buffers[len(p)] = [
+                (np.empty((len(p), b, a), np.float32), np.empty((len(p), b, 1), np.float32)) for _, _, a, b in self._index]
+            self._tensors[len(p)] = [(torch.from_numpy(w), torch.from_numpy(bi)) for w, bi in buffers]
+        for (w_idx, b_idx, a, b), (w, bi) in zip(self._index, buffers):
+            np.take(p, w_idx, axis=1, out=w.reshape(len(p), b * a), mode="clip")
+            np.take(p, b_idx, axis=1, out=bi.reshape(len(p), b), mode="clip")
+        return self._tensors[len(p)]
 
     def _hidden_out(self, population: np.ndarray | torch.Tensor) -> torch.Tensor:
         params = self._gather(population)
