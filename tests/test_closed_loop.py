@@ -12,31 +12,17 @@ import sys
 import pytest
 
 from tests.helpers.baselines import catches, iterations_per_catch
-from tests.helpers.bus import REPO, child_env, free_port
+from tests.helpers.bus import REPO, child_env
+from tests.helpers.deploy import paper_deployment
 
 pytestmark = pytest.mark.system
 
 ITERATIONS = 240
 
 
-def deployment(tmp_path) -> str:
-    zport, rport = free_port(), free_port()
-    experiment = (REPO / "deploy/experiments/paper.toml").read_text()
-    experiment = experiment.replace("iterations = 300", f"iterations = {ITERATIONS}").replace(
-        "port = 7600", f"port = {rport}")
-    (tmp_path / "paper.toml").write_text(experiment)
-    exp = str(tmp_path / "paper.toml")
-    text = (REPO / "deploy/paper.toml").read_text()
-    text = text.replace('run_dir = "runs"', f'run_dir = "{tmp_path / "runs"}"').replace(
-        'rerun = "file"', 'rerun = "off"').replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}")
-    text = text.replace("deploy/experiments/paper.toml", exp).replace(
-        '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
-    (tmp_path / "deploy.toml").write_text(text)
-    return str(tmp_path / "deploy.toml")
-
-
 def test_the_robot_learns_to_catch_the_ball(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "mdb", "up", deployment(tmp_path)], cwd=REPO, env=child_env(),
+    path, _ = paper_deployment(tmp_path, ITERATIONS)
+    out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO, env=child_env(),
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     (run,) = list((tmp_path / "runs").iterdir())

@@ -18,25 +18,12 @@ import pytest
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, BusOptions
 from tests.helpers.bus import REPO, AliveWatch, child_env, free_port, query_status
+from tests.helpers.deploy import paper_deployment
 from tests.test_launcher import open_session_retry
 
 pytestmark = pytest.mark.system
 
 ITERATIONS = 400
-
-
-def deployment(tmp_path, zport: int) -> str:
-    rport = free_port()
-    exp = (REPO / "deploy/experiments/paper.toml").read_text().replace(
-        "iterations = 300", f"iterations = {ITERATIONS}").replace("port = 7600", f"port = {rport}")
-    exp = exp.replace("checkpoint_every = 200", "checkpoint_every = 40")
-    (tmp_path / "paper.toml").write_text(exp)
-    text = (REPO / "deploy/paper.toml").read_text().replace("deploy/experiments/paper.toml", str(tmp_path / "paper.toml"))
-    text = text.replace('run_dir = "runs"', f'run_dir = "{tmp_path / "runs"}"').replace('rerun = "file"', 'rerun = "off"')
-    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}").replace(
-        '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
-    (tmp_path / "deploy.toml").write_text(text)
-    return str(tmp_path / "deploy.toml")
 
 
 def ltm_count(run_dir) -> int:
@@ -49,7 +36,8 @@ def ltm_count(run_dir) -> int:
 
 def test_every_kind_of_service_and_the_router_killed_mid_run(tmp_path):
     zport = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "mdb", "up", deployment(tmp_path, zport)], cwd=REPO,
+    path, _ = paper_deployment(tmp_path, ITERATIONS, zport, {"checkpoint_every = 200": "checkpoint_every = 40"})
+    proc = subprocess.Popen([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO,
                             env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killed = {}
     try:

@@ -37,3 +37,27 @@ main = true
 {extra}
 """)
     return path, zport, rport
+
+
+def paper_deployment(tmp_path: Path, iterations: int, zport: int | None = None,
+                     experiment_edits: dict[str, str] | None = None) -> tuple[Path, int]:
+    """deploy/paper.toml for an isolated run: free ports, the run dir in ``tmp_path``, no
+    Rerun, ``iterations`` for the robot. Returns (deployment file, router port)."""
+    from tests.helpers.bus import REPO
+
+    zport, rport = zport or free_port(), free_port()
+    experiment = (REPO / "deploy/experiments/paper.toml").read_text()
+    edits = {"iterations = 300": f"iterations = {iterations}", "port = 7600": f"port = {rport}",
+             **(experiment_edits or {})}
+    for old, new in edits.items():
+        experiment = experiment.replace(old, new)
+    (tmp_path / "paper.toml").write_text(experiment)
+    text = (REPO / "deploy/paper.toml").read_text()
+    for old, new in {'run_dir = "runs"': f'run_dir = "{tmp_path / "runs"}"', 'rerun = "file"': 'rerun = "off"',
+                     "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{zport}",
+                     "deploy/experiments/paper.toml": str(tmp_path / "paper.toml"),
+                     '"--robot-config", "deploy/robots/aibo.toml"]':
+                         f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]'}.items():
+        text = text.replace(old, new)
+    (tmp_path / "deploy.toml").write_text(text)
+    return tmp_path / "deploy.toml", zport
