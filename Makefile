@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: setup
-	$(VENV)/bin/mdb up deploy/paper.toml
+	$(VENV)/bin/mdb up deploy/full.toml
 
 test: setup
 	$(VENV)/bin/python -m pytest -q

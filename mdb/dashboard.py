@@ -34,6 +34,7 @@ def blueprint(robot: str = "aibo") -> rrb.Blueprint:
                 rrb.TimeSeriesView(name="perception", origin=f"gateway/{robot}/perception"),
                 rrb.TimeSeriesView(name="action", origin=f"gateway/{robot}/action"),
                 rrb.TimeSeriesView(name="best fitness per island", origin="evolver"),
+                rrb.TimeSeriesView(name="STM and LTM", origin="memory"),
             ),
             rrb.Horizontal(
                 rrb.TimeSeriesView(name="drives and wellbeing", contents=["dms/drives/**", "dms/wellbeing",

@@ -27,7 +27,7 @@ from mdb import keys
 from mdb.bus import BusOptions, open_session
 from mdb.config import resolve_path
 from mdb.deployment import Deployment, HostConfig, ProcessConfig
-from mdb.messages import Action, MessageError, decode
+from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
 
 log = logging.getLogger("mdb.launcher")
 
@@ -53,12 +53,19 @@ class Child:
 
 
 class Progress:
-    """Counts the robot's iterations from the bus for the progress line."""
+    """What the progress line shows, from the bus: iterations and who decided them,
+    catches as the robot perceives them, the DMS's motivation, each model's latest error."""
+
+    CATCH_DISTANCE, CATCH_ANGLE = 0.35, 0.5
 
     def __init__(self) -> None:
         self.iterations = 0
         self.last_seq = -1
         self.sources: dict[str, int] = {}
+        self.catches = 0
+        self._near = False
+        self.motivation = ""
+        self.errors: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def on_action(self, sample) -> None:
@@ -70,6 +77,42 @@ class Progress:
             self.iterations += 1
             self.last_seq = a.seq
             self.sources[a.source] = self.sources.get(a.source, 0) + 1
+
+    def on_perception(self, sample) -> None:
+        try:
+            p = decode(Perception, sample.payload.to_bytes())
+        except MessageError:
+            return
+        near = bool(p.visible.get("ball")) and p.sensors.get("ball_distance", 9.0) < self.CATCH_DISTANCE \
+            and abs(p.sensors.get("ball_angle", 9.0)) < self.CATCH_ANGLE
+        with self._lock:
+            if near and not self._near:
+                self.catches += 1
+            self._near = near
+
+    def on_motivation(self, sample) -> None:
+        try:
+            m = decode(Motivation, sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            self.motivation = f"{m.motivation}/{m.skill}"
+
+    def on_best(self, sample) -> None:
+        try:
+            b = decode(ModelBest, sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            self.errors[b.model] = b.fitness
+
+    def line(self, elapsed: float) -> str:
+        with self._lock:
+            src = ",".join(f"{k}={v}" for k, v in sorted(self.sources.items()))
+            errs = " ".join(f"{m}={e:.2g}" for m, e in sorted(self.errors.items()))
+            return (f"iteration {self.iterations} ({self.iterations / max(elapsed, 1e-9):.1f}/s) [{src}] "
+                    f"catches~{self.catches}" + (f" | {self.motivation}" if self.motivation else "")
+                    + (f" | err {errs}" if errs else ""))
 
 
 def _client_endpoint(host: HostConfig) -> list[str]:
@@ -225,12 +268,12 @@ class Launcher:
     # --- the loop -----------------------------------------------------------------------
 
     def progress_line(self) -> str:
-        p = self.progress
         elapsed = time.monotonic() - self.started
-        procs = " ".join(f"{c.config.name}:{c.state}{'(r' + str(c.restarts) + ')' if c.restarts else ''}"
-                         for c in self.children)
-        src = ",".join(f"{k}={v}" for k, v in sorted(p.sources.items()))
-        return f"[{elapsed:6.1f}s] iterations {p.iterations} ({p.iterations / max(elapsed, 1e-9):.1f}/s) [{src}] | {procs}"
+        down = [f"{c.config.name}:{c.state}" + (f"(r{c.restarts})" if c.restarts else "")
+                for c in self.children if c.state != "up" or c.restarts]
+        procs = f"{sum(c.state == 'up' for c in self.children)}/{len(self.children)} up" + (
+            f" ({' '.join(down)})" if down else "")
+        return f"[{elapsed:6.1f}s] {self.progress.line(elapsed)} | {procs}"
 
     def run(self, progress_every: float = 2.0) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -238,7 +281,11 @@ class Launcher:
         if self.host.router:
             self.start_router()
         with open_session(BusOptions(connect=_client_endpoint(self.host), robot=self.d.robot)) as session:
-            sub = session.declare_subscriber(keys.action(self.d.robot), self.progress.on_action)
+            r, p = self.d.robot, self.progress
+            subs = [session.declare_subscriber(keys.action(r), p.on_action),
+                    session.declare_subscriber(keys.perception(r), p.on_perception),
+                    session.declare_subscriber(keys.motivation(r), p.on_motivation),
+                    session.declare_subscriber(keys.model_best(r, "*", "*"), p.on_best)]
             next_progress = time.monotonic() + progress_every
             try:
                 while not self.stopping.is_set():
@@ -255,7 +302,8 @@ class Launcher:
             finally:
                 print(self.progress_line(), flush=True)
                 self.stop_all()
-                sub.undeclare()
+                for sub in subs:
+                    sub.undeclare()
         return self.finish()
 
     def finish(self) -> int:
@@ -263,6 +311,7 @@ class Launcher:
             "run_id": self.run_id, "host": self.host.name, "run_dir": str(self.run_dir),
             "wall_time_s": round(time.monotonic() - self.started, 2), "failed": self.failed,
             "iterations_seen": self.progress.iterations, "action_sources": self.progress.sources,
+            "catches_perceived": self.progress.catches, "model_errors": self.progress.errors,
             "router_restarts": self.router_restarts,
             "processes": {c.config.name: {"restarts": c.restarts, "exit_codes": c.exit_codes} for c in self.children},
         }

@@ -196,8 +196,11 @@ class World:
         bump = self._drive(v, w, round(cfg.iteration_s * PHYSICS_HZ))
         self.seq += 1
         self._update_truth()
+        # The robot senses the moment of the catch; then the teacher takes the ball away
+        # and places it again (seen in the next frame), as a person would.
+        frame = self._frame(bump)
         self._teacher_turn()
-        return self._frame(bump)
+        return frame
 
     def _drive(self, v: float, w: float, steps: int) -> bool:
         c, cfg = self.client, self.config

@@ -8,12 +8,10 @@ import struct
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from mdb import keys
-from mdb.bus import MSGPACK
 from mdb.messages import StmSnapshot, decode
-from tests.helpers.bus import AliveWatch, free_port, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, free_port, publisher, spawn, terminate, wait_status
 from tests.helpers.robot_client import RawRobot, sensors_frame
 
 pytestmark = pytest.mark.integration
@@ -48,14 +46,15 @@ def test_garbage_on_every_subscribed_key_is_rejected_per_key_and_services_go_on(
     try:
         for name in SUBSCRIBED:
             watch.wait_join(name)
-        pubs = {k: session.declare_publisher(key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+        pubs = {k: publisher(session, key)
                 for k, key in GARBAGE_KEYS.items()}
         for k, pub in pubs.items():
             pub.put(b"\xc1 not msgpack")
             pub.put(msgpack.packb({"seq": "NaN", "value": float("nan")}))
         for service, subscribed in SUBSCRIBED.items():
             expected = {GARBAGE_KEYS[k] for k in subscribed}
-            st = wait_status(session, R, service, lambda st, e=expected: e <= set(st.rejected))
+            st = wait_status(session, R, service,
+                             lambda st, e=expected: all(st.rejected.get(k, 0) >= 2 for k in e))
             for key in expected:
                 assert st.rejected[key] == 2, (service, key, st.rejected)
         # Nothing corrupted, everything still works: the robot is served, the memory answers.

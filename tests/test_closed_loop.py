@@ -21,7 +21,7 @@ ITERATIONS = 240
 
 
 def test_the_robot_learns_to_catch_the_ball(tmp_path):
-    path, _ = paper_deployment(tmp_path, ITERATIONS)
+    path, _ = paper_deployment(tmp_path, ITERATIONS, rerun="file")
     out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO, env=child_env(),
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -40,3 +40,13 @@ def test_the_robot_learns_to_catch_the_ball(tmp_path):
     assert ipc["random"] > 3 * ipc["oracle"]                   # the task is not trivial
     assert ipc["learner, second half"] < 2.0 * ipc["oracle"]   # learned: near the oracle
     assert ipc["learner, second half"] < ipc["random"] / 2     # and far from chance
+    # One recording, every service in it under its own prefix (read back from the .rrd files).
+    from rerun.chunk import RrdReader
+
+    entities, recordings = set(), set()
+    for rrd in (run / "rrd").glob("*.rrd"):
+        reader = RrdReader(rrd)
+        entities |= {c.entity_path.split("/")[1] for c in reader.stream().to_chunks()}
+        recordings |= {r.recording_id for r in reader.recordings()}
+    assert {"gateway", "sim", "memory", "evolver", "dms", "behavior"} <= entities
+    assert len(recordings) == 1

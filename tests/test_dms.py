@@ -24,9 +24,8 @@ def test_satisfaction_is_highest_near_and_in_front_of_the_target():
     assert near > far and near > side and 0.0 <= far <= 1.0
     assert satisfaction("play", perception(0, ball=None), None, c) == 0.0
     assert satisfaction("energy", perception(0, dock=(0.4, 0.0)), None, c) > 0.8
-    still = Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0})
     turning = Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.25})
-    assert satisfaction("rest", perception(0), still, c) == 1.0 > satisfaction("rest", perception(0), turning, c)
+    assert satisfaction("rest", perception(0, ball=None), turning, c) == 1.0
 
 
 def test_low_battery_makes_energy_dominant_and_interrupts_the_active_skill():

@@ -6,12 +6,10 @@ from __future__ import annotations
 import threading
 
 import pytest
-import zenoh
 
 from mdb import keys
-from mdb.bus import MSGPACK
 from mdb.messages import Motivation, Perception, Satisfaction, decode, encode
-from tests.helpers.bus import AliveWatch, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, publisher, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
@@ -46,8 +44,7 @@ def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router
         watch.wait_join("dms")
         sats = Inbox(session, keys.satisfaction("aibo"), Satisfaction)
         mots = Inbox(session, keys.motivation("aibo"), Motivation)
-        pub = session.declare_publisher(keys.perception("aibo"), encoding=MSGPACK,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = publisher(session, keys.perception("aibo"))
         for seq in range(40):  # the battery runs down: energy becomes the dominant drive
             pub.put(encode(perception(seq, battery=1.0 - 0.02 * seq)))
         pub.put(encode(Perception(seq=40, stamp=32.0, sensors={"ball_distance": 1.0})))  # no battery

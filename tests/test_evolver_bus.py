@@ -9,12 +9,11 @@ import threading
 
 import numpy as np
 import pytest
-import zenoh
 
 from mdb import keys
 from mdb.bus import MSGPACK
 from mdb.messages import Action, Migrants, ModelBest, Perception, StmVersion, decode, encode
-from tests.helpers.bus import AliveWatch, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, publisher, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
@@ -95,7 +94,7 @@ def test_two_islands_learn_migrate_survive_a_kill_and_resume(router, session, tm
         sub = session.declare_subscriber(keys.stm_version("aibo", "w_ball_angle"),
                                          lambda s: decode(StmVersion, s.payload.to_bytes()).version >= 80
                                          and versions.release())
-        pubs = [session.declare_publisher(k, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+        pubs = [publisher(session, k)
                 for k in (keys.perception("aibo"), keys.action("aibo"))]
         for p, a in known_world(81):
             pubs[0].put(encode(p))
@@ -174,8 +173,7 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
         watch.wait_join("evolver")
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 10  # deliberative: nice 10
         wait_status(session, "aibo", "evolver", lambda st: st.counters.get("bests", 0) > 0)
-        pub = lambda k: session.declare_publisher(k, encoding=MSGPACK,  # noqa: E731
-                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = lambda k: publisher(session, k)  # noqa: E731
         current["snap"] = bad
         pub(keys.stm_version("aibo", "w_x")).put(encode(StmVersion(model="w_x", version=2, size=40)))
         mig = pub(keys.model_migrants("aibo", "w_x", "intruder"))

@@ -10,13 +10,11 @@ import time
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from mdb import keys
-from mdb.bus import MSGPACK
 from mdb.genome import Genome
 from mdb.messages import Action, BehaviorCurrent, Command, Perception, decode, encode
-from tests.helpers.bus import AliveWatch, free_port, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, free_port, publisher, spawn, terminate, wait_status
 from tests.helpers.robot_client import RawRobot, sensors_frame
 
 pytestmark = pytest.mark.integration
@@ -132,8 +130,7 @@ def test_iteration_without_command_acts_on_time_with_the_fallback(session, gatew
 
 def test_commands_from_the_bus_are_applied(session, gateway):
     _, port = gateway
-    pub = session.declare_publisher(keys.command("aibo"), encoding=MSGPACK,
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = publisher(session, keys.command("aibo"))
 
     def on_perception(sample) -> None:  # a steering controller on the bus
         p = decode(Perception, sample.payload.to_bytes())
@@ -248,8 +245,7 @@ def test_duplicate_robot_id_is_refused_while_the_first_stays(session, gateway):
 
 def test_bad_commands_are_rejected_and_the_executor_falls_back(session, gateway):
     _, port = gateway
-    pub = session.declare_publisher(keys.command("aibo"), encoding=MSGPACK,
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = publisher(session, keys.command("aibo"))
 
     def on_perception(sample) -> None:
         p = decode(Perception, sample.payload.to_bytes())
@@ -274,8 +270,7 @@ def test_behaviour_network_drives_the_reactive_executor(router, session, tmp_pat
     try:
         watch.wait_join("robot_gateway")
         actions = Inbox(session, keys.action("aibo"), Action)
-        pub = session.declare_publisher(keys.behavior_current("aibo"), encoding=MSGPACK,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = publisher(session, keys.behavior_current("aibo"))
         g = Genome.from_vector([1, 1], np.array([0.0, 0.2]), output_activation="linear")  # constant 0.2
         pub.put(encode(BehaviorCurrent(genome=g, inputs=["ball_angle"], outputs=["angular_speed"],
                                        fitness=1.0, version=1)))

@@ -9,10 +9,8 @@ import threading
 import msgspec
 import numpy as np
 import pytest
-import zenoh
 
 from mdb import keys
-from mdb.bus import MSGPACK
 from mdb.genome import Genome
 from mdb.messages import (
     Action,
@@ -27,7 +25,7 @@ from mdb.messages import (
     decode,
     encode,
 )
-from tests.helpers.bus import AliveWatch, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, publisher, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
@@ -68,7 +66,7 @@ def memory(router, session, tmp_path):
 
 
 def pub(session, key):
-    return session.declare_publisher(key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+    return publisher(session, key)
 
 
 def perception(seq):

@@ -14,9 +14,8 @@ import pytest
 import zenoh
 
 from mdb import keys
-from mdb.bus import MSGPACK
 from mdb.messages import Action, Perception, decode, encode
-from tests.helpers.bus import REPO, AliveWatch, child_env, spawn, terminate, wait_status
+from tests.helpers.bus import REPO, AliveWatch, child_env, publisher, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
@@ -63,8 +62,7 @@ def test_pub_sub_between_two_services(router, session, relay):
     counter = spawn(["run", COUNTER], router)
     try:
         watch.wait_join("counter")
-        pub = session.declare_publisher(keys.perception("aibo"), encoding=MSGPACK,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = publisher(session, keys.perception("aibo"))
         actions = Inbox(session, keys.action("aibo"), Action)
         for seq in range(200):
             pub.put(encode(_perception(seq, angle=0.25)))
@@ -101,8 +99,7 @@ def test_sigterm_stops_cleanly(router, session, relay):
 
 
 def test_malformed_messages_rejected_counted_and_valid_ones_still_flow(router, session, relay):
-    pub = session.declare_publisher(keys.perception("aibo"), encoding=MSGPACK,
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = publisher(session, keys.perception("aibo"))
     actions = Inbox(session, keys.action("aibo"), Action)
     good = msgpack.packb({"seq": 1, "stamp": 1.0, "sensors": {"ball_angle": 0.1}})
     bad = [

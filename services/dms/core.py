@@ -68,10 +68,11 @@ class DmsConfig(Config):
 
 def satisfaction(motivation: str, p: Perception, last_action: Action | None, c: DmsConfig) -> float:
     """Satisfaction in [0, 1] of perception ``p`` under ``motivation``: near and in front of
-    the motivation's target (the paper: minimize distance and angle), or still for rest."""
+    the motivation's target (the paper: minimize distance and angle); 1 for rest."""
     if motivation == "rest":
-        w = abs(last_action.actuators.get("angular_speed", 0.0)) if last_action else 0.0
-        return float(max(0.0, 1.0 - 4.0 * w))
+        # Resting is satisfied whatever the robot perceives: the satisfaction model learns a
+        # constant, every imagined action ties, and the gentlest (no turning) is chosen.
+        return 1.0
     target = "ball" if motivation == "play" else "dock"
     if not p.visible.get(target, False):
         return 0.0

@@ -14,6 +14,7 @@ from mdb.messages import Action, LtmEntry, ModelBest, Motivation, Perception, Sa
 from mdb.robot_config import load_robot
 from mdb.runtime import QueryError, Runtime
 from mdb.service import ServiceSpec
+from mdb.trace import Tracer, open_recording
 from services.memory.core import Memory, MemoryConfig, MemoryError_
 from services.memory.ltm import Ltm
 
@@ -54,6 +55,7 @@ class MemoryService:
         except ValueError:
             self.ltm.close()
             raise
+        self.tracer = Tracer(open_recording(f"{NAME}-{rt.instance}"))
         r = rt.robot
         self.version_pubs = {m: rt.publisher(keys.stm_version(r, m)) for m in self.memory.models}
         rt.subscribe(keys.perception(r), Perception, self._part(self.memory.add_perception))
@@ -125,14 +127,29 @@ class MemoryService:
         m.joiner.expire()
         for reason, n in m.joiner.dropped.items():
             self.rt.set_status(**{f"dropped_{reason}": n})
+        ltm_entries = self.ltm.count()
         self.rt.set_status(
             stm={k: {"size": s.size, "version": s.version, "strategy": s.config.strategy}
                  for k, s in m.stms.items()},
-            counters=dict(m.counters), ltm_entries=self.ltm.count(), motivation=m.motivation)
+            counters=dict(m.counters), ltm_entries=ltm_entries, motivation=m.motivation)
+        sizes = {k: (s.size, s.version) for k, s in m.stms.items()}
+        pairs = m.counters["pairs"]
+
+        def log(rec) -> None:
+            import rerun as rr
+
+            rec.set_time("pairs", sequence=pairs)
+            for model, (size, version) in sizes.items():
+                rec.log(f"memory/stm/{model}/size", rr.Scalars(size))
+                rec.log(f"memory/stm/{model}/version", rr.Scalars(version))
+            rec.log("memory/ltm/entries", rr.Scalars(ltm_entries))
+
+        self.tracer.submit(log)
 
     def close(self) -> None:
         self.memory.flush()
         self.ltm.close()
+        self.tracer.close()
 
 
 def setup(rt: Runtime, conf: MemoryConfig) -> MemoryService:

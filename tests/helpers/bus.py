@@ -18,7 +18,7 @@ from typing import Iterator
 import zenoh
 
 from mdb import keys
-from mdb.bus import DEFAULT_CLIENT_CONFIG, BusOptions, open_session
+from mdb.bus import DEFAULT_CLIENT_CONFIG, MSGPACK, BusOptions, open_session
 from mdb.messages import Status, decode
 
 REPO = Path(__file__).resolve().parents[2]
@@ -157,3 +157,15 @@ def terminate(proc: subprocess.Popen, timeout: float = 10.0) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
     return proc.wait()
+
+
+def publisher(session: zenoh.Session, key: str, timeout: float = 10.0) -> zenoh.Publisher:
+    """A reliable publisher on ``key``, returned once some subscriber matches it: puts made
+    before the route exists would be lost, so tests wait for the matching event first."""
+    pub = session.declare_publisher(key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+    matched = threading.Event()
+    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
+    if not (pub.matching_status.matching or matched.wait(timeout)):
+        raise TimeoutError(f"no subscriber matched {key} within {timeout} s")
+    listener.undeclare()
+    return pub

@@ -40,7 +40,7 @@ main = true
 
 
 def paper_deployment(tmp_path: Path, iterations: int, zport: int | None = None,
-                     experiment_edits: dict[str, str] | None = None) -> tuple[Path, int]:
+                     experiment_edits: dict[str, str] | None = None, rerun: str = "off") -> tuple[Path, int]:
     """deploy/paper.toml for an isolated run: free ports, the run dir in ``tmp_path``, no
     Rerun, ``iterations`` for the robot. Returns (deployment file, router port)."""
     from tests.helpers.bus import REPO
@@ -53,7 +53,7 @@ def paper_deployment(tmp_path: Path, iterations: int, zport: int | None = None,
         experiment = experiment.replace(old, new)
     (tmp_path / "paper.toml").write_text(experiment)
     text = (REPO / "deploy/paper.toml").read_text()
-    for old, new in {'run_dir = "runs"': f'run_dir = "{tmp_path / "runs"}"', 'rerun = "file"': 'rerun = "off"',
+    for old, new in {'run_dir = "runs"': f'run_dir = "{tmp_path / "runs"}"', 'rerun = "file"': f'rerun = "{rerun}"',
                      "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{zport}",
                      "deploy/experiments/paper.toml": str(tmp_path / "paper.toml"),
                      '"--robot-config", "deploy/robots/aibo.toml"]':
