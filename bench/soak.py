@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from benchlib import REPO, free_port
+
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, BusOptions, open_session
 from mdb.status import collect

@@ -15,7 +15,7 @@ means the target was visible at t (and at t+1 for its target). Values are normal
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -51,6 +51,10 @@ class DivisionConfig(Config):
     satisfaction_gating: bool = True
     models: list[ModelOverride] = []       # non-empty: exactly these models, nothing automatic
     ranges: dict[str, list[float]] = {}    # per sensor [low, high], overriding the robot file
+    # Per sensor, the largest change one iteration can make (real units). A sample whose
+    # target jumps more was not caused by the action (the teacher moved the ball) and is
+    # kept out of that world model's STM.
+    max_change: dict[str, float] = {}
     satisfaction_range: tuple[float, float] = (0.0, 1.0)
 
 
@@ -76,6 +80,7 @@ class Division:
     models: dict[str, ModelSpec]
     ranges: dict[str, tuple[float, float]]
     actions: tuple[str, ...]
+    max_change: dict[str, float] = field(default_factory=dict)
 
     def normalize(self, name: str, value: float) -> float:
         lo, hi = self.ranges[name]
@@ -127,7 +132,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             if m.kind == "satisfaction":  # inputs are predictions of t+1
                 vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
             add(ModelSpec(m.id, m.kind, tuple(m.inputs), m.target, vis_t, vis_t1))
-        return Division(models, ranges, actions)
+        return Division(models, ranges, actions, dict(conf.max_change))
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
     world_outputs: list[str] = []
@@ -144,4 +149,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     if not conf.satisfaction_gating:
         sat_targets = ()
     add(ModelSpec("s_satisfaction", "satisfaction", sat_inputs, SATISFACTION, (), sat_targets))
-    return Division(models, ranges, actions)
+    for name in conf.max_change:
+        if name not in known:
+            raise ValueError(f"max_change: unknown sensor {name!r}")
+    return Division(models, ranges, actions, dict(conf.max_change))

@@ -37,7 +37,7 @@ from sim.world import World, WorldConfig
 class LockstepConfig:
     seed: int = 0
     division: DivisionConfig = field(default_factory=lambda: DivisionConfig(
-        action_inputs=["angular_speed"], targets=["ball"], internal=False))
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, max_change={"ball_distance": 0.3}))
     stm: StmConfig = field(default_factory=lambda: StmConfig(capacity=20))
     island: IslandConfig = field(default_factory=lambda: IslandConfig(
         hidden=(4,), algorithm=AlgorithmConfig(name="jade", population=20)))

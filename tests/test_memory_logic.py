@@ -166,3 +166,14 @@ def test_stm_journal_survives_a_restart(tmp_path):
     again = _memory(tmp_path)
     after = again.snapshot("w_ball_distance")
     assert after.version == before.version and after.inputs == before.inputs and after.targets == before.targets
+
+
+def test_a_jump_no_action_could_make_stays_out_of_the_world_models(tmp_path):
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False,
+                                                  max_change={"ball_distance": 0.3}))
+    m = Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+    m.add_perception(_perception(0, d=0.3))
+    m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    changed = m.add_perception(_perception(1, d=1.4))   # the teacher re-placed the ball
+    assert "w_ball_distance" not in changed and m.counters["implausible.w_ball_distance"] == 1
+    assert "w_ball_angle" in changed                     # the angle's own change was plausible

@@ -10,6 +10,7 @@ from mdb.division import DivisionConfig
 from services.lockstep import Lockstep, LockstepConfig
 
 FULL = DivisionConfig(action_inputs=["angular_speed"], internal=False, satisfaction_gating=False,
+                      max_change={"ball_distance": 0.3, "dock_distance": 0.3},
                       satisfaction_inputs=["ball_distance", "ball_angle", "ball_visible",
                                            "dock_distance", "dock_angle", "dock_visible"])
 

@@ -164,6 +164,7 @@ class Evolver:
                 self._publish()
         if not free and self.budget <= 0:
             self._publish()
+        self.rt.set_status(generation=island.generation)  # also when nothing better was found
         if free or self.budget > 0:
             self._schedule()
 

@@ -121,7 +121,12 @@ class Memory:
             if spec.kind == "satisfaction":
                 y = d.normalize(spec.target, pair.satisfaction.value)
             else:
-                y = d.normalize(spec.target, pair.after.sensors[spec.target])
+                limit = d.max_change.get(spec.target)
+                before, after = pair.before.sensors.get(spec.target), pair.after.sensors[spec.target]
+                if limit is not None and before is not None and abs(after - before) > limit:
+                    self.counters[f"implausible.{spec.id}"] += 1  # not the action's doing
+                    return None
+                y = d.normalize(spec.target, after)
         except KeyError as exc:
             self.counters["missing_sensor"] += 1
             raise MemoryError_(f"seq {pair.seq}: model {spec.id} needs {exc.args[0]!r}, "
