@@ -3,30 +3,15 @@ state on the bus, bad perceptions rejected, Q tables kept across a restart."""
 
 from __future__ import annotations
 
-import threading
-
 import pytest
 
 from mdb import keys
-from mdb.messages import Motivation, Perception, Satisfaction, decode, encode
-from tests.helpers.bus import AliveWatch, publisher, spawn, terminate, wait_status
+from mdb.messages import Motivation, Perception, Satisfaction, encode
+from tests.helpers.bus import AliveWatch, Inbox, publisher, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
 
-class Inbox:
-    def __init__(self, session, key, schema):
-        self.items, self.cv, self.schema = [], threading.Condition(), schema
-        self.sub = session.declare_subscriber(key, self.on)
-
-    def on(self, sample):
-        with self.cv:
-            self.items.append(decode(self.schema, sample.payload.to_bytes()))
-            self.cv.notify_all()
-
-    def wait_len(self, n, timeout=20):
-        with self.cv:
-            return self.cv.wait_for(lambda: len(self.items) >= n, timeout)
 
 
 def perception(seq, battery):

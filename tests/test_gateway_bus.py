@@ -4,7 +4,6 @@ commands and behaviours from the bus."""
 from __future__ import annotations
 
 import struct
-import threading
 import time
 
 import msgpack
@@ -14,7 +13,7 @@ import pytest
 from mdb import keys
 from mdb.genome import Genome
 from mdb.messages import Action, BehaviorCurrent, Command, Perception, decode, encode
-from tests.helpers.bus import AliveWatch, free_port, publisher, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, Inbox, free_port, publisher, spawn, terminate, wait_status
 from tests.helpers.robot_client import RawRobot, sensors_frame
 
 pytestmark = pytest.mark.integration
@@ -70,19 +69,6 @@ default = 0.1
 """
 
 
-class Inbox:
-    def __init__(self, session, key, schema) -> None:
-        self.items, self._cv, self._schema = [], threading.Condition(), schema
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample) -> None:
-        with self._cv:
-            self.items.append(decode(self._schema, sample.payload.to_bytes()))
-            self._cv.notify_all()
-
-    def wait_for(self, pred, timeout=10.0) -> bool:
-        with self._cv:
-            return self._cv.wait_for(lambda: pred(self.items), timeout)
 
 
 def start_gateway(router, tmp_path, *extra):

@@ -6,16 +6,14 @@ import math
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import msgpack
 import pytest
-import zenoh
 
 from mdb import keys
-from mdb.messages import Action, Perception, decode, encode
-from tests.helpers.bus import REPO, AliveWatch, child_env, publisher, spawn, terminate, wait_status
+from mdb.messages import Action, Perception, encode
+from tests.helpers.bus import REPO, AliveWatch, Inbox, child_env, publisher, spawn, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
@@ -23,21 +21,6 @@ RELAY = "tests.helpers.relay:SPEC"
 COUNTER = "tests.helpers.counter:SPEC"
 
 
-class Inbox:
-    def __init__(self, session: zenoh.Session, key: str, schema) -> None:
-        self.items: list = []
-        self._cv = threading.Condition()
-        self._schema = schema
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample) -> None:
-        with self._cv:
-            self.items.append(decode(self._schema, sample.payload.to_bytes()))
-            self._cv.notify_all()
-
-    def wait_len(self, n: int, timeout: float = 20.0) -> bool:
-        with self._cv:
-            return self._cv.wait_for(lambda: len(self.items) >= n, timeout)
 
 
 def _perception(seq: int, angle: float = 0.1) -> Perception:

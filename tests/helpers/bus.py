@@ -169,3 +169,25 @@ def publisher(session: zenoh.Session, key: str, timeout: float = 10.0) -> zenoh.
         raise TimeoutError(f"no subscriber matched {key} within {timeout} s")
     listener.undeclare()
     return pub
+
+
+class Inbox:
+    """Every message published on ``key``, decoded as ``schema``, with waits on arrivals."""
+
+    def __init__(self, session: zenoh.Session, key: str, schema) -> None:
+        self.items: list = []
+        self._cv = threading.Condition()
+        self._schema = schema
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._cv:
+            self.items.append(decode(self._schema, sample.payload.to_bytes()))
+            self._cv.notify_all()
+
+    def wait_for(self, predicate, timeout: float = 20.0) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: predicate(self.items), timeout)
+
+    def wait_len(self, n: int, timeout: float = 20.0) -> bool:
+        return self.wait_for(lambda items: len(items) >= n, timeout)
