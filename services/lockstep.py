@@ -19,7 +19,7 @@ import numpy as np
 
 from mdb.config import resolve_path
 from mdb.division import DivisionConfig
-from mdb.messages import Action, Perception, Satisfaction
+from mdb.messages import Action, ModelBest, Perception, Satisfaction
 from mdb.robot_config import load_robot
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
@@ -46,6 +46,8 @@ class LockstepConfig:
     candidates: int = 11
     robot_config: str = "deploy/robots/aibo.toml"
     world: WorldConfig = field(default_factory=WorldConfig)
+    ltm_seeding: bool = False     # on a change of motivation, seed every island from the LTM
+    ltm_seeds: int = 3
 
 
 @dataclass
@@ -64,6 +66,7 @@ class Lockstep:
         self._tmp = tempfile.TemporaryDirectory()
         self.memory = Memory(MemoryConfig(division=config.division, stm=config.stm), robot,
                              Ltm(Path(self._tmp.name) / "ltm.sqlite"))
+        self.memory.motivation = motivation
         self.islands = {m: Island(IslandConfig(**{**_fields(config.island), "seed": config.seed * 100 + i}),
                                   spec.n_inputs)
                         for i, (m, spec) in enumerate(self.memory.models.items())}
@@ -80,6 +83,20 @@ class Lockstep:
         self.previous: Action | None = None
         self.iteration = 0
         self.records: list[Record] = []
+
+    def set_motivation(self, motivation: str) -> None:
+        """The DMS's dominant motivation changes: as the evolver service does, islands are
+        seeded with the LTM's best models for the current STM (when configured)."""
+        if motivation == self.motivation:
+            return
+        self.motivation = motivation
+        self.memory.motivation = motivation
+        if not self.c.ltm_seeding:
+            return
+        for model, island in self.islands.items():
+            if island.ready:
+                reply = self.memory.ltm_best(model, self.c.ltm_seeds)
+                island.seed([e.genome for e in reply.entries if island.fits(e.genome) is None])
 
     def step(self) -> Record:
         f = self.frame
@@ -98,6 +115,10 @@ class Lockstep:
             for _ in range(self.c.generations):
                 island.step()
             genome, fitness[model] = island.best()
+            # The memory sees every best, as on the bus, and keeps the successful, stable ones.
+            self.memory.on_model_best(ModelBest(model=model, worker="lockstep", genome=genome,
+                                                fitness=fitness[model], stm_version=snap.version,
+                                                generation=island.generation))
             self.models.offer(model, genome)
             self.models.new_snapshot(model, snap.version, snap.inputs, snap.targets)
         explore = self.rng.random() < max(0.05, 1.0 - self.iteration / max(self.c.explore_iterations, 1))

@@ -19,7 +19,7 @@ def test_satisfaction_error_jumps_and_recovers_while_world_models_stay_low():
     run = Lockstep(LockstepConfig(seed=2, division=FULL), motivation="play")
     try:
         before = [run.step() for _ in range(80)]
-        run.motivation = "energy"        # the DMS's dominant motivation changes: recharge
+        run.set_motivation("energy")     # the DMS's dominant motivation changes: recharge
         after = [run.step() for _ in range(80)]
     finally:
         run.close()
