@@ -267,9 +267,18 @@ class Runtime:
         self._declared.append(self.session.declare_queryable(
             key, lambda q: self.call_soon(answer, q)))
 
-    def liveliness_get(self, key: str, timeout: float = 2.0) -> list[str]:
-        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout)
-                if r.ok is not None]
+    def query(self, selector: str, schema: type[M], timeout: float = 2.0) -> list[M]:
+        """Ask the queryables on ``selector``; their replies decoded as ``schema``. Error
+        replies are skipped; malformed ones are rejected (counted under ``selector``)."""
+        out = []
+        for reply in self.session.get(selector, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                out.append(decode(schema, reply.ok.payload.to_bytes()))
+            except MessageError as exc:
+                self.reject(selector, str(exc))
+        return out
 
     # --- counters and status ------------------------------------------------------------
 

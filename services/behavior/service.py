@@ -9,7 +9,7 @@ import rerun as rr
 from mdb import keys
 from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.division import DivisionConfig, divide
-from mdb.messages import BehaviorCurrent, Command, MessageError, ModelBest, Perception, StmSnapshot, StmVersion, decode
+from mdb.messages import BehaviorCurrent, Command, ModelBest, Perception, StmSnapshot, StmVersion
 from mdb.robot_config import load_robot
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
@@ -85,14 +85,7 @@ class Behavior:
 
     def _fetch(self, model: str) -> None:
         selector = keys.stm(self.rt.robot, model)
-        for reply in self.rt.session.get(selector, timeout=self.conf.query_timeout_s):
-            if reply.ok is None:
-                continue
-            try:
-                snap = decode(StmSnapshot, reply.ok.payload.to_bytes())
-            except MessageError as exc:
-                self.rt.reject(selector, str(exc))
-                continue
+        for snap in self.rt.query(selector, StmSnapshot, self.conf.query_timeout_s):
             if snap.inputs.cols != self.division.models[model].n_inputs:
                 self.rt.reject(selector, f"StmSnapshot: {snap.inputs.cols} inputs, model {model} has "
                                          f"{self.division.models[model].n_inputs}")

@@ -18,7 +18,7 @@ import numpy as np
 
 from mdb import keys
 from mdb.config import Config, check_choice, check_range
-from mdb.messages import LtmReply, MessageError, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion, decode
+from mdb.messages import LtmReply, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer, open_recording
@@ -93,16 +93,8 @@ class Evolver:
             self._fetch_stm()
 
     def _fetch_stm(self) -> None:
-        replies = list(self.rt.session.get(keys.stm(self.rt.robot, self.conf.model),
-                                           timeout=self.conf.query_timeout_s))
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                snap = decode(StmSnapshot, reply.ok.payload.to_bytes())
-            except MessageError as exc:
-                self.rt.reject(keys.stm(self.rt.robot, self.conf.model), str(exc))
-                continue
+        for snap in self.rt.query(keys.stm(self.rt.robot, self.conf.model), StmSnapshot,
+                                  self.conf.query_timeout_s):
             self._take(snap)
             return
 
@@ -231,14 +223,7 @@ class Evolver:
     def _seed_from_ltm(self, why: str) -> None:
         selector = f"{keys.ltm(self.rt.robot, self.conf.model)}?k={self.conf.ltm_seeds}"
         genomes = []
-        for reply in self.rt.session.get(selector, timeout=self.conf.query_timeout_s):
-            if reply.ok is None:
-                continue
-            try:
-                ltm = decode(LtmReply, reply.ok.payload.to_bytes())
-            except MessageError as exc:
-                self.rt.reject(selector, str(exc))
-                continue
+        for ltm in self.rt.query(selector, LtmReply, self.conf.query_timeout_s):
             for entry in ltm.entries:
                 problem = self.island.fits(entry.genome)
                 if problem:
