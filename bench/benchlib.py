@@ -5,6 +5,8 @@ Benchmarks run as scripts (``python bench/NAME.py``), so this module is found be
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import socket
 import subprocess
@@ -40,3 +42,34 @@ def percentiles(samples_s: list[float]) -> dict[str, float]:
     a = np.array(samples_s) * 1000
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
             "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``0-11`` or ``3,5,8`` (or a mix: ``0-3,7``) as a list of seeds."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        try:
+            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+        except ValueError:
+            raise SystemExit(f"--seeds: expected A-B or A,B,C, got {text!r}") from None
+    return out
+
+
+def _finite(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def write_json(path: str | Path, result: dict) -> None:
+    """The result as JSON (non-finite numbers as null, keys as strings)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(_finite(result), indent=2, default=str))

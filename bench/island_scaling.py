@@ -49,7 +49,7 @@ def world(n: int):
 def island_config(tmp: Path, islands: int, seed: int, i: int) -> Path:
     """Each island its own seed (identical islands would add nothing)."""
     conf = tmp / f"evolver-{islands}-{seed}-{i}.toml"
-    conf.write_text(f'[evolver]\nmodel = "w_ball_angle"\ntiming = "free"\ncheckpoint_dir = "{tmp}/ckpt-{islands}-{seed}"\n'
+    conf.write_text(f'[evolver]\nmodel = "w_ball_angle"\npace = "continuous"\ncheckpoint_dir = "{tmp}/ckpt-{islands}-{seed}"\n'
                     f'checkpoint_every = 100000\n[evolver.island]\nseed = {seed * 10 + i}\nmigrants = 2\n'
                     'migrate_every = 10\n[evolver.island.algorithm]\nname = "jade"\npopulation = 40\n')
     return conf

@@ -1,136 +1,169 @@
-"""Learning: the paper-faithful AIBO experiment in lockstep over several seeds.
+"""Learning: how fast the MDB becomes competent, on the services' own code, over many seeds.
 
-For each seed the MDB learns from scratch (services/lockstep.py: the services' own logic in
-one process, 20 generations per iteration, FIFO STM of 20, one JADE island per model).
-Measured, per DESIGN.md section 5:
+Each seed runs the deployment (default: the paper-faithful AIBO experiment, deploy/paper.toml)
+in lockstep in one process (mdb.lab: the same service classes, configurations and seeds as
+`mdb up FILE --lockstep`, over the in-process bus). At each checkpoint k the models learned
+so far are frozen and drive the robot with the behaviour's own decision code (no
+exploration) on the evaluation placements; competence is the mean normalized score
+between random (0) and oracle (1) controllers (docs/experiment.md). Also per seed:
+iterations per catch of the learner, the oracle and a random controller over the run, and
+the world models' MSE on fresh data (the evaluation episodes' pairs).
 
-- competence after k iterations: the models learned in the first k iterations are frozen
-  and drive the robot (pure imagination, no exploration) on a fixed set of seeded ball
-  placements; competence = mean over placements of oracle's iterations to catch / the
-  learner's (capped). Competent: >= 0.77. Iterations to competence: the smallest k where
-  it holds;
-- iterations per catch over the run, against an oracle (ground-truth bearing) and a random
-  controller on the same seeded world;
-- the world models' errors on fresh data (the evaluation runs' pairs).
-
-    python bench/learning.py [--quick] [--json PATH]
+    python bench/learning.py [--quick] [--seeds A-B] [--placement-seed N] [--iterations N]
+                             [--config FILE] [--json PATH] [--jobs N]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
-from mdb.genome import mse
-from services.behavior.imagination import Imagination
-from services.behavior.models import CurrentModels
-from services.lockstep import Lockstep, LockstepConfig, iterations_to_first_catch, reference_catches
+from benchlib import parse_seeds, write_json
 
-COMPETENT = 0.77
+CHECKPOINTS = (3, 5, 8, 10, 15, 20, 30, 40, 60, 80, 120)
+QUICK_CHECKPOINTS = (5, 10, 20, 40)
 
 
-def frozen_controller(run: Lockstep):
-    models = CurrentModels({m: s.n_inputs for m, s in run.memory.models.items()})
-    for m in models.slots:
-        if run.models.get(m) is not None:
-            models.offer(m, run.models.get(m))
-    imagination = Imagination(run.memory.division, models, "angular_speed")
-    samples: dict[str, list] = {m: [] for m in ("w_ball_distance", "w_ball_angle")}
-    last = {}
+def _episodes(config: str):
+    from mdb.lab.evaluation import Episodes
+    from mdb.lab.inprocess import world_and_robot
 
-    def control(world, p):
-        # Fresh data for the models' errors: (perception t, action t) -> perception t+1.
-        if last and p.visible.get("ball") and last["p"].visible.get("ball"):
-            d = run.memory.division
-            x = [d.normalize("ball_distance", last["p"].sensors["ball_distance"]),
-                 d.normalize("ball_angle", last["p"].sensors["ball_angle"]), d.normalize("angular_speed", last["a"])]
-            for m, target in (("w_ball_distance", "ball_distance"), ("w_ball_angle", "ball_angle")):
-                samples[m].append((x, d.normalize(target, p.sensors[target])))
-        im = imagination.imagine(p, run.actions, {"linear_speed": 0.1})
-        a = float(run.actions[im.best]) if im is not None else 0.25  # nothing in view: turn to look
-        last.update(p=p, a=a)
-        return a
-
-    return control, models, samples
+    world, robot = world_and_robot(config)
+    return Episodes(world, robot), world
 
 
-def competence(run: Lockstep, placements: list[int], cap: int) -> tuple[float, dict[str, float]]:
-    control, models, samples = frozen_controller(run)
-    oracle = lambda w, p: float(np.clip(w.truth.ball_bearing, -0.25, 0.25))  # noqa: E731
-    ratios = []
-    for seed in placements:
-        o = iterations_to_first_catch(oracle, seed, cap)
-        learner = iterations_to_first_catch(control, seed, cap)
-        ratios.append(o / learner)
-    errors = {}
-    for m, rows in samples.items():
-        if rows and models.get(m) is not None:
-            x = np.array([r[0] for r in rows], np.float32)
-            y = np.array([[r[1]] for r in rows], np.float32)
-            errors[m] = mse(models.get(m), x, y)
-    return float(np.mean(ratios)), errors
+def reference(config: str, placement_seed: int, n: int) -> dict:
+    """Oracle and random times on the placements, and the three baselines."""
+    from mdb.lab.evaluation import Reference, placements
+
+    episodes, _ = _episodes(config)
+    try:
+        ref = Reference.measure(episodes, placements(placement_seed, n))
+        return {"reference": ref, "baselines": ref.baselines(episodes)}
+    finally:
+        episodes.close()
+
+
+def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref) -> dict:
+    """One seed: learn for ``iterations``, measuring competence at each checkpoint."""
+    from mdb.lab.evaluation import FreshData, frozen_controller, held_from
+    from mdb.lab.inprocess import InProcessRun
+    from sim.reference import oracle_catches, random_catches
+
+    t0 = time.perf_counter()
+    curve, mse = {}, {}
+    with InProcessRun(config, seed=seed) as run:
+        episodes, world = _episodes(config)
+        b = run.behavior
+        try:
+            for k in range(1, iterations + 1):
+                run.step()
+                if k in checkpoints:
+                    models = {m: s.current for m, s in b.models.slots.items()}
+                    control = frozen_controller(models, b.division, b.selection.actions, b.selection.other_actions,
+                                                b.conf.actuator, seed)
+                    fresh = FreshData(b.division)
+                    curve[k] = ref.competence(episodes, control, fresh)
+                    mse[k] = fresh.mse(models)
+        finally:
+            episodes.close()
+        learner = run.catches()
+        world_seed = run.seed if run.sim.seed is None else run.sim.seed
+    oracle = oracle_catches(world, world_seed, iterations)
+    random = random_catches(world, world_seed, iterations, controller_seed=seed)
+    held, first, fell_back = held_from(curve)
+    per_catch = lambda c: iterations / len(c) if c else None  # noqa: E731
+    return {"seed": seed, "competence": curve, "held_from": held, "first_reached": first, "fell_back": fell_back,
+            "iterations_per_catch": {"learner": per_catch(learner), "oracle": per_catch(oracle),
+                                     "random": per_catch(random)},
+            "model_mse_fresh": mse.get(max(mse)) if mse else {}, "model_mse_fresh_by_k": mse,
+            "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _median(values: list[float]) -> float | None:
+    if not values:
+        return None
+    m = float(np.median(values))
+    return None if math.isinf(m) else m
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="2 seeds, 40 iterations, 6 placements (under a minute)")
+    ap.add_argument("--seeds", default=None, help="seeds, e.g. 0-11 or 3,5,8 (default 0-11; --quick 0-1)")
+    ap.add_argument("--placement-seed", type=int, default=1000)
+    ap.add_argument("--placements", type=int, default=None, help="evaluation placements (default 22; --quick 6)")
+    ap.add_argument("--iterations", type=int, default=None, help="iterations per seed (default 120; --quick 40)")
+    ap.add_argument("--config", default="deploy/paper.toml", help="deployment file (default deploy/paper.toml)")
+    ap.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
-    seeds = [0] if ns.quick else list(range(6))
-    checkpoints = [10, 20, 40] if ns.quick else [5, 10, 15, 20, 30, 40, 60, 80]
-    placements = [101, 102, 103] if ns.quick else [101, 102, 103, 104, 105, 106]
-    run_length = 60 if ns.quick else 240
-    cap = 30
+    seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-11"))
+    iterations = ns.iterations or (40 if ns.quick else 120)
+    n_placements = ns.placements or (6 if ns.quick else 22)
+    checkpoints = [k for k in (QUICK_CHECKPOINTS if ns.quick else CHECKPOINTS) if k <= iterations]
+    if iterations not in checkpoints:
+        checkpoints.append(iterations)
     t0 = time.perf_counter()
-    per_seed = []
-    for seed in seeds:
-        run = Lockstep(LockstepConfig(seed=seed))
-        curve, reached, errors = {}, None, {}
-        try:
-            for k in range(1, run_length + 1):
-                run.step()
-                if k in checkpoints:
-                    curve[k], errors = competence(run, placements, cap)
-                    if reached is None and curve[k] >= COMPETENT:
-                        reached = k
-            learner = run.catches()
-        finally:
-            run.close()
-        oracle, random = reference_catches("oracle", seed, run_length), reference_catches("random", seed, run_length)
-        ipc = lambda c: run_length / len(c) if c else float("inf")  # noqa: E731
-        per_seed.append({"seed": seed, "competence": curve, "iterations_to_competence": reached,
-                         "iterations_per_catch": {"learner": ipc(learner), "oracle": ipc(oracle), "random": ipc(random)},
-                         "model_mse_fresh": errors})
-        print(f"seed {seed}: competence {', '.join(f'{k}:{v:.2f}' for k, v in curve.items())}; "
-              f"to competence {reached}; it/catch learner {ipc(learner):.1f} oracle {ipc(oracle):.1f} "
-              f"random {ipc(random):.1f}", flush=True)
-    reached = [s["iterations_to_competence"] for s in per_seed]
-    med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
+    jobs = ns.jobs or min(len(seeds) + 1, max(1, len(__import__("os").sched_getaffinity(0))))
+    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+        ref = pool.submit(reference, ns.config, ns.placement_seed, n_placements).result()
+        futures = [pool.submit(learn, ns.config, s, iterations, checkpoints, ref["reference"]) for s in seeds]
+        per_seed = []
+        for f in futures:
+            r = f.result()
+            per_seed.append(r)
+            ipc = r["iterations_per_catch"]
+            fmt = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+            print(f"seed {r['seed']}: competence " + " ".join(f"{k}:{v:.2f}" for k, v in r["competence"].items())
+                  + f"; held from {r['held_from']}, first reached {r['first_reached']}; it/catch learner "
+                  f"{fmt(ipc['learner'])} oracle {fmt(ipc['oracle'])} random {fmt(ipc['random'])} "
+                  f"({r['wall_s']} s)", flush=True)
+    baselines = ref["baselines"]
+    held = [r["held_from"] if r["held_from"] is not None else math.inf for r in per_seed]
     result = {
-        "seeds": seeds, "checkpoints": checkpoints, "placements": placements, "competent_at": COMPETENT,
-        "median_iterations_to_competence": med([r for r in reached if r is not None]),
-        "competent_seeds": sum(r is not None for r in reached),
-        "median_competence_by_k": {k: med([s["competence"][k] for s in per_seed]) for k in checkpoints},
-        "median_iterations_per_catch": {who: med([s["iterations_per_catch"][who] for s in per_seed])
-                                        for who in ("learner", "oracle", "random")},
-        "median_model_mse_fresh": {m: med([s["model_mse_fresh"].get(m) for s in per_seed if m in s["model_mse_fresh"]])
-                                   for m in ("w_ball_distance", "w_ball_angle")},
-        "wall_s": time.perf_counter() - t0, "per_seed": per_seed,
+        "config": ns.config, "seeds": seeds, "iterations": iterations, "checkpoints": checkpoints,
+        "placement_seed": ns.placement_seed, "placements": n_placements,
+        "median_iterations_to_competence": _median(held),
+        "median_first_reached": _median([r["first_reached"] for r in per_seed if r["first_reached"] is not None]),
+        "competent_seeds": sum(r["held_from"] is not None for r in per_seed),
+        "seeds_that_fell_back": [r["seed"] for r in per_seed if r["fell_back"]],
+        "median_competence_by_k": {k: _median([r["competence"][k] for r in per_seed]) for k in checkpoints},
+        "median_iterations_per_catch": {w: _median([r["iterations_per_catch"][w] or math.inf for r in per_seed])
+                                        for w in ("learner", "oracle", "random")},
+        "median_model_mse_fresh": {m: _median([r["model_mse_fresh"][m] for r in per_seed if m in r["model_mse_fresh"]])
+                                   for m in sorted({m for r in per_seed for m in r["model_mse_fresh"]})},
+        "baselines": {k: v["competence"] for k, v in baselines.items()},
+        "baselines_valid": all(v["valid"] for v in baselines.values()),
+        "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed,
     }
-    print(f"\nLearning, paper-faithful AIBO task, lockstep, {len(seeds)} seed(s), {run_length} iterations each")
+    print(f"\nLearning, {ns.config}, lockstep on the services' code: {len(seeds)} seed(s) x {iterations} "
+          f"iterations, {n_placements} placements (seed {ns.placement_seed})")
+    print("baselines: " + ", ".join(f"{k} {v['competence']:+.2f} ({'valid' if v['valid'] else 'INVALID'}: "
+                                    f"{v['condition']})" for k, v in baselines.items()))
     print(f"{'k (iterations learned)':<26}" + "".join(f"{k:>7}" for k in checkpoints))
     print(f"{'median competence':<26}" + "".join(f"{result['median_competence_by_k'][k]:>7.2f}" for k in checkpoints))
-    print(f"iterations to competence (>= {COMPETENT}): median {result['median_iterations_to_competence']}, "
-          f"{result['competent_seeds']}/{len(seeds)} seeds competent; the paper's AIBO needed about 30")
+    med = result["median_iterations_to_competence"]
+    print(f"iterations to competence (held >= 0.8): median {'beyond the run' if med is None else med}, "
+          f"{result['competent_seeds']}/{len(seeds)} seeds competent by {iterations}; first reached: median "
+          f"{result['median_first_reached']}; fell back: {result['seeds_that_fell_back'] or 'none'}")
     ipc = result["median_iterations_per_catch"]
-    print(f"iterations per catch: learner {ipc['learner']:.1f}, oracle {ipc['oracle']:.1f}, random {ipc['random']:.1f}")
-    print(f"world models' MSE on fresh data (normalized): {result['median_model_mse_fresh']}")
+    print("iterations per catch over the run (median): " + ", ".join(
+        f"{w} {'-' if v is None else f'{v:.1f}'}" for w, v in ipc.items()))
+    print(f"world models' MSE on fresh data (normalized, median): "
+          + ", ".join(f"{m} {v:.4f}" for m, v in result["median_model_mse_fresh"].items() if v is not None))
+    print(f"({result['wall_s']} s)")
+    if not result["baselines_valid"]:
+        print("WARNING: a baseline is outside its validity condition: the figures above are not valid")
     if ns.json:
-        Path(ns.json).write_text(json.dumps(result, indent=2, default=str))
+        write_json(ns.json, result)
     return 0
 
 

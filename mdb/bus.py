@@ -18,7 +18,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Mapping
 
 import zenoh
 
@@ -47,8 +47,9 @@ class BusOptions:
     robot: str = DEFAULT_ROBOT
 
     @classmethod
-    def from_env(cls, default_config: Path = DEFAULT_CLIENT_CONFIG) -> "BusOptions":
-        env = os.environ
+    def from_env(cls, default_config: Path = DEFAULT_CLIENT_CONFIG,
+                 env: Mapping[str, str] | None = None) -> "BusOptions":
+        env = os.environ if env is None else env
         split = lambda s: [e.strip() for e in s.split(",") if e.strip()]  # noqa: E731
         return cls(
             zenoh_config=Path(env["MDB_ZENOH_CONFIG"]) if env.get("MDB_ZENOH_CONFIG") else default_config,

@@ -79,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="start only this host's share of a multi-host file")
     p.add_argument("--run-id", help="recording id shared by every host of the run (default: name-date)")
     p.add_argument("--rerun", help="off | file | grpc:URL (stream to a running viewer); overrides the file")
+    p.add_argument("--lockstep", dest="timing", action="store_const", const="lockstep",
+                   help="each iteration waits for every model's evolution and the behaviour's command: "
+                        "a reproducible run (the file's `timing` otherwise)")
+    p.add_argument("--seed", type=int, help="run seed (the file's `seed` otherwise)")
     p.add_argument("--log-level", default=None)
 
     p = sub.add_parser("view", help="merge a run's recordings and open them in Rerun",
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             from mdb.launcher import up
 
             setup_logging("up", ns.log_level)
-            return up(ns.deployment, ns.host, ns.run_id, ns.rerun)
+            return up(ns.deployment, ns.host, ns.run_id, ns.rerun, ns.timing, ns.seed)
     except (BusError, ConfigError, ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

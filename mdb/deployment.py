@@ -25,6 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mdb.config import Config, check_choice, check_range, load
+from mdb.run_context import TIMINGS
 
 RESTART_POLICIES = ("always", "on-failure", "never")
 
@@ -60,7 +61,12 @@ class Deployment(Config):
     robot: str = "aibo"
     run_dir: str = "runs"
     rerun: str = "file"            # off | file | grpc:URL
+    timing: str = "free"           # free | lockstep (see README: timing)
+    seed: int = 0                  # the run seed every generator derives from
     stop_timeout_s: float = 10.0
+    # `main` processes (the robot) start once every other service of the deployment is up
+    # on the bus; after this long without them the run starts anyway (free) or fails (lockstep).
+    ready_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
         if not self.hosts:
@@ -76,6 +82,8 @@ class Deployment(Config):
                 raise ValueError(f"process[{i}].host: unknown host {p.host!r}, hosts are {names}")
         if self.rerun not in ("off", "file") and not self.rerun.startswith("grpc:"):
             raise ValueError(f"rerun: expected 'off', 'file' or 'grpc:URL', got {self.rerun!r}")
+        check_choice("timing", self.timing, TIMINGS)
+        check_range("ready_timeout_s", self.ready_timeout_s, 0.0)
 
     def host(self, name: str | None) -> HostConfig:
         if name is None:
@@ -90,6 +98,21 @@ class Deployment(Config):
     def processes_of(self, host: str) -> list[ProcessConfig]:
         first = self.hosts[0].name
         return [p for p in self.process if (p.host or first) == host]
+
+
+def service_of(process: ProcessConfig) -> tuple[str, str] | None:
+    """(service, instance) a process announces on the bus, for ``run SERVICE`` commands of
+    the shipped services; None for anything else (the simulated robot, custom specs)."""
+    from mdb.service import SERVICES
+
+    cmd = process.command
+    if len(cmd) < 2 or cmd[0] != "run" or cmd[1] not in SERVICES:
+        return None
+    instance = process.name
+    for flag, value in zip(cmd, cmd[1:]):
+        if flag == "--instance":
+            instance = value
+    return cmd[1], instance
 
 
 def load_deployment(path: str | Path) -> Deployment:

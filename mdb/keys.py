@@ -69,12 +69,18 @@ def stm_version(robot: str, model: str) -> str:
     return f"{stm(robot, model)}/version"
 
 
+def stm_ingested(robot: str) -> str:
+    """Where the memory says which STM versions include an iteration (StmIngested)."""
+    return f"{robot_root(robot)}/memory/ingested"
+
+
 def ltm(robot: str, model: str) -> str:
     return f"{robot_root(robot)}/ltm/{_seg(model, 'model')}"
 
 
 def ltm_store(robot: str, model: str) -> str:
-    """Where evolvers publish candidate models for the LTM to keep."""
+    """Where a model may be handed to the LTM to keep (any service or tool; the memory
+    stores it if it fits the model)."""
     return f"{ltm(robot, model)}/store"
 
 
@@ -101,13 +107,57 @@ def status(robot: str, service: str = "*", instance: str = "*") -> str:
     return f"{robot_root(robot)}/status/{_seg(service, 'service')}/{_seg(instance, 'instance')}"
 
 
-def last_segment(key: str) -> str:
-    return key.rsplit("/", 1)[-1]
+# --- parsing: the segments of a concrete key, by the shape of its builder ------------------
+
+def _parse(key: str, shape: str) -> list[str]:
+    """The ``<...>`` segments of ``key`` per ``shape`` (e.g. ``mdb/<robot>/stm/<model>``)."""
+    parts, pattern = str(key).split("/"), shape.split("/")
+    if len(parts) != len(pattern) or any(
+            p != k for p, k in zip(pattern, parts) if not p.startswith("<")):
+        raise KeySegmentError(f"{key!r} is not a key of the form {shape}")
+    return [k for p, k in zip(pattern, parts) if p.startswith("<")]
 
 
 def parse_alive(key: str) -> tuple[str, str, str]:
     """``mdb/<robot>/alive/<service>/<instance>`` -> (robot, service, instance)."""
-    parts = str(key).split("/")
-    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "alive":
-        raise KeySegmentError(f"{key!r} is not a liveliness key of the form {ROOT}/<robot>/alive/<service>/<instance>")
-    return parts[1], parts[3], parts[4]
+    robot, service, instance = _parse(key, f"{ROOT}/<robot>/alive/<service>/<instance>")
+    return robot, service, instance
+
+
+def parse_status(key: str) -> tuple[str, str, str]:
+    """``mdb/<robot>/status/<service>/<instance>`` -> (robot, service, instance)."""
+    robot, service, instance = _parse(key, f"{ROOT}/<robot>/status/<service>/<instance>")
+    return robot, service, instance
+
+
+def parse_stm(key: str) -> str:
+    """``mdb/<robot>/stm/<model>`` -> model."""
+    return _parse(key, f"{ROOT}/<robot>/stm/<model>")[1]
+
+
+def parse_ltm(key: str) -> str:
+    """``mdb/<robot>/ltm/<model>`` -> model."""
+    return _parse(key, f"{ROOT}/<robot>/ltm/<model>")[1]
+
+
+def parse_ltm_store(key: str) -> str:
+    """``mdb/<robot>/ltm/<model>/store`` -> model."""
+    return _parse(key, f"{ROOT}/<robot>/ltm/<model>/store")[1]
+
+
+def parse_model_best(key: str) -> tuple[str, str]:
+    """``mdb/<robot>/models/<model>/best/<worker>`` -> (model, worker)."""
+    _, model, worker = _parse(key, f"{ROOT}/<robot>/models/<model>/best/<worker>")
+    return model, worker
+
+
+def parse_model_migrants(key: str) -> tuple[str, str]:
+    """``mdb/<robot>/models/<model>/migrants/<worker>`` -> (model, worker)."""
+    _, model, worker = _parse(key, f"{ROOT}/<robot>/models/<model>/migrants/<worker>")
+    return model, worker
+
+
+def parse_island(key: str) -> tuple[str, str]:
+    """``mdb/<robot>/models/<model>/islands/<worker>`` -> (model, worker)."""
+    _, model, worker = _parse(key, f"{ROOT}/<robot>/models/<model>/islands/<worker>")
+    return model, worker

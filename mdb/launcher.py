@@ -26,8 +26,9 @@ import msgspec
 from mdb import keys
 from mdb.bus import BusOptions, open_session
 from mdb.config import resolve_path
-from mdb.deployment import Deployment, HostConfig, ProcessConfig
+from mdb.deployment import Deployment, HostConfig, ProcessConfig, service_of
 from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
+from mdb.run_context import RunContext
 
 log = logging.getLogger("mdb.launcher")
 
@@ -127,7 +128,16 @@ class Launcher:
                  rerun: str | None = None) -> None:
         self.d, self.host, self.run_id, self.run_dir = deployment, host, run_id, run_dir
         self.rerun = rerun or deployment.rerun
+        sink = {"off": "off", "file": f"file:{run_dir / 'rrd'}"}.get(self.rerun, self.rerun)
+        self.context = RunContext(run_id=run_id, run_dir=run_dir, rerun=sink, seed=deployment.seed,
+                                  timing=deployment.timing)
         self.children = [Child(p) for p in deployment.processes_of(host.name)]
+        # Every service of the deployment, on any host, that must be up before the robot starts.
+        self.expected = {keys.alive(deployment.robot, *ident) for p in deployment.process
+                         if not p.main and (ident := service_of(p)) is not None}
+        self.alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self._ready_reported = False
         self.router: subprocess.Popen | None = None
         self.router_restarts = 0
         self.stopping = threading.Event()
@@ -142,9 +152,7 @@ class Launcher:
         env.update(BusOptions(connect=_client_endpoint(self.host), robot=self.d.robot,
                               zenoh_config=None).to_env())
         env.pop("MDB_ZENOH_CONFIG", None)
-        env["MDB_RUN_ID"] = self.run_id
-        env["MDB_RUN_DIR"] = str(self.run_dir)
-        env["MDB_RERUN"] = {"off": "off", "file": f"file:{self.run_dir / 'rrd'}"}.get(self.rerun, self.rerun)
+        env.update(self.context.to_env())
         env["PYTHONUNBUFFERED"] = "1"
         if child is not None:
             env["MDB_INSTANCE"] = child.config.name
@@ -194,11 +202,37 @@ class Launcher:
         child.started_at = time.monotonic()
         log.info("started %s (pid %d): mdb %s", c.name, child.proc.pid, " ".join(c.command))
 
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        with self._alive_lock:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(str(sample.key_expr))
+
+    def _main_may_start(self, now: float) -> bool:
+        """The robot starts once every other service of the deployment is up (in lockstep a
+        missing one would stall its first iteration; free-running it would act on holds)."""
+        with self._alive_lock:
+            missing = sorted(self.expected - self.alive)
+        if not missing:
+            return True
+        if now - self.started < self.d.ready_timeout_s:
+            return False
+        names = ", ".join(k.split("/", 3)[-1] for k in missing)
+        if self.d.timing == "lockstep":
+            log.error("lockstep: %s not up after %.0f s; the robot does not start", names, self.d.ready_timeout_s)
+            self.failed = True
+            self.stopping.set()
+            return False
+        if not self._ready_reported:
+            log.warning("%s not up after %.0f s; starting the robot anyway", names, self.d.ready_timeout_s)
+            self._ready_reported = True
+        return True
+
     def _check(self, child: Child, now: float) -> None:
         if child.done or self.stopping.is_set():
             return
         if child.proc is None:
-            if now >= child.next_start:
+            if now >= child.next_start and (not child.config.main or child.exit_codes or self._main_may_start(now)):
                 self._start(child)
             return
         rc = child.proc.poll()
@@ -285,7 +319,8 @@ class Launcher:
             subs = [session.declare_subscriber(keys.action(r), p.on_action),
                     session.declare_subscriber(keys.perception(r), p.on_perception),
                     session.declare_subscriber(keys.motivation(r), p.on_motivation),
-                    session.declare_subscriber(keys.model_best(r, "*", "*"), p.on_best)]
+                    session.declare_subscriber(keys.model_best(r, "*", "*"), p.on_best),
+                    session.liveliness().declare_subscriber(keys.alive(r), self._on_alive, history=True)]
             next_progress = time.monotonic() + progress_every
             try:
                 while not self.stopping.is_set():
@@ -321,29 +356,78 @@ class Launcher:
                 data = json.loads(path.read_text())
                 data.pop("events", None)
                 summary[child.config.name] = data
+        summary["learned"] = learned(summary)
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         print(format_summary(summary))
         return 1 if self.failed else 0
 
 
+def _per_catch(catches: list[int], start: int, end: int) -> float | None:
+    n = sum(start <= i < end for i in catches)
+    return round((end - start) / n, 2) if n else None
+
+
+def learned(summary: dict) -> dict:
+    """What the run shows was learned: catching against the oracle on the same seed, per
+    third of the run, and the DMS's choices, wellbeing and final greedy policy."""
+    out: dict = {}
+    robot = next((d for d in summary.values() if isinstance(d, dict) and "catch_iterations" in d), None)
+    if robot is not None and robot.get("iterations"):
+        n = robot["iterations"]
+        thirds = {"first_third": (0, n // 3), "last_third": (n - n // 3, n)}
+        out["iterations_per_catch"] = {
+            who: {k: _per_catch(catches, *span) for k, span in thirds.items()}
+            for who, catches in (("learner", robot["catch_iterations"]), ("oracle", robot.get("oracle_catches")))
+            if catches is not None}
+    dms = next((d for d in summary.values() if isinstance(d, dict) and "skills_per_motivation" in d), None)
+    if dms is not None:
+        out["dms"] = {k: dms[k] for k in ("policy", "skills_per_motivation", "wellbeing", "greedy_policy",
+                                          "policy_agreement", "flat_battery_iterations") if k in dms}
+    return out
+
+
 def format_summary(summary: dict) -> str:
+    names = list(summary["processes"])
+    width = max([len("PROCESS"), *map(len, names)])
     lines = [f"run {summary['run_id']} on {summary['host']}: {summary['wall_time_s']} s, "
              f"{'FAILED' if summary['failed'] else 'ok'}; files in {summary['run_dir']}",
-             f"{'PROCESS':<16} {'RESTARTS':>8}  EXIT CODES"]
+             f"{'PROCESS':<{width}}  {'RESTARTS':>8}  EXIT CODES"]
     for name, p in summary["processes"].items():
-        lines.append(f"{name:<16} {p['restarts']:>8}  {p['exit_codes']}")
+        lines.append(f"{name:<{width}}  {p['restarts']:>8}  {p['exit_codes']}")
     for name, data in summary.items():
         if isinstance(data, dict) and "iterations" in data and "catches" in data:
             lines.append(f"{name}: {data['iterations']} iterations, {data['catches']} catches, "
                          f"{data.get('lost', 0)} lost, {data.get('iterations_per_s', 0)} it/s, "
                          f"battery {data.get('battery')}")
+    got = summary.get("learned", {})
+    ipc = got.get("iterations_per_catch", {})
+    if ipc:
+        fmt = lambda v: "no catch" if v is None else f"{v:.1f}"  # noqa: E731
+        row = "; ".join(f"{who} {fmt(v['first_third'])} -> {fmt(v['last_third'])}" for who, v in ipc.items())
+        lines.append(f"iterations per catch, first third -> last third: {row}")
+    dms = got.get("dms")
+    if dms and dms.get("skills_per_motivation"):
+        lines.append("skills chosen per motivation (iterations): " + "; ".join(
+            f"{m}: " + ", ".join(f"{s} {n}" for s, n in skills.items())
+            for m, skills in dms["skills_per_motivation"].items()))
+        w = dms.get("wellbeing", {})
+        if w.get("first_third") is not None:
+            lines.append(f"wellbeing: first third {w['first_third']:.2f}, last third {w['last_third']:.2f}")
+        if dms.get("policy") == "q" and dms.get("greedy_policy"):
+            lines.append("greedy Q policy (state -> skill; oracle): " + "; ".join(
+                f"{r['motivation']}"
+                + "".join(f"+{t}" for t, v in r["in_view"].items() if v)
+                + f" -> {r['greedy']} ({r['oracle']})" for r in dms["greedy_policy"]))
     return "\n".join(lines)
 
 
-def up(path: str, host_name: str | None, run_id: str | None = None, rerun: str | None = None) -> int:
+def up(path: str, host_name: str | None, run_id: str | None = None, rerun: str | None = None,
+       timing: str | None = None, seed: int | None = None) -> int:
     from mdb.deployment import load_deployment
 
     d = load_deployment(resolve_path(path))
+    if timing is not None or seed is not None:
+        d = msgspec.structs.replace(d, timing=timing or d.timing, seed=d.seed if seed is None else seed)
     host = d.host(host_name)
     run_id = run_id or f"{d.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(d.run_dir) / (run_id if len(d.hosts) == 1 else f"{run_id}-{host.name}")

@@ -194,10 +194,28 @@ class StmVersion(Message):
     model: str
     version: int
     size: int
+    # The motivation the newest sample was taken under (the STM's context).
+    motivation: str = ""
 
     def __post_init__(self) -> None:
         _non_negative("version", self.version)
         _non_negative("size", self.size)
+
+
+class StmIngested(Message):
+    """The memory has taken in iteration ``seq``: the pair that ends at it, with its
+    satisfaction. ``versions`` are the STM versions that include it (the lockstep barrier
+    waits for every model's evolution on these)."""
+
+    seq: int
+    versions: dict[str, int]
+    sizes: dict[str, int] = {}
+    motivation: str = ""
+
+    def __post_init__(self) -> None:
+        _non_negative("seq", self.seq)
+        for name, v in self.versions.items():
+            _non_negative(f"versions[{name!r}]", v)
 
 
 class StmSnapshot(Message):
@@ -211,6 +229,7 @@ class StmSnapshot(Message):
     target_names: list[str] = []
     # Optional per-sample weights for the fitness (e.g. saliency); one column.
     weights: Matrix | None = None
+    motivation: str = ""
 
     def __post_init__(self) -> None:
         _non_negative("version", self.version)

@@ -1,14 +1,17 @@
 """The service runtime every MDB process shares.
 
-It owns the bus session, the liveliness token ``mdb/<robot>/alive/<service>/<instance>``,
-the status queryable ``mdb/<robot>/status/<service>/<instance>``, the work thread, timers,
-counters and rates, rejection accounting and the clean stop on SIGINT/SIGTERM.
+It owns the transport (a Zenoh session, or the in-process bus of :mod:`mdb.localbus`), the
+liveliness token ``mdb/<robot>/alive/<service>/<instance>``, the status queryable
+``mdb/<robot>/status/<service>/<instance>``, the work loop, timers, counters and rates,
+rejection accounting, the run's context (id, directory, seed, timing) and the clean stop
+on SIGINT/SIGTERM.
 
-Zenoh callbacks only enqueue (a slow callback stalls every subscriber of the session);
-decoding, validation and the service's handlers all run on the one work thread that
-calls :meth:`Runtime.run`, so service logic never needs locks. Status is the exception:
-it is answered from the callback because it only copies counters, and it must answer
-while the work thread is busy.
+Bus callbacks only enqueue (a slow callback stalls every subscriber of the session);
+decoding, validation and the service's handlers all run one at a time on the work loop,
+so service logic never needs locks. On Zenoh that loop is the thread that calls
+:meth:`Runtime.run`; on the in-process bus it is whoever drives the bus. Status is the
+exception: it is answered from the callback because it only copies counters, and it must
+answer while the work loop is busy.
 """
 
 from __future__ import annotations
@@ -25,14 +28,15 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, TypeVar
 
-import zenoh
-
 from mdb import keys
-from mdb.bus import MSGPACK, BusOptions, open_session
+from mdb.bus import BusOptions, open_session
 from mdb.logs import BurstLog
 from mdb.messages import DEFAULT_MAX_PAYLOAD, ErrorReply, Message, MessageError, Status, decode, encode
+from mdb.run_context import RunContext
+from mdb.transport import Handle, PublisherHandle, Query, Request, Transport, ZenohTransport
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("mdb.runtime")
@@ -53,31 +57,76 @@ def default_instance() -> str:
 class Publisher:
     """Typed publisher: encodes messages as MessagePack."""
 
-    _pub: zenoh.Publisher
+    _pub: PublisherHandle
     key: str
 
     def put(self, message: Message) -> None:
-        self._pub.put(encode(message), encoding=MSGPACK)
+        self._pub.put(encode(message))
 
-    @property
-    def matched(self) -> bool:
-        return self._pub.matching_status.matching
+
+class _ThreadLoop:
+    """The work loop of a runtime on Zenoh: one queue, timers, run on one thread."""
+
+    def __init__(self, clock) -> None:
+        self.clock = clock
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._timers: list[tuple[float, int, float, Callable[[], None]]] = []
+        self._ids = itertools.count()
+
+    def post(self, fn: Callable[[], None] | None) -> None:
+        self._queue.put(fn)
+
+    def pending(self) -> int:
+        return self._queue.qsize()
+
+    def every(self, period_s: float, fn: Callable[[], None], first_in: float | None = None) -> None:
+        due = self.clock.monotonic() + (period_s if first_in is None else first_in)
+        heapq.heappush(self._timers, (due, next(self._ids), period_s, fn))
+
+    def _due(self) -> float:
+        while self._timers:
+            due, tid, period, fn = self._timers[0]
+            now = self.clock.monotonic()
+            if due > now:
+                return min(due - now, 0.5)
+            heapq.heapreplace(self._timers, (max(due + period, now), tid, period, fn))
+            fn()
+        return 0.5
+
+    def run(self, stop: threading.Event, until: Callable[[], bool] | None) -> None:
+        while not stop.is_set():
+            timeout = self._due()
+            try:
+                fn = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                continue
+            if fn is None:
+                continue
+            fn()
+            if until is not None and until():
+                return
 
 
 class Runtime:
-    """One service process on the bus. Use as ``with Runtime(...) as rt: setup; rt.run()``."""
+    """One service on the bus. Use as ``with Runtime(...) as rt: setup; rt.run()``.
 
-    def __init__(self, service: str, bus: BusOptions, instance: str | None = None,
-                 *, max_queue: int = 100_000) -> None:
+    ``transport`` is for compositions in one process (the in-process bus); without it the
+    runtime opens a Zenoh session from ``bus``.
+    """
+
+    def __init__(self, service: str, bus: BusOptions, instance: str | None = None, *,
+                 run: RunContext | None = None, transport: Transport | None = None,
+                 max_queue: int = 100_000) -> None:
         self.service = keys.check_segment(service, "service")
         self.instance = keys.check_segment(instance or default_instance(), "instance")
         self.bus = bus
         self.robot = keys.check_segment(bus.robot, "robot")
+        self.context = run or RunContext()
         self.log = logging.getLogger(f"mdb.{service}")
         self._max_queue = max_queue
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._timers: list[tuple[float, int, float, Callable[[], None]]] = []
-        self._timer_ids = itertools.count()
+        self._transport = transport
+        self._owns_transport = transport is None
+        self._loop: Any = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._counters: collections.Counter[str] = collections.Counter()
@@ -87,17 +136,24 @@ class Runtime:
         self._extra: dict[str, Any] = {}
         self._burst = BurstLog(self.log)
         self._stack = contextlib.ExitStack()
-        self._declared: list[Any] = []
-        self._token: zenoh.LivelinessToken | None = None
+        self._declared: list[Handle | PublisherHandle] = []
+        self._token: Handle | None = None
         self.started = time.time()
-        self.session: zenoh.Session | None = None
 
     # --- lifecycle ------------------------------------------------------------------
 
+    @property
+    def clock(self):
+        return self._transport.clock
+
     def __enter__(self) -> "Runtime":
         try:
-            self.session = self._stack.enter_context(open_session(self.bus))
-            self._declared.append(self.session.declare_queryable(
+            if self._transport is None:
+                self._transport = ZenohTransport(self._stack.enter_context(open_session(self.bus)))
+            shared = getattr(self._transport, "scheduler", None)
+            self._loop = shared if shared is not None else _ThreadLoop(self._transport.clock)
+            self.started = self._transport.clock.time()
+            self._declared.append(self._transport.queryable(
                 keys.status(self.robot, self.service, self.instance), self._on_status_query))
         except BaseException:
             self._stack.close()
@@ -114,66 +170,48 @@ class Runtime:
         if self._token is not None:
             with contextlib.suppress(Exception):
                 self._token.undeclare()
+            self._token = None
+        if not self._owns_transport:
+            self._transport.close()
         self._stack.close()
 
     def stop(self) -> None:
         """Ask :meth:`run` to return; safe from any thread or a signal handler."""
         self._stop.set()
-        self._queue.put(None)
+        if isinstance(self._loop, _ThreadLoop):
+            self._loop.post(None)
 
-    @property
-    def stopping(self) -> threading.Event:
-        return self._stop
+    def ready(self) -> None:
+        """Declare the liveliness token: "alive" means "subscribed and ready", so anyone
+        who waits for it can publish without losing the first messages."""
+        if self._token is None:
+            self._token = self._transport.declare_token(keys.alive(self.robot, self.service, self.instance))
+            self.log.info("up as %s/%s on robot %s", self.service, self.instance, self.robot)
 
     def run(self, until: Callable[[], bool] | None = None) -> None:
-        """Declare the liveliness token, then do the work until stopped.
-
-        The token comes last so that "alive" means "subscribed and ready": anyone who
-        waits for it can publish without losing the first messages.
-        """
+        """Declare readiness, then do the work until stopped (Zenoh transport only: on the
+        in-process bus, whoever drives the bus does the work)."""
+        if not isinstance(self._loop, _ThreadLoop):
+            raise RuntimeError("run(): this runtime is on an in-process bus; drive the bus instead")
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stop())
-        self._token = self.session.liveliness().declare_token(
-            keys.alive(self.robot, self.service, self.instance))
-        self.log.info("up as %s/%s on robot %s", self.service, self.instance, self.robot)
-        while not self._stop.is_set():
-            timeout = self._run_due_timers()
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                continue
-            if item is None:
-                continue
-            fn, args = item
-            self._guard(fn, *args)
-            if until is not None and until():
-                break
+        self.ready()
+        self._loop.run(self._stop, until)
         self.log.info("stopping")
 
-    # --- work queue and timers --------------------------------------------------------
+    # --- work loop and timers ---------------------------------------------------------
 
     def call_soon(self, fn: Callable[..., None], *args: Any) -> None:
-        """Run ``fn(*args)`` on the work thread (thread-safe)."""
-        if self._queue.qsize() >= self._max_queue:
+        """Run ``fn(*args)`` on the work loop (thread-safe)."""
+        if self._loop.pending() >= self._max_queue:
             self.reject("work-queue", f"work queue full ({self._max_queue} items); dropped")
             return
-        self._queue.put((fn, args))
+        self._loop.post(lambda: self._guard(fn, *args))
 
     def every(self, period_s: float, fn: Callable[[], None], *, first_in: float | None = None) -> None:
-        """Call ``fn`` on the work thread every ``period_s`` seconds."""
-        due = time.monotonic() + (period_s if first_in is None else first_in)
-        heapq.heappush(self._timers, (due, next(self._timer_ids), period_s, fn))
-
-    def _run_due_timers(self) -> float:
-        while self._timers:
-            due, tid, period, fn = self._timers[0]
-            now = time.monotonic()
-            if due > now:
-                return min(due - now, 0.5)
-            heapq.heapreplace(self._timers, (max(due + period, now), tid, period, fn))
-            self._guard(fn)
-        return 0.5
+        """Call ``fn`` on the work loop every ``period_s`` seconds (of the transport's clock)."""
+        self._loop.every(period_s, lambda: self._guard(fn), first_in)
 
     def _guard(self, fn: Callable[..., None], *args: Any) -> None:
         try:
@@ -189,13 +227,13 @@ class Runtime:
                   *, max_bytes: int = DEFAULT_MAX_PAYLOAD, inline: bool = False) -> None:
         """Decode and validate every sample on ``key`` as ``schema``; call ``handler(msg, key)``.
 
-        The handler runs on the work thread. With ``inline=True`` decoding and the handler
-        run on Zenoh's callback thread instead: only for a handler that hands the message
+        The handler runs on the work loop. With ``inline=True`` decoding and the handler
+        run on the transport's callback instead: only for a handler that hands the message
         on at once (a mailbox a latency-critical thread waits on); raising ``ValueError``
         from it rejects the message.
         """
 
-        def deliver(payload: bytes, sample_key: str) -> None:
+        def deliver(sample_key: str, payload: bytes) -> None:
             try:
                 message = decode(schema, payload, max_bytes)
             except MessageError as exc:
@@ -212,73 +250,84 @@ class Runtime:
             self.count(f"in.{schema.__name__}")
             handler(message, sample_key)
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
+        def on_sample(sample_key: str, payload: bytes) -> None:
             if inline:
-                deliver(sample.payload.to_bytes(), str(sample.key_expr))
+                deliver(sample_key, payload)
             else:
-                self.call_soon(deliver, sample.payload.to_bytes(), str(sample.key_expr))
+                self.call_soon(deliver, sample_key, payload)
 
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        self._declared.append(self._transport.subscribe(key, on_sample))
 
     def subscribe_liveliness(self, key: str, on_join: Callable[[str], None],
                              on_leave: Callable[[str], None], *, history: bool = True) -> None:
-        """Joins (PUT) and leaves (DELETE) of liveliness tokens under ``key``."""
+        """Joins and leaves of liveliness tokens under ``key``, on the work loop."""
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            fn = on_join if sample.kind == zenoh.SampleKind.PUT else on_leave
-            self.call_soon(fn, str(sample.key_expr))
+        def on_sample(token: str, joined: bool) -> None:
+            self.call_soon(on_join if joined else on_leave, token)
 
-        self._declared.append(
-            self.session.liveliness().declare_subscriber(key, on_sample, history=history))
+        self._declared.append(self._transport.subscribe_liveliness(key, on_sample, history))
 
-    def publisher(self, key: str, *, reliable: bool = True, express: bool = False,
-                  priority: zenoh.Priority | None = None) -> Publisher:
+    def declare_token(self, key: str) -> None:
+        """A liveliness token of this service's own (e.g. an evolver island), kept until exit."""
+        self._declared.append(self._transport.declare_token(key))
+
+    def publisher(self, key: str, *, reliable: bool = True, express: bool = False) -> Publisher:
         """A publisher on ``key``. ``reliable`` blocks instead of dropping under congestion
         (the default DROP silently loses most of a fast burst; telemetry may pass False)."""
-        pub = self.session.declare_publisher(
-            key, encoding=MSGPACK, express=express, priority=priority,
-            congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP)
+        pub = self._transport.publisher(key, reliable=reliable, express=express)
         self._declared.append(pub)
         return Publisher(pub, key)
 
-    def queryable(self, key: str, handler: Callable[[zenoh.Query], Message]) -> None:
-        """Answer queries on ``key`` on the work thread with ``handler``'s message.
+    def queryable(self, key: str, handler: Callable[[Request], Message]) -> None:
+        """Answer queries on ``key`` with ``handler(request)``'s message, on the work loop.
 
-        A :class:`QueryError` becomes an error reply (``ErrorReply``), counted as rejected.
+        ``request.key`` is the key asked for, ``request.parameters`` the selector's
+        parameters. A :class:`QueryError` becomes an error reply (``ErrorReply``), counted
+        as rejected.
         """
 
-        def answer(query: zenoh.Query) -> None:
+        def answer(query: Query) -> None:
+            request = query.request
             try:
-                reply = handler(query)
-                query.reply(key, encode(reply), encoding=MSGPACK)
+                reply = handler(request)
+                query.reply(request.key, encode(reply))
                 self.count("queries")
             except QueryError as exc:
-                self.reject(f"{key}?{query.parameters}", str(exc))
-                query.reply_err(encode(ErrorReply(error=str(exc))), encoding=MSGPACK)
+                where = f"{key}?{';'.join(f'{k}={v}' for k, v in request.parameters.items())}"
+                self.reject(where, str(exc))
+                query.reply_err(encode(ErrorReply(error=str(exc))))
             except Exception as exc:
-                query.reply_err(encode(ErrorReply(error=f"internal error: {exc}")), encoding=MSGPACK)
+                query.reply_err(encode(ErrorReply(error=f"internal error: {exc}")))
                 raise
             finally:
-                # A query is finalized only when dropped; the asker waits until then.
-                query.drop()
+                query.finish()
 
-        self._declared.append(self.session.declare_queryable(
-            key, lambda q: self.call_soon(answer, q)))
+        def on_query(query: Query) -> None:
+            if self._transport.answers_inline:
+                self._guard(answer, query)
+            else:
+                self.call_soon(answer, query)
+
+        self._declared.append(self._transport.queryable(key, on_query))
 
     def query(self, selector: str, schema: type[M], timeout: float = 2.0) -> list[M]:
         """Ask the queryables on ``selector``; their replies decoded as ``schema``. Error
         replies are skipped; malformed ones are rejected (counted under ``selector``)."""
         out = []
-        for reply in self.session.get(selector, timeout=timeout):
-            if reply.ok is None:
+        for reply in self._transport.get(selector, timeout):
+            if not reply.ok:
                 continue
             try:
-                out.append(decode(schema, reply.ok.payload.to_bytes()))
+                out.append(decode(schema, reply.payload))
             except MessageError as exc:
                 self.reject(selector, str(exc))
         return out
+
+    def recording(self, process: str):
+        """This process's Rerun recording stream per the run's sink (None when off)."""
+        from mdb.trace import open_recording
+
+        return open_recording(process, self.context)
 
     # --- counters and status ------------------------------------------------------------
 
@@ -308,7 +357,7 @@ class Runtime:
             self._last_error = text
 
     def _tick(self) -> None:
-        now = time.monotonic()
+        now = self.clock.monotonic()
         with self._lock:
             self._history.append((now, dict(self._counters)))
         while self._history and now - self._history[0][0] > RATE_WINDOW_S:
@@ -324,18 +373,22 @@ class Runtime:
             oldest = self._history[0] if self._history else None
         rates: dict[str, float] = {}
         if oldest is not None:
-            dt = time.monotonic() - oldest[0]
+            dt = self.clock.monotonic() - oldest[0]
             if dt > 0.5:
                 rates = {k: (v - oldest[1].get(k, 0)) / dt for k, v in counters.items()}
         return Status(
             service=self.service, instance=self.instance, robot=self.robot,
             host=socket.gethostname(), pid=os.getpid(), started=self.started,
-            uptime_s=time.time() - self.started, counters=counters, rates=rates,
+            uptime_s=self.clock.time() - self.started, counters=counters, rates=rates,
             rejected=rejected, last_error=last_error, extra=extra)
 
-    def _on_status_query(self, query: zenoh.Query) -> None:
+    def _on_status_query(self, query: Query) -> None:
         try:
-            query.reply(keys.status(self.robot, self.service, self.instance),
-                        encode(self.status()), encoding=MSGPACK)
+            query.reply(keys.status(self.robot, self.service, self.instance), encode(self.status()))
         finally:
-            query.drop()
+            query.finish()
+
+
+def run_path(rt: Runtime, configured: str, name: str, fallback: str) -> Path:
+    """A service's file: as configured, else ``name`` in the run directory, else ``fallback``."""
+    return Path(configured) if configured else rt.context.path(name, fallback)

@@ -20,6 +20,7 @@ from typing import Any, Callable
 from mdb import config as cfg
 from mdb.bus import BusError, BusOptions, add_bus_arguments
 from mdb.logs import setup_logging
+from mdb.run_context import RunContext, add_run_arguments
 from mdb.runtime import Runtime
 
 log = logging.getLogger("mdb.service")
@@ -71,7 +72,8 @@ def build_parser(spec: ServiceSpec, prog: str | None = None) -> argparse.Argumen
     parser.add_argument("--nice", type=int, default=None,
                         help=f"CPU niceness increment (default {spec.nice})")
     add_bus_arguments(parser)
-    cfg.add_arguments(parser.add_argument_group(f"{spec.name} settings"), spec.config)
+    add_run_arguments(parser)
+    cfg.add_arguments(parser.add_argument_group(f"{spec.name} settings"), spec.config, skip=("seed",))
     return parser
 
 
@@ -80,23 +82,45 @@ def _section(path: str, name: str) -> str | None:
     return name if isinstance(data.get(name), dict) else None
 
 
+@dataclass(frozen=True)
+class Invocation:
+    """A service's command line, parsed: its configuration, bus, run and instance."""
+
+    conf: Any
+    bus: BusOptions
+    run: RunContext
+    instance: str | None
+    log_level: str | None
+    nice: int
+
+
+def parse(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = None,
+          env: dict[str, str] | None = None) -> Invocation:
+    """``mdb run SPEC argv`` as values; raises ``ConfigError``/``ValueError`` on bad input."""
+    env = os.environ if env is None else env
+    ns = build_parser(spec, prog).parse_args(argv)
+    if ns.config:
+        ns.config = cfg.resolve_path(ns.config)
+    conf = cfg.from_args(ns, spec.config, ns.config, _section(ns.config, spec.name) if ns.config else None)
+    return Invocation(conf=conf, bus=BusOptions.from_env(env=env).with_args(ns),
+                      run=RunContext.from_env(env).with_args(ns),
+                      instance=ns.instance or env.get("MDB_INSTANCE"), log_level=ns.log_level,
+                      nice=spec.nice if ns.nice is None else ns.nice)
+
+
 def run(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = None) -> int:
     """Parse flags, build the configuration, run the service until stopped; exit code."""
-    ns = build_parser(spec, prog).parse_args(argv)
     try:
-        conf = cfg.from_args(ns, spec.config, ns.config,
-                             _section(ns.config, spec.name) if ns.config else None)
-        bus = BusOptions.from_env().with_args(ns)
+        inv = parse(spec, argv, prog)
     except (cfg.ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    instance = ns.instance or os.environ.get("MDB_INSTANCE")
-    setup_logging(f"{spec.name}/{instance or os.getpid()}", ns.log_level)
-    niceness = spec.nice if ns.nice is None else ns.nice
-    if niceness:
-        os.nice(niceness)
+    setup_logging(f"{spec.name}/{inv.instance or os.getpid()}", inv.log_level)
+    if inv.nice:
+        os.nice(inv.nice)
+    conf = inv.conf
     try:
-        with Runtime(spec.name, bus, instance) as rt:
+        with Runtime(spec.name, inv.bus, inv.instance, run=inv.run) as rt:
             state = spec.setup(rt, conf)
             try:
                 rt.run()

@@ -1,10 +1,11 @@
 """Live traces to Rerun: every process of a run logs into one recording.
 
-The launcher gives each process the run's recording id (``MDB_RUN_ID``) and where to send
-traces (``MDB_RERUN``): ``off`` (the default), ``file:DIR`` (each process writes
+Each process learns the run's recording id and where traces go from its
+:class:`~mdb.run_context.RunContext` (the launcher sets them; a worker started by hand
+takes ``--run-id`` and ``--rerun``): ``off`` (the default), ``file:DIR`` (each process writes
 ``DIR/<process>.rrd``; ``mdb view`` merges them) or ``grpc:URL`` (stream to a running
-viewer: ``grpc:`` for the default ``rerun+http://127.0.0.1:9876/proxy``, or ``grpc:URL``). Each process logs under its own entity
-prefix, so the merged recording keeps them apart.
+viewer: ``grpc:`` for the default ``rerun+http://127.0.0.1:9876/proxy``). Each process logs
+under its own entity prefix, so the merged recording keeps them apart.
 
 Logging happens on a background thread fed by a bounded queue: tracing never slows the
 reactive path, and under overload it drops trace items (counted), never perceptions.
@@ -13,7 +14,6 @@ reactive path, and under overload it drops trace items (counted), never percepti
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import uuid
@@ -22,21 +22,19 @@ from typing import Callable
 
 import rerun as rr
 
+from mdb.run_context import RunContext
+
 log = logging.getLogger("mdb.trace")
 
 APP_ID = "mdb"
 
 
-def run_id() -> str:
-    return os.environ.get("MDB_RUN_ID") or uuid.uuid4().hex[:12]
-
-
-def open_recording(process: str, spec: str | None = None) -> rr.RecordingStream | None:
-    """A recording stream for ``process`` per ``MDB_RERUN`` (None when tracing is off)."""
-    spec = spec if spec is not None else os.environ.get("MDB_RERUN", "off")
+def open_recording(process: str, run: RunContext) -> rr.RecordingStream | None:
+    """A recording stream for ``process`` per the run's sink (None when tracing is off)."""
+    spec = run.rerun
     if spec in ("", "off"):
         return None
-    rec = rr.RecordingStream(APP_ID, recording_id=run_id())
+    rec = rr.RecordingStream(APP_ID, recording_id=run.run_id or uuid.uuid4().hex[:12])
     if spec.startswith("file:"):
         directory = Path(spec[5:])
         directory.mkdir(parents=True, exist_ok=True)
@@ -48,7 +46,7 @@ def open_recording(process: str, spec: str | None = None) -> rr.RecordingStream 
         else:
             rec.connect_grpc()  # the viewer's default address
     else:
-        raise ValueError(f"MDB_RERUN: expected off, file:DIR or grpc:URL, got {spec!r}")
+        raise ValueError(f"rerun: expected off, file:DIR or grpc:URL, got {spec!r}")
     return rec
 
 

@@ -26,8 +26,11 @@ import msgpack
 import msgspec
 
 from mdb import config as cfg
+from mdb.digest import Digest
 from mdb.logs import setup_logging
+from mdb.run_context import RunContext, add_run_arguments
 from mdb.trace import open_recording
+from sim.reference import oracle_catches
 from sim.world import World, WorldConfig
 
 log = logging.getLogger("mdb.sim")
@@ -40,10 +43,13 @@ class RobotConfig(cfg.Config):
     robot: str = "aibo"
     token: str = ""
     iterations: int = 0              # 0: run until stopped
-    seed: int = 0
+    seed: int | None = None          # the world's seed; None: the run seed
     connect_timeout_s: float = 30.0  # give up when no gateway answers for this long
     summary: str = ""                # write the ground-truth summary (JSON) here
     period_s: float = 0.0            # the robot's own period: at least this long per iteration (wall time)
+    # After the run, the same seeded world driven by an oracle (steering with the true
+    # bearing): its catches go into the summary, to compare the learner's with.
+    oracle_reference: bool = False
     world: WorldConfig = WorldConfig()
 
 
@@ -58,9 +64,10 @@ class Stopped(Exception):
 class Connection:
     """Length-prefixed MessagePack frames on a TCP socket (plain msgpack, as any robot)."""
 
-    def __init__(self, host: str, port: int, timeout: float = 30.0) -> None:
+    def __init__(self, host: str, port: int, timeout: float | None = 30.0) -> None:
         self.sock = socket.create_connection((host, port), timeout=5.0)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)  # a dead gateway still shows
         self.sock.settimeout(timeout)
 
     def send(self, message: dict[str, Any]) -> None:
@@ -89,14 +96,23 @@ class Connection:
 
 
 class SimRobot:
-    def __init__(self, config: RobotConfig, stop: threading.Event | None = None) -> None:
+    """In a lockstep run the robot waits for each action as long as the gateway takes,
+    with no period of its own; free-running it keeps its period and gives up on a silent
+    gateway after ``connect_timeout_s``."""
+
+    def __init__(self, config: RobotConfig, stop: threading.Event | None = None,
+                 run: RunContext | None = None) -> None:
         self.config = config
+        self.run_context = run or RunContext()
+        self.seed = self.run_context.seed if config.seed is None else config.seed
+        self.lockstep = self.run_context.lockstep
         self.world = World(config.world)
         self.stop = stop or threading.Event()
-        self.rec = open_recording(f"sim-{config.robot}")
+        self.rec = open_recording(f"sim-{config.robot}", self.run_context)
         self.conn: Connection | None = None
         self.reconnects = 0
         self.sources: dict[str, int] = {}
+        self.actions = Digest()
 
     def _connect(self) -> Connection:
         c = self.config
@@ -104,7 +120,7 @@ class SimRobot:
         delay = 0.1
         while not self.stop.is_set():
             try:
-                conn = Connection(c.host, c.port)
+                conn = Connection(c.host, c.port, timeout=None if self.lockstep else 30.0)
                 conn.send({"type": "hello", "robot": c.robot, "protocol": PROTOCOL, "token": c.token})
                 welcome = conn.receive()
                 if welcome.get("type") != "welcome":
@@ -137,7 +153,7 @@ class SimRobot:
 
     def run(self) -> dict[str, Any]:
         c = self.config
-        frame = self.world.reset(c.seed)
+        frame = self.world.reset(self.seed)
         started = time.perf_counter()
         try:
             while not self.stop.is_set() and (c.iterations <= 0 or self.world.seq < c.iterations):
@@ -147,9 +163,11 @@ class SimRobot:
                     break
                 source = reply.get("source", "?")
                 self.sources[source] = self.sources.get(source, 0) + 1
-                frame = self.world.step(reply.get("actuators", {}))
+                actuators = reply.get("actuators", {})
+                self.actions.add([frame["seq"], {k: float(v) for k, v in sorted(actuators.items())}, source])
+                frame = self.world.step(actuators)
                 self._trace()
-                if c.period_s > 0:  # a real robot iterates at its own pace, not as fast as it can
+                if c.period_s > 0 and not self.lockstep:  # a real robot iterates at its own pace
                     next_at = getattr(self, "_next_at", time.monotonic()) + c.period_s
                     self.stop.wait(max(0.0, next_at - time.monotonic()))
                     self._next_at = max(next_at, time.monotonic() - c.period_s)
@@ -161,13 +179,17 @@ class SimRobot:
         finally:
             if self.conn is not None:
                 self.conn.close()
-        return self.summary(time.perf_counter() - started)
+        summary = self.summary(time.perf_counter() - started)
+        if c.oracle_reference and summary["iterations"]:
+            log.info("driving the same seeded world with the oracle, for comparison")
+            summary["oracle_catches"] = oracle_catches(c.world, self.seed, summary["iterations"])
+        return summary
 
     def summary(self, wall_s: float) -> dict[str, Any]:
         w = self.world
         events = w.events
         return {
-            "robot": self.config.robot, "seed": self.config.seed, "iterations": w.seq,
+            "robot": self.config.robot, "seed": self.seed, "timing": self.run_context.timing, "iterations": w.seq,
             "sim_time_s": round(w.time, 3), "wall_time_s": round(wall_s, 3),
             "iterations_per_s": round(w.seq / wall_s, 2) if wall_s > 0 else 0.0,
             "catches": w.truth.catches,
@@ -175,7 +197,8 @@ class SimRobot:
             "robot_moved": sum(e["event"] == "robot_moved" for e in events),
             "battery": round(w.battery, 4), "upright": w.truth.upright,
             "action_sources": self.sources, "reconnects": self.reconnects,
-            "events": events,
+            "catch_iterations": [e["iteration"] for e in events if e["event"] == "catch"],
+            "actions": self.actions.summary(), "events": events,
         }
 
     def _trace(self) -> None:
@@ -211,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", metavar="FILE", help="TOML file; its [sim] table (or the whole file)")
     parser.add_argument("--gui", action="store_true", help="show the PyBullet window")
     parser.add_argument("--log-level", default=None)
-    cfg.add_arguments(parser, RobotConfig)
+    add_run_arguments(parser)
+    cfg.add_arguments(parser, RobotConfig, skip=("seed",))
     return parser
 
 
@@ -221,17 +245,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         section = None
         if ns.config:
+            ns.config = cfg.resolve_path(ns.config)
             section = "sim" if isinstance(cfg.read_toml(ns.config).get("sim"), dict) else None
         conf = cfg.from_args(ns, RobotConfig, ns.config, section)
         if ns.gui:
             conf = msgspec.structs.replace(conf, world=msgspec.structs.replace(conf.world, gui=True))
-    except cfg.ConfigError as exc:
+        run = RunContext.from_env().with_args(ns)
+    except (cfg.ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):  # before the world is built: that takes a while
         signal.signal(sig, lambda *_: stop.set())
-    robot = SimRobot(conf, stop)
+    robot = SimRobot(conf, stop, run)
     try:
         summary = robot.run()
     except (ConnectionError, GatewayError) as exc:
@@ -242,8 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     log.info("done: %d iterations, %d catches, %.1f it/s", summary["iterations"], summary["catches"],
              summary["iterations_per_s"])
     path = conf.summary
-    if not path and os.environ.get("MDB_RUN_DIR"):  # started by the launcher
-        path = str(Path(os.environ["MDB_RUN_DIR"]) / f"{os.environ.get('MDB_INSTANCE', 'robot')}-summary.json")
+    if not path and run.run_dir is not None:  # started by the launcher
+        path = str(run.run_dir / f"{os.environ.get('MDB_INSTANCE', 'robot')}-summary.json")
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(summary, indent=2))

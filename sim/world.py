@@ -110,8 +110,13 @@ class World:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def reset(self, seed: int | None = None) -> dict[str, Any]:
-        """Rebuild the world; return the first sensor frame."""
+    def reset(self, seed: int | None = None,
+              placement: tuple[float, float] | None = None) -> dict[str, Any]:
+        """Rebuild the world; return the first sensor frame.
+
+        ``placement`` = (distance m, bearing rad, positive to the left) puts the first ball
+        there, relative to the robot at the arena's centre, instead of the teacher's choice
+        (the evaluation episodes of the competence metric)."""
         seed = self.config.seed if seed is None else seed
         self._rng = np.random.default_rng(seed)
         self.teacher.reset(np.random.default_rng([seed, 1]))
@@ -138,7 +143,10 @@ class World:
         self.truth = Truth(dock_xy=tuple(self.config.dock_xy))
         self._drive(0.0, 0.0, PHYSICS_HZ // 2)  # settle on the floor
         self.time = 0.0
-        self._place_ball(reason="start")
+        if placement is None:
+            self._place_ball(reason="start")
+        else:
+            self._put_ball(*placement)
         self._update_truth()
         return self._frame(bump=False)
 
@@ -271,6 +279,15 @@ class World:
                                           physicsClientId=c)
         p.resetBaseVelocity(self.ball, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         self._event("ball_placed", iteration=self.seq, reason=reason, at=(bx, by))
+
+    def _put_ball(self, distance: float, bearing: float) -> None:
+        x, y, yaw = self._robot_pose()
+        eye, _, _ = self.camera_pose()
+        bx, by = eye[0] + distance * math.cos(yaw + bearing), eye[1] + distance * math.sin(yaw + bearing)
+        p.resetBasePositionAndOrientation(self.ball, (bx, by, self.config.ball_radius), (0, 0, 0, 1),
+                                          physicsClientId=self.client)
+        self.teacher.unseen, self.teacher.age = 0, 0
+        self._event("ball_placed", iteration=self.seq, reason="placement", at=(bx, by))
 
     def _event(self, kind: str, **data: Any) -> None:
         self.events.append({"event": kind, "time": round(self.time, 4), **data})

@@ -19,15 +19,15 @@ pytestmark = pytest.mark.integration
 R = "aibo"
 GARBAGE_KEYS = {
     "perception": keys.perception(R), "action": keys.action(R), "command": keys.command(R),
-    "behavior": keys.behavior_current(R), "satisfaction": keys.satisfaction(R), "motivation": keys.motivation(R),
+    "behavior": keys.behavior_current(R), "satisfaction": keys.satisfaction(R),
     "version": keys.stm_version(R, "w_ball_angle"), "best": keys.model_best(R, "w_ball_angle", "x"),
     "migrants": keys.model_migrants(R, "w_ball_angle", "x"), "store": keys.ltm_store(R, "w_ball_angle"),
 }
 SUBSCRIBED = {  # service -> the keys above it listens on
     "robot_gateway": ["command", "behavior"],
-    "memory": ["perception", "action", "satisfaction", "motivation", "best", "store"],
-    "evolver": ["version", "migrants", "motivation"],
-    "dms": ["perception", "action"],
+    "memory": ["perception", "action", "satisfaction", "best", "store"],
+    "evolver": ["version", "migrants"],
+    "dms": ["perception"],
     "behavior": ["best", "version", "perception"],
 }
 
@@ -46,8 +46,8 @@ def test_garbage_on_every_subscribed_key_is_rejected_per_key_and_services_go_on(
     try:
         for name in SUBSCRIBED:
             watch.wait_join(name)
-        pubs = {k: publisher(session, key)
-                for k, key in GARBAGE_KEYS.items()}
+        listened = {k for ks in SUBSCRIBED.values() for k in ks}
+        pubs = {k: publisher(session, key) for k, key in GARBAGE_KEYS.items() if k in listened}
         for k, pub in pubs.items():
             pub.put(b"\xc1 not msgpack")
             pub.put(msgpack.packb({"seq": "NaN", "value": float("nan")}))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mdb.messages import Action, Perception
+from mdb.messages import Perception
 from services.dms.core import Dms, DmsConfig, satisfaction
 from services.dms.store import QStore
 
@@ -18,14 +18,13 @@ def perception(seq, battery=0.9, ball=(1.0, 0.2), dock=None):
 
 def test_satisfaction_is_highest_near_and_in_front_of_the_target():
     c = DmsConfig()
-    near = satisfaction("play", perception(0, ball=(0.3, 0.0)), None, c)
-    far = satisfaction("play", perception(0, ball=(2.5, 0.0)), None, c)
-    side = satisfaction("play", perception(0, ball=(0.3, 1.2)), None, c)
+    near = satisfaction("play", perception(0, ball=(0.3, 0.0)), c)
+    far = satisfaction("play", perception(0, ball=(2.5, 0.0)), c)
+    side = satisfaction("play", perception(0, ball=(0.3, 1.2)), c)
     assert near > far and near > side and 0.0 <= far <= 1.0
-    assert satisfaction("play", perception(0, ball=None), None, c) == 0.0
-    assert satisfaction("energy", perception(0, dock=(0.4, 0.0)), None, c) > 0.8
-    turning = Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.25})
-    assert satisfaction("rest", perception(0, ball=None), turning, c) == 1.0
+    assert satisfaction("play", perception(0, ball=None), c) == 0.0
+    assert satisfaction("energy", perception(0, dock=(0.4, 0.0)), c) > 0.8
+    assert satisfaction("rest", perception(0, ball=None), c) == 1.0   # rest is satisfied whatever is seen
 
 
 def test_low_battery_makes_energy_dominant_and_interrupts_the_active_skill():

@@ -39,7 +39,7 @@ def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router
         assert mots.items[-1].drives["energy"] == pytest.approx(0.78, abs=1e-6)
         assert set(mots.items[-1].q_values) == {"ball", "dock"}
         st = wait_status(session, "aibo", "dms", lambda st: st.counters.get("rejected", 0) >= 1)
-        assert "missing sensor 'battery'" in st.last_error
+        assert "missing sensors ['battery']" in st.last_error
         updates = st.extra["q_updates"]
         assert updates > 0
         assert terminate(proc) == 0

@@ -7,6 +7,7 @@ from __future__ import annotations
 import signal
 import threading
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -31,7 +32,7 @@ capacity = 80
 EVOLVER_TOML = """
 [evolver]
 model = "w_ball_angle"
-timing = "free"
+pace = "continuous"
 checkpoint_dir = "{ckpt}"
 checkpoint_every = 20
 [evolver.island]
@@ -145,12 +146,15 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
     import msgpack
 
     from mdb.genome import Genome
-    from mdb.messages import LtmEntry, LtmReply, Matrix, Motivation, StmSnapshot
+    from mdb.messages import LtmEntry, LtmReply, Matrix, StmSnapshot
 
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, (40, 3)).astype(np.float32)
-    good = StmSnapshot(model="w_x", version=1, inputs=Matrix.of(x), targets=Matrix.of(0.5 * x[:, :1]))
-    bad = StmSnapshot(model="w_x", version=2, inputs=Matrix.of(x[:, :2]), targets=Matrix.of(0.5 * x[:, :1]))
+    good = StmSnapshot(model="w_x", version=1, inputs=Matrix.of(x), targets=Matrix.of(0.5 * x[:, :1]),
+                       motivation="play")
+    # The same samples under another motivation: a change of context asks the LTM for seeds.
+    recontext = msgspec.structs.replace(good, version=2, motivation="energy")
+    bad = StmSnapshot(model="w_x", version=3, inputs=Matrix.of(x[:, :2]), targets=Matrix.of(0.5 * x[:, :1]))
     wrong = Genome.random([3, 4, 1], rng)
     current = {"snap": good}
 
@@ -166,7 +170,7 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
     q1 = session.declare_queryable(keys.stm("aibo", "w_x"), on_stm)
     q2 = session.declare_queryable(keys.ltm("aibo", "w_x"), on_ltm)
     conf = tmp_path / "e.toml"
-    conf.write_text(f'[evolver]\nmodel = "w_x"\ntiming = "free"\ncheckpoint_dir = "{tmp_path}"\n')
+    conf.write_text(f'[evolver]\nmodel = "w_x"\npace = "continuous"\ncheckpoint_dir = "{tmp_path}"\n')
     watch = AliveWatch(session, keys.alive("aibo"))
     proc = spawn(["run", "evolver", "--config", str(conf), "--instance", "e"], router)
     try:
@@ -174,17 +178,18 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 10  # deliberative: nice 10
         wait_status(session, "aibo", "evolver", lambda st: st.counters.get("bests", 0) > 0)
         pub = lambda k: publisher(session, k)  # noqa: E731
+        versions = pub(keys.stm_version("aibo", "w_x"))
+        current["snap"] = recontext
+        versions.put(encode(StmVersion(model="w_x", version=2, size=40, motivation="energy")))
+        wait_status(session, "aibo", "evolver", lambda st: st.counters.get("rejected", 0) >= 1)  # the LTM's misfit
         current["snap"] = bad
-        pub(keys.stm_version("aibo", "w_x")).put(encode(StmVersion(model="w_x", version=2, size=40)))
+        versions.put(encode(StmVersion(model="w_x", version=3, size=40)))
         mig = pub(keys.model_migrants("aibo", "w_x", "intruder"))
         mig.put(encode(Migrants(model="w_x", worker="intruder", generation=1, genomes=[wrong], fitness=[0.1])))
         raw = msgpack.unpackb(encode(Migrants(model="w_x", worker="intruder", generation=1,
                                               genomes=[Genome.random([3, 8, 1], rng)], fitness=[0.1])))
         raw["genomes"][0]["weights"] = np.full(41, np.nan, "<f4").tobytes()
         mig.put(msgpack.packb(raw))
-        motivation = pub(keys.motivation("aibo"))
-        for m in ("play", "energy"):  # a change of motivation asks the LTM for seeds
-            motivation.put(encode(Motivation(stamp=0.0, motivation=m, skill="x", drives={}, wellbeing=0.5)))
         st = wait_status(session, "aibo", "evolver", lambda st: st.counters.get("rejected", 0) >= 4)
         assert st.rejected[keys.stm("aibo", "w_x")] == 1
         assert st.rejected[keys.model_migrants("aibo", "w_x", "intruder")] == 2

@@ -53,8 +53,8 @@ def test_migrants_replace_the_worst_and_foreign_architectures_are_told_apart():
     worst_before = isl.state.fitness.max()
     assert isl.replace_worst([perfect]) == 1
     assert isl.state.fitness.max() <= worst_before
-    assert "differs" in isl.fits(Genome.random([3, 4, 1], np.random.default_rng(0)))
-    assert isl.fits(perfect) is None
+    assert "differs" in isl.incompatibility(Genome.random([3, 4, 1], np.random.default_rng(0)))
+    assert isl.incompatibility(perfect) is None
 
 
 def test_seeding_injects_ltm_models_and_random_immigrants():

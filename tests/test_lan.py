@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from services.lockstep import reference_catches
+from tests.helpers.baselines import catches as reference_catches
 from tests.helpers.baselines import iterations_per_catch
 from tests.helpers.bus import REPO, child_env
 

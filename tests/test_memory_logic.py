@@ -121,12 +121,12 @@ def test_memory_turns_parts_into_normalized_samples(tmp_path):
     m = _memory(tmp_path)
     m.add_perception(_perception(0, d=1.2, a=0.2))
     m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.25, "linear_speed": 0.1}))
-    changed = m.add_perception(_perception(1, d=1.1, a=0.1))
+    changed = m.add_perception(_perception(1, d=1.1, a=0.1)).changed
     assert changed == {"w_ball_distance", "w_ball_angle"}
     snap = m.snapshot("w_ball_distance")
     np.testing.assert_allclose(snap.inputs.array()[0], [2 * 1.2 / 6 - 1, 0.2 / np.pi, 1.0], rtol=1e-6)
     np.testing.assert_allclose(snap.targets.array()[0], [2 * 1.1 / 6 - 1], rtol=1e-6)
-    assert m.add_satisfaction(Satisfaction(seq=1, value=0.8, motivation="play")) == {"s_satisfaction"}
+    assert m.add_satisfaction(Satisfaction(seq=1, value=0.8, motivation="play")).changed == {"s_satisfaction"}
     s = m.snapshot("s_satisfaction")
     np.testing.assert_allclose(s.inputs.array()[0], [2 * 1.1 / 6 - 1, 0.1 / np.pi], rtol=1e-6)
     np.testing.assert_allclose(s.targets.array()[0], [0.6], rtol=1e-6)
@@ -136,7 +136,7 @@ def test_invisible_targets_give_no_world_sample(tmp_path):
     m = _memory(tmp_path)
     m.add_perception(_perception(0, visible=False))
     m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
-    assert m.add_perception(_perception(1)) == set()
+    assert m.add_perception(_perception(1)).changed == set()
     assert m.counters["invalid.w_ball_distance"] == 1
 
 
@@ -174,6 +174,6 @@ def test_a_jump_no_action_could_make_stays_out_of_the_world_models(tmp_path):
     m = Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
     m.add_perception(_perception(0, d=0.3))
     m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
-    changed = m.add_perception(_perception(1, d=1.4))   # the teacher re-placed the ball
+    changed = m.add_perception(_perception(1, d=1.4)).changed   # the teacher re-placed the ball
     assert "w_ball_distance" not in changed and m.counters["implausible.w_ball_distance"] == 1
     assert "w_ball_angle" in changed                     # the angle's own change was plausible

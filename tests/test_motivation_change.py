@@ -1,31 +1,34 @@
-"""A motivation change mid-run (seed 000, IV): only the satisfaction model fails and
-re-adapts; the world models, which do not depend on what the robot wants, stay good.
-Real components composed in lockstep in one process (services/lockstep.py)."""
+"""A motivation change mid-run (the MDB paper, section IV): only the satisfaction model
+fails and re-adapts; the world models, which do not depend on what the robot wants, stay
+good. The full experiment's own services in lockstep in one process (mdb.lab), with the
+DMS's motivation scripted: play, then energy from iteration 81 on."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from mdb.division import DivisionConfig
-from services.lockstep import Lockstep, LockstepConfig
+from mdb.lab import InProcessRun, replace_config
+from services.dms.core import ScheduleEntry
 
-FULL = DivisionConfig(action_inputs=["angular_speed"], internal=False, satisfaction_gating=False,
-                      max_change={"ball_distance": 0.3, "dock_distance": 0.3},
-                      satisfaction_inputs=["ball_distance", "ball_angle", "ball_visible",
-                                           "dock_distance", "dock_angle", "dock_visible"])
+CHANGE_AT = 81
+
+
+def schedule(name, conf):
+    if name == "dms":
+        return replace_config(conf, motivation_schedule=[ScheduleEntry(at=0, motivation="play"),
+                                                         ScheduleEntry(at=CHANGE_AT, motivation="energy")])
+    return conf
 
 
 def test_satisfaction_error_jumps_and_recovers_while_world_models_stay_low():
-    run = Lockstep(LockstepConfig(seed=2, division=FULL), motivation="play")
-    try:
-        before = [run.step() for _ in range(80)]
-        run.set_motivation("energy")     # the DMS's dominant motivation changes: recharge
-        after = [run.step() for _ in range(80)]
-    finally:
-        run.close()
+    with InProcessRun("deploy/full.toml", seed=2, edit=schedule) as run:
+        records = run.run(160)
+    before = [r for r in records if r.seq < CHANGE_AT]
+    after = [r for r in records if r.seq >= CHANGE_AT]
+    assert {r.motivation for r in before[5:]} == {"play"} and {r.motivation for r in after[2:]} == {"energy"}
 
-    def series(records, model):
-        return np.array([r.fitness[model] for r in records if model in r.fitness])
+    def series(rs, model):
+        return np.array([r.fitness[model] for r in rs if model in r.fitness])
 
     s_before, s_after = series(before, "s_satisfaction")[-10:], series(after, "s_satisfaction")
     jump, settled = s_after[:8].max(), s_after[-10:].mean()

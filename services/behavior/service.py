@@ -1,22 +1,38 @@
 """The behaviour process: the current models, action selection by imagination, and (when
-configured) behaviour evolution shipped to the gateway's reactive executor."""
+configured) behaviour evolution shipped to the gateway's reactive executor.
+
+Free-running, it answers each perception at once with the models it holds. In a lockstep
+run it answers a perception only once the barrier of :mod:`services.behavior.barrier`
+holds for it, and reports what it still waits for (status ``waiting_for``, and a warning
+every ``stall_report_s``).
+
+Model updates (each evolver's latest best, each model's newest STM snapshot) are buffered
+as they arrive and applied between two decisions, in a fixed order (model, then worker),
+so a decision never sees half an update and the same messages give the same models.
+"""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import rerun as rr
 
 from mdb import keys
 from mdb.config import Config, check_choice, check_range, resolve_path
+from mdb.digest import Digest
 from mdb.division import DivisionConfig, divide
-from mdb.messages import BehaviorCurrent, Command, ModelBest, Perception, StmSnapshot, StmVersion
+from mdb.genome import forward
+from mdb.messages import BehaviorCurrent, Command, ModelBest, Perception, StmIngested, StmSnapshot, StmVersion
 from mdb.robot_config import load_robot
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
-from mdb.trace import Tracer, open_recording
+from mdb.trace import Tracer
+from services.behavior.barrier import LockstepBarrier
 from services.behavior.controllers import ControllerConfig, ControllerEvolver
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
+from services.behavior.selection import ActionSelection, ExplorationConfig
 
 NAME = "behavior"
 
@@ -32,13 +48,19 @@ class BehaviorConfig(Config):
     epsilon_end: float = 0.05
     controller: ControllerConfig = ControllerConfig()
     evolve_every_s: float = 0.5
-    seed: int = 0
     query_timeout_s: float = 2.0
+    stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
 
     def __post_init__(self) -> None:
         check_choice("selection", self.selection, ["direct", "evolved"])
         check_range("candidates", self.candidates, 2, 1001)
         check_range("explore_iterations", self.explore_iterations, 0)
+        check_range("stall_report_s", self.stall_report_s, 0.01)
+
+    @property
+    def exploration(self) -> ExplorationConfig:
+        return ExplorationConfig(explore_iterations=self.explore_iterations, epsilon_start=self.epsilon_start,
+                                 epsilon_end=self.epsilon_end)
 
 
 class Behavior:
@@ -49,22 +71,32 @@ class Behavior:
         if conf.actuator not in robot.actuator_ranges():
             raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
         lo, hi = robot.actuator_ranges()[conf.actuator]
-        self.actions = np.linspace(lo, hi, conf.candidates)
-        self.defaults = robot.actuator_defaults()
         self.required = set(robot.perception_ranges())
         self.models = CurrentModels({m: s.n_inputs for m, s in self.division.models.items()})
-        self.imagination = Imagination(self.division, self.models, conf.actuator)
-        self.rng = np.random.default_rng(conf.seed)
-        self.decisions = 0
-        self.tracer = Tracer(open_recording(f"{NAME}-{rt.instance}"))
+        others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
+        self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator),
+                                         np.linspace(lo, hi, conf.candidates), others, conf.exploration,
+                                         np.random.default_rng(rt.context.seed_for(NAME, rt.instance)))
+        self.lockstep = rt.context.lockstep
+        self.barrier = LockstepBarrier(sorted(self.division.models))
+        self.pending_bests: dict[str, dict[str, ModelBest]] = {m: {} for m in self.division.models}
+        self.snapshots: dict[str, StmSnapshot] = {}
+        self.waiting: Perception | None = None
+        self.waiting_since = 0.0
+        self.digest = Digest()
+        self.tracer = Tracer(rt.recording(f"{NAME}-{rt.instance}"))
         r = rt.robot
         self.command_pub = rt.publisher(keys.command(r), express=True)
         rt.subscribe(keys.model_best(r, "*", "*"), ModelBest, self._on_best)
         rt.subscribe(keys.stm_version(r, "*"), StmVersion, self._on_version)
+        if self.lockstep:
+            rt.subscribe(keys.stm_ingested(r), StmIngested, self._on_ingested)
+            rt.subscribe_liveliness(keys.island(r, "*"), self._island_joined, self._island_left)
+            rt.every(conf.stall_report_s, self._report_stall)
         if conf.selection == "direct":
             rt.subscribe(keys.perception(r), Perception, self._on_perception)
         else:
-            self._setup_evolution(robot)
+            self._setup_evolution()
         for model in self.division.models:  # the memory may already hold data
             rt.call_soon(self._fetch, model)
 
@@ -74,14 +106,21 @@ class Behavior:
         if best.model not in self.models.slots:
             return  # another division's model (e.g. an experiment with more targets)
         try:
-            if self.models.offer(best.model, best.genome):
-                self.rt.count("model_swaps")
+            self.models.check(best.model, best.genome)
         except ValueError as exc:
             self.rt.reject(key, str(exc))
+            return
+        self.pending_bests[best.model][best.worker] = best
+        self.barrier.on_best(best.model, best.worker, best.stm_version)
+        self._try_decide()
 
     def _on_version(self, v: StmVersion, key: str) -> None:
-        if v.model in self.models.slots and v.version != self.models.slots[v.model].version:
+        if v.model in self.models.slots and v.version > self._known_version(v.model):
             self._fetch(v.model)
+
+    def _known_version(self, model: str) -> int:
+        snap = self.snapshots.get(model)
+        return snap.version if snap is not None else self.models.slots[model].version
 
     def _fetch(self, model: str) -> None:
         selector = keys.stm(self.rt.robot, model)
@@ -90,8 +129,22 @@ class Behavior:
                 self.rt.reject(selector, f"StmSnapshot: {snap.inputs.cols} inputs, model {model} has "
                                          f"{self.division.models[model].n_inputs}")
                 continue
-            self.models.new_snapshot(model, snap.version, snap.inputs.array(), snap.targets.array())
-            self._trace_fig3(model, snap.version)
+            if snap.version > self._known_version(model):
+                self.snapshots[model] = snap
+                self.barrier.on_snapshot(model, snap.version)
+        self._try_decide()
+
+    def _apply_updates(self) -> None:
+        """Between two decisions: newest snapshots first, then the bests re-scored on them."""
+        for model in sorted(self.models.slots):
+            snap = self.snapshots.pop(model, None)
+            if snap is not None:
+                self.models.new_snapshot(model, snap.version, snap.inputs.array(), snap.targets.array())
+                self._trace_fig3(model, snap.version)
+            for worker in sorted(self.pending_bests[model]):
+                if self.models.offer(model, self.pending_bests[model][worker].genome):
+                    self.rt.count("model_swaps")
+            self.pending_bests[model].clear()
         self.rt.set_status(models={m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
                                        "swaps": s.swaps} for m, s in self.models.slots.items()})
 
@@ -100,8 +153,6 @@ class Behavior:
         slot = self.models.slots[model]
         if slot.current is None or not self.tracer.enabled:
             return
-        from mdb.genome import forward
-
         idx = np.arange(len(slot.y), dtype=np.float32)
         stm = np.column_stack([idx, slot.y[:, 0]])
         pred = np.column_stack([idx, forward(slot.current, slot.x)[:, 0]])
@@ -113,34 +164,69 @@ class Behavior:
 
         self.tracer.submit(log)
 
-    # --- direct action selection -----------------------------------------------------
+    # --- the lockstep barrier ------------------------------------------------------------
 
-    def _epsilon(self) -> float:
-        c = self.conf
-        if self.decisions >= c.explore_iterations:
-            return c.epsilon_end
-        frac = self.decisions / max(c.explore_iterations, 1)
-        return c.epsilon_start + (c.epsilon_end - c.epsilon_start) * frac
+    def _on_ingested(self, msg: StmIngested, key: str) -> None:
+        self.barrier.on_ingested(msg)
+        for model, version in msg.versions.items():
+            if model in self.models.slots and version > self._known_version(model):
+                self._fetch(model)  # the version announcement may still be on its way
+        self._try_decide()
+
+    def _island_joined(self, key: str) -> None:
+        self.barrier.island_joined(*keys.parse_island(key))
+
+    def _island_left(self, key: str) -> None:
+        self.barrier.island_left(*keys.parse_island(key))
+        self._try_decide()
+
+    def _report_stall(self) -> None:
+        if self.waiting is None:
+            return
+        missing = self.barrier.missing(self.waiting.seq)
+        waited = self.rt.clock.monotonic() - self.waiting_since
+        self.rt.set_status(waiting_for=missing, waiting_seq=self.waiting.seq)
+        if waited >= self.conf.stall_report_s and missing:
+            self.rt.log.warning("lockstep: iteration %d has waited %.0f s for: %s", self.waiting.seq, waited,
+                                "; ".join(missing))
+            for model in self.models.slots:
+                if any(m.startswith(f"memory: snapshot of {model} ") for m in missing):
+                    self._fetch(model)  # a lost reply: ask again
+
+    # --- direct action selection -----------------------------------------------------
 
     def _on_perception(self, p: Perception, key: str) -> None:
         missing = sorted(self.required - set(p.sensors))
         if missing:
             self.rt.reject(key, f"Perception: missing sensors {missing}")
             return  # no command: the gateway's reactive executor acts on its own
-        others = {k: v for k, v in self.defaults.items() if k != self.conf.actuator}
-        imagined = self.imagination.imagine(p, self.actions, others)
-        explore = self.rng.random() < self._epsilon()
-        if imagined is None or explore:
-            value, why = float(self.rng.choice(self.actions)), ("explore" if imagined is not None else "no_model")
-        else:
-            value, why = float(self.actions[imagined.best]), "imagined"
-        self.decisions += 1
+        if not self.lockstep:
+            self._decide(p)
+            return
+        self.waiting, self.waiting_since = p, self.rt.clock.monotonic()
+        self._try_decide()
+
+    def _try_decide(self) -> None:
+        p = self.waiting
+        if p is None or self.barrier.missing(p.seq):
+            return
+        self.waiting = None
+        self.rt.set_status(waiting_for=[], waiting_seq=None)
+        self._decide(p)
+
+    def _decide(self, p: Perception) -> None:
+        self._apply_updates()
+        decision = self.selection.decide(p)
+        value, why = decision.value, decision.why
         self.rt.count(f"decisions.{why}")
-        if self.decisions % 50 == 0:
-            self.rt.log.info("%d decisions: %s", self.decisions,
+        n = self.selection.decisions
+        if n % 50 == 0:
+            self.rt.log.info("%d decisions: %s", n,
                              {k: self.rt.counter(f"decisions.{k}") for k in ("imagined", "explore", "no_model")})
         self.command_pub.put(Command(seq=p.seq, actuators={self.conf.actuator: value}, stamp=p.stamp, by=why))
-        sat = None if imagined is None else imagined.satisfaction.copy()
+        self.digest.add([p.seq, value, why, {m: float(s.score) for m, s in sorted(self.models.slots.items())
+                                             if np.isfinite(s.score)}])
+        sat = None if decision.imagined is None else decision.imagined.satisfaction.copy()
 
         def log(rec: rr.RecordingStream) -> None:
             rec.set_time("iteration", sequence=p.seq)
@@ -154,11 +240,11 @@ class Behavior:
 
     # --- behaviour evolution -----------------------------------------------------------
 
-    def _setup_evolution(self, robot) -> None:
+    def _setup_evolution(self) -> None:
         sat = next(s for s in self.division.models.values() if s.kind == "satisfaction")
         self.controller_inputs = list(sat.inputs)
         self.evolver = ControllerEvolver(self.division, self.models, self.conf.actuator, self.controller_inputs,
-                                         self.conf.controller, self.conf.seed)
+                                         self.conf.controller, self.rt.context.seed_for(NAME, "controllers"))
         self.shipped = None
         self.version = 0
         self.behavior_pub = self.rt.publisher(keys.behavior_current(self.rt.robot))
@@ -175,6 +261,7 @@ class Behavior:
         return None
 
     def _evolve(self) -> None:
+        self._apply_updates()
         starts = self._starts()
         if starts is None or not self.evolver.ready():
             return
@@ -191,8 +278,19 @@ class Behavior:
             self.rt.count("behaviors_shipped")
             self.rt.set_status(behavior_version=self.version, behavior_fitness=fitness)
 
+    # --- the run's record ------------------------------------------------------------
+
+    def summary(self) -> dict:
+        return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in ("imagined", "explore", "no_model")},
+                "digest": self.digest.summary(),
+                "models": {m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
+                               "swaps": s.swaps} for m, s in sorted(self.models.slots.items())}}
+
     def close(self) -> None:
         self.tracer.close()
+        if self.rt.context.run_dir is not None:
+            path = self.rt.context.run_dir / f"{self.rt.instance}-summary.json"
+            path.write_text(json.dumps(self.summary(), indent=2))
 
 
 def setup(rt: Runtime, conf: BehaviorConfig) -> Behavior:

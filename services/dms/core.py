@@ -1,20 +1,26 @@
 """The decision-making system's logic, without the bus.
 
-Drives are deficits in [0, 1]: ``play`` grows with time and drops when the robot catches
-the ball; ``energy`` is 1 - battery. Wellbeing is 1 - the weighted mean of the drives.
-The dominant motivation is the motivation of the largest drive, or ``rest`` when every
-drive is below ``rest_below``.
+The task comes from configuration (defaults: the AIBO's). Drives are deficits in [0, 1],
+each raising the motivation of its name: a ``growing`` drive grows with time and drops
+when the robot catches its target (``play``: the ball); a ``deficit`` drive is 1 - a
+sensor (``energy``: the battery). Wellbeing is 1 - the weighted mean of the drives. The
+dominant motivation is that of the largest drive, or ``rest`` when every drive is below
+``rest_below``.
 
 Skills (AD architecture): each is tied to a motivation and to an interaction target, and
 is ``ready``, ``activated`` or ``blocked`` (its preconditions fail: recharging with a full
 battery). Every ``decision_every`` iterations, or at once when the dominant motivation
-changes (the active skill is interrupted), object Q-learning updates the executed skill's
-value with reward = change of wellbeing since it was chosen, and chooses the next skill by
-Boltzmann exploration among the skills that are not blocked.
+changes (the active skill is interrupted), the policy chooses the next skill among those
+not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
+executed skill's value with reward = change of wellbeing since it was chosen. ``random``
+(uniform over skills) and ``oracle`` (the skill of the dominant motivation) are the
+baselines the DMS benchmark compares it with.
 
 The active skill's motivation defines the satisfaction published for every iteration, so
 a change of motivation changes only the satisfaction signal the MDB's satisfaction model
-learns; world and internal models stay.
+learns; world and internal models stay. A scripted ``motivation_schedule`` (iteration ->
+motivation) replaces the drives for experiments; ``fixed_motivation`` is its one-entry
+form, the paper-faithful mode.
 """
 
 from __future__ import annotations
@@ -25,10 +31,132 @@ import msgspec
 import numpy as np
 
 from mdb.config import Config, check_choice, check_range
-from mdb.messages import Action, Perception
+from mdb.messages import Perception
 from services.dms.qlearning import ObjectQLearning, QConfig
 
-MOTIVATIONS = ("play", "energy", "rest")
+REST = "rest"
+POLICIES = ("q", "random", "oracle")
+DRIVE_KINDS = ("growing", "deficit")
+
+
+class DriveConfig(Config):
+    name: str                    # the motivation this drive raises
+    target: str                  # its interaction target: what satisfies it (and whose catch relieves it)
+    kind: str = "growing"        # growing: with time, relieved by a catch; deficit: 1 - sensor
+    sensor: str = ""             # deficit: the sensor it is the deficit of
+    growth_per_s: float = 0.004  # growing: per second of robot time
+    relief: float = 0.5          # growing: drop per catch
+    initial: float = 0.0
+    weight: float = 1.0          # in wellbeing
+
+    def __post_init__(self) -> None:
+        check_choice("kind", self.kind, DRIVE_KINDS)
+        if self.kind == "deficit" and not self.sensor:
+            raise ValueError("sensor: a deficit drive needs the sensor it is the deficit of")
+        if self.name == REST:
+            raise ValueError(f"name: {REST!r} is the motivation of no drive")
+        check_range("initial", self.initial, 0.0, 1.0)
+        check_range("weight", self.weight, 0.0)
+
+
+class SkillConfig(Config):
+    name: str
+    motivation: str              # a drive's name, or "rest"
+    target: str                  # the interaction target whose Q table holds it (seed 001's "user")
+    # Blocked while a sensor is at or above its value (recharging with a full battery).
+    blocked_above: dict[str, float] = {}
+
+
+class ScheduleEntry(Config):
+    at: int                      # from this iteration (seq) on
+    motivation: str
+
+
+def _default_drives() -> list[DriveConfig]:
+    return [DriveConfig(name="play", target="ball", kind="growing", growth_per_s=0.004, relief=0.5, initial=0.5),
+            DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]
+
+
+def _default_skills() -> list[SkillConfig]:
+    return [SkillConfig(name="chase_ball", motivation="play", target="ball"),
+            SkillConfig(name="recharge", motivation="energy", target="dock", blocked_above={"battery": 0.99}),
+            SkillConfig(name="rest", motivation=REST, target="ball"),
+            SkillConfig(name="rest", motivation=REST, target="dock")]
+
+
+class DmsConfig(Config):
+    drives: list[DriveConfig] = msgspec.field(default_factory=_default_drives)
+    skills: list[SkillConfig] = msgspec.field(default_factory=_default_skills)
+    policy: str = "q"                 # q: object Q-learning; random, oracle: baselines
+    fixed_motivation: str = ""        # paper-faithful: no drives, no learning, only this satisfaction
+    motivation_schedule: list[ScheduleEntry] = []   # scripted motivation by iteration (experiments)
+    catch_distance: float = 0.35      # m: a target this close and in front counts as caught
+    catch_angle: float = 0.5          # rad
+    rest_below: float = 0.2
+    decision_every: int = 10          # iterations a chosen skill runs before the next choice
+    max_distance: float = 3.0         # m: satisfaction 0 this far or farther
+    max_angle: float = 1.5708         # rad: satisfaction 0 at this bearing or more
+    q: QConfig = QConfig()
+    db_path: str = ""                 # "": dms.sqlite in the run directory
+
+    def __post_init__(self) -> None:
+        check_choice("policy", self.policy, POLICIES)
+        check_range("decision_every", self.decision_every, 1)
+        check_range("rest_below", self.rest_below, 0.0, 1.0)
+        names = [d.name for d in self.drives]
+        if len(set(names)) != len(names):
+            raise ValueError(f"drives: duplicate names {names}")
+        motivations = [*names, REST]
+        for i, s in enumerate(self.skills):
+            if s.motivation not in motivations:
+                raise ValueError(f"skills[{i}].motivation: {s.motivation!r} is no drive's (expected one of "
+                                 f"{motivations})")
+        if not self.skills:
+            raise ValueError("skills: at least one skill is needed")
+        missing = [m for m in motivations if m not in {s.motivation for s in self.skills}]
+        if missing:
+            raise ValueError(f"skills: no skill serves the motivations {missing}")
+        for i, e in enumerate(self.motivation_schedule):
+            if e.motivation not in motivations:
+                raise ValueError(f"motivation_schedule[{i}].motivation: expected one of {motivations}, "
+                                 f"got {e.motivation!r}")
+        if self.fixed_motivation:
+            check_choice("fixed_motivation", self.fixed_motivation, motivations)
+
+    @property
+    def motivations(self) -> list[str]:
+        return [*(d.name for d in self.drives), REST]
+
+    @property
+    def targets(self) -> list[str]:
+        return list(dict.fromkeys(s.target for s in self.skills))
+
+    def scripted(self, seq: int) -> str | None:
+        """The scripted motivation at iteration ``seq``, or None when the drives decide."""
+        if self.fixed_motivation:
+            return self.fixed_motivation
+        current = None
+        for e in sorted(self.motivation_schedule, key=lambda e: e.at):
+            if seq >= e.at:
+                current = e.motivation
+        return current
+
+
+def satisfaction(motivation: str, p: Perception, c: DmsConfig) -> float:
+    """Satisfaction in [0, 1] of perception ``p`` under ``motivation``: near and in front of
+    the motivation's target (the paper: minimize distance and angle); 1 for rest."""
+    drive = next((d for d in c.drives if d.name == motivation), None)
+    if drive is None:
+        # Resting is satisfied whatever the robot perceives: the satisfaction model learns a
+        # constant, every imagined action ties, and the gentlest (no turning) is chosen.
+        return 1.0
+    target = drive.target
+    if not p.visible.get(target, False):
+        return 0.0
+    d = p.sensors.get(f"{target}_distance", c.max_distance)
+    a = abs(p.sensors.get(f"{target}_angle", c.max_angle))
+    s = 1.0 - 0.5 * min(d / c.max_distance, 1.0) - 0.5 * min(a / c.max_angle, 1.0)
+    return float(min(max(s, 0.0), 1.0))
 
 
 @dataclass(frozen=True)
@@ -36,50 +164,6 @@ class Skill:
     name: str
     motivation: str
     target: str
-
-
-SKILLS = (Skill("chase_ball", "play", "ball"), Skill("recharge", "energy", "dock"),
-          Skill("rest", "rest", "ball"), Skill("rest", "rest", "dock"))
-TARGETS = ("ball", "dock")
-ACTIONS = {"ball": ["chase_ball", "rest"], "dock": ["recharge", "rest"]}
-
-
-class DmsConfig(Config):
-    fixed_motivation: str = ""        # paper-faithful: no drives, no learning, only this satisfaction
-    play_growth_per_s: float = 0.004  # play drive growth per second of robot time
-    play_relief: float = 0.5          # play drive drop per catch
-    catch_distance: float = 0.35      # m: the ball this close and in front counts as caught
-    catch_angle: float = 0.5          # rad
-    weights: dict[str, float] = msgspec.field(default_factory=lambda: {"play": 1.0, "energy": 1.0})
-    rest_below: float = 0.2
-    decision_every: int = 10          # iterations a chosen skill runs before the next choice
-    max_distance: float = 3.0         # m: satisfaction 0 this far or farther
-    max_angle: float = 1.5708         # rad: satisfaction 0 at this bearing or more
-    seed: int = 0
-    q: QConfig = QConfig()
-    db_path: str = ""                 # "": dms.sqlite in the run directory
-
-    def __post_init__(self) -> None:
-        if self.fixed_motivation:
-            check_choice("fixed_motivation", self.fixed_motivation, MOTIVATIONS)
-        check_range("decision_every", self.decision_every, 1)
-        check_range("rest_below", self.rest_below, 0.0, 1.0)
-
-
-def satisfaction(motivation: str, p: Perception, last_action: Action | None, c: DmsConfig) -> float:
-    """Satisfaction in [0, 1] of perception ``p`` under ``motivation``: near and in front of
-    the motivation's target (the paper: minimize distance and angle); 1 for rest."""
-    if motivation == "rest":
-        # Resting is satisfied whatever the robot perceives: the satisfaction model learns a
-        # constant, every imagined action ties, and the gentlest (no turning) is chosen.
-        return 1.0
-    target = "ball" if motivation == "play" else "dock"
-    if not p.visible.get(target, False):
-        return 0.0
-    d = p.sensors.get(f"{target}_distance", c.max_distance)
-    a = abs(p.sensors.get(f"{target}_angle", c.max_angle))
-    s = 1.0 - 0.5 * min(d / c.max_distance, 1.0) - 0.5 * min(a / c.max_angle, 1.0)
-    return float(min(max(s, 0.0), 1.0))
 
 
 @dataclass
@@ -93,95 +177,140 @@ class Decision:
 @dataclass
 class Dms:
     config: DmsConfig
+    seed: int = 0
     q: ObjectQLearning | None = None
-    drives: dict[str, float] = field(default_factory=lambda: {"play": 0.5, "energy": 0.0})
+    drives: dict[str, float] = field(default_factory=dict)
     states: dict[str, str] = field(default_factory=dict)   # skill name -> ready | activated | blocked
     active: Decision | None = None
     last_stamp: float | None = None
     iteration: int = 0
     motivation_changes: int = 0
     motivation_at_choice: str = ""    # the dominant motivation when the active skill was chosen
+    catches: int = 0
 
     def __post_init__(self) -> None:
-        n_states = {t: len(MOTIVATIONS) * 2 for t in TARGETS}
-        n_actions = {t: len(ACTIONS[t]) for t in TARGETS}
+        c = self.config
+        self.skills = [Skill(s.name, s.motivation, s.target) for s in c.skills]
+        self.targets = c.targets
+        self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
         if self.q is None:
-            self.q = ObjectQLearning(self.config.q, n_states, n_actions)
-        self.rng = np.random.default_rng(self.config.seed)
-        self.states = {s.name: "ready" for s in SKILLS}
+            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * 2 for t in self.targets},
+                                     {t: len(a) for t, a in self.actions.items()})
+        self.rng = np.random.default_rng(self.seed)
+        self.drives = self.drives or {d.name: d.initial for d in c.drives}
+        self.states = {s.name: "ready" for s in self.skills}
+        self._blocks = {s.name: dict(s.blocked_above) for s in c.skills}
 
     # --- drives ---------------------------------------------------------------------
 
     def wellbeing(self) -> float:
-        w = self.config.weights
-        total = sum(w.get(k, 1.0) for k in self.drives)
-        return float(1.0 - sum(w.get(k, 1.0) * v for k, v in self.drives.items()) / total)
+        weights = {d.name: d.weight for d in self.config.drives}
+        total = sum(weights.values())
+        if total <= 0:
+            return 1.0
+        return float(1.0 - sum(weights[k] * v for k, v in self.drives.items()) / total)
 
-    def dominant(self) -> str:
-        if self.config.fixed_motivation:
-            return self.config.fixed_motivation
+    def dominant(self, seq: int | None = None) -> str:
+        scripted = self.config.scripted(self.iteration if seq is None else seq)
+        if scripted is not None:
+            return scripted
         name, value = max(self.drives.items(), key=lambda kv: kv[1])
-        return name if value >= self.config.rest_below else "rest"
+        return name if value >= self.config.rest_below else REST
 
-    def _update_drives(self, p: Perception) -> bool:
+    def _caught(self, p: Perception, target: str) -> bool:
         c = self.config
+        return (p.visible.get(target, False) and p.sensors.get(f"{target}_distance", 1e9) < c.catch_distance
+                and abs(p.sensors.get(f"{target}_angle", 1e9)) < c.catch_angle)
+
+    def _update_drives(self, p: Perception) -> None:
         dt = 0.0 if self.last_stamp is None else max(0.0, p.stamp - self.last_stamp)
         self.last_stamp = p.stamp
-        caught = (p.visible.get("ball", False) and p.sensors.get("ball_distance", 9.0) < c.catch_distance
-                  and abs(p.sensors.get("ball_angle", 9.0)) < c.catch_angle)
-        play = self.drives["play"] + c.play_growth_per_s * dt - (c.play_relief if caught else 0.0)
-        self.drives["play"] = float(min(max(play, 0.0), 1.0))
-        if "battery" in p.sensors:
-            self.drives["energy"] = float(min(max(1.0 - p.sensors["battery"], 0.0), 1.0))
-        return caught
+        for d in self.config.drives:
+            if d.kind == "growing":
+                caught = self._caught(p, d.target)
+                self.catches += caught
+                value = self.drives[d.name] + d.growth_per_s * dt - (d.relief if caught else 0.0)
+            elif d.sensor in p.sensors:
+                value = 1.0 - p.sensors[d.sensor]
+            else:
+                continue
+            self.drives[d.name] = float(min(max(value, 0.0), 1.0))
 
     # --- skills ---------------------------------------------------------------------
 
-    def _state(self, p: Perception, motivation: str) -> dict[str, int]:
-        m = MOTIVATIONS.index(motivation)
-        return {t: 2 * m + (1 if p.visible.get(t, False) else 0) for t in TARGETS}
+    def state(self, p: Perception, motivation: str) -> dict[str, int]:
+        """Per target: the dominant motivation and whether the target is in view."""
+        m = self.config.motivations.index(motivation)
+        return {t: 2 * m + (1 if p.visible.get(t, False) else 0) for t in self.targets}
 
     def _blocked(self, p: Perception) -> set[str]:
-        blocked = set()
-        if p.sensors.get("battery", 0.0) >= 0.99:
-            blocked.add("recharge")  # nothing to recharge
-        return blocked
+        return {name for name, limits in self._blocks.items()
+                if any(p.sensors.get(sensor, -np.inf) >= v for sensor, v in limits.items())}
+
+    def oracle(self, motivation: str, blocked: set[str] = frozenset()) -> str:
+        """The hand-written policy: the skill of the dominant motivation (rest otherwise)."""
+        for s in self.skills:
+            if s.motivation == motivation and s.name not in blocked:
+                return s.name
+        return next(s.name for s in self.skills if s.motivation == REST)
 
     def step(self, p: Perception) -> tuple[Skill, bool]:
         """One iteration: update drives; learn and choose when due. (active skill, changed)."""
         self.iteration += 1
         self._update_drives(p)
-        motivation = self.dominant()
-        if self.config.fixed_motivation:
-            skill = next(s for s in SKILLS if s.motivation == motivation)
-            self.states = {s.name: ("activated" if s.name == skill.name else "ready") for s in SKILLS}
-            return skill, False
+        motivation = self.dominant(p.seq)
+        if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
+            skill = next(s for s in self.skills if s.motivation == motivation)
+            previous = self.active.skill if self.active else None
+            changed = previous is not None and previous.motivation != skill.motivation
+            self.motivation_changes += changed
+            if previous != skill:
+                self.active = Decision(skill, self.state(p, motivation), self.wellbeing(), self.iteration)
+            self.states = {s.name: ("activated" if s.name == skill.name else "ready") for s in self.skills}
+            return skill, changed
         blocked = self._blocked(p)
         interrupted = self.active is not None and self.motivation_at_choice != motivation
         due = self.active is None or self.iteration - self.active.iteration >= self.config.decision_every
         if not (due or interrupted or (self.active and self.active.skill.name in blocked)):
             return self.active.skill, False
-        state = self._state(p, motivation)
-        if self.active is not None:
+        state = self.state(p, motivation)
+        if self.active is not None and self.config.policy == "q":
             reward = self.wellbeing() - self.active.wellbeing
             target = self.active.skill.target
-            self.q.update(target, ACTIONS[target].index(self.active.skill.name), self.active.state, state, reward)
-        allowed = {t: [i for i, name in enumerate(ACTIONS[t]) if name not in blocked] for t in TARGETS}
-        target, action = self.q.choose(state, self.rng, allowed)
-        name = ACTIONS[target][action]
-        skill = next(s for s in SKILLS if s.name == name and s.target == target)
+            self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
+                          reward)
+        skill = self._choose(state, motivation, blocked)
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:
             self.motivation_changes += 1
         self.active = Decision(skill, state, self.wellbeing(), self.iteration)
         self.motivation_at_choice = motivation
-        self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in SKILLS}
+        self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
         return skill, changed
 
-    def q_values(self, p: Perception) -> dict[str, dict[str, float]]:
-        state = self._state(p, self.dominant())
-        return {t: {ACTIONS[t][a]: float(self.q.q[t][state[t], a]) for a in range(len(ACTIONS[t]))}
-                for t in TARGETS}
+    def _choose(self, state: dict[str, int], motivation: str, blocked: set[str]) -> Skill:
+        policy = self.config.policy
+        if policy == "oracle":
+            name = self.oracle(motivation, blocked)
+            return next(s for s in self.skills if s.name == name)
+        if policy == "random":
+            names = sorted({s.name for s in self.skills if s.name not in blocked})
+            name = names[int(self.rng.integers(len(names)))]
+            return next(s for s in self.skills if s.name == name)
+        allowed = {t: [i for i, name in enumerate(self.actions[t]) if name not in blocked] for t in self.targets}
+        target, action = self.q.choose(state, self.rng, allowed)
+        name = self.actions[target][action]
+        return next(s for s in self.skills if s.name == name and s.target == target)
 
+    def greedy(self, state: dict[str, int], blocked: set[str] = frozenset()) -> str:
+        """The skill the Q tables value most in ``state`` (no exploration)."""
+        best = max(((self.q.q[t][state[t], a], t, a) for t in self.targets
+                    for a, name in enumerate(self.actions[t]) if name not in blocked), key=lambda x: x[0])
+        return self.actions[best[1]][best[2]]
+
+    def q_values(self, p: Perception) -> dict[str, dict[str, float]]:
+        state = self.state(p, self.dominant(p.seq))
+        return {t: {self.actions[t][a]: float(self.q.q[t][state[t], a]) for a in range(len(self.actions[t]))}
+                for t in self.targets}

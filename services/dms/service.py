@@ -1,19 +1,19 @@
-"""The DMS process: perceptions and actions in; satisfaction for every iteration and the
-motivation state out; Q tables in SQLite; traces to Rerun."""
+"""The DMS process: perceptions in; the satisfaction of every iteration and the motivation
+state out; Q tables in SQLite; traces to Rerun; a summary of what it chose and learned."""
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
+import json
 
 import rerun as rr
 
 from mdb import keys
-from mdb.messages import Action, Motivation, Perception, Satisfaction
-from mdb.runtime import Runtime
+from mdb.messages import Motivation, Perception, Satisfaction
+from mdb.runtime import Runtime, run_path
 from mdb.service import ServiceSpec
-from mdb.trace import Tracer, open_recording
+from mdb.trace import Tracer
 from services.dms.core import Dms, DmsConfig, satisfaction
+from services.dms.record import DmsRecord
 from services.dms.store import QStore
 
 NAME = "dms"
@@ -22,30 +22,24 @@ NAME = "dms"
 class DmsService:
     def __init__(self, rt: Runtime, conf: DmsConfig) -> None:
         self.rt, self.conf = rt, conf
-        self.dms = Dms(conf)
-        run_dir = os.environ.get("MDB_RUN_DIR")
-        path = conf.db_path or (str(Path(run_dir) / "dms.sqlite") if run_dir else f"dms-{rt.robot}.sqlite")
+        self.dms = Dms(conf, seed=rt.context.seed_for(NAME, rt.instance))
+        path = run_path(rt, conf.db_path, "dms.sqlite", f"dms-{rt.robot}.sqlite")
         self.store = QStore(path)
         if self.store.load(self.dms.q):
             rt.log.info("Q tables restored from %s (%d updates)", path, self.dms.q.updates)
-        self.actions: dict[int, Action] = {}
-        self.tracer = Tracer(open_recording(f"{NAME}-{rt.instance}"))
+        self.record = DmsRecord()
+        self.needs = sorted({d.sensor for d in conf.drives if d.kind == "deficit"})
+        self.tracer = Tracer(rt.recording(f"{NAME}-{rt.instance}"))
         r = rt.robot
         self.sat_pub = rt.publisher(keys.satisfaction(r))
         self.mot_pub = rt.publisher(keys.motivation(r))
-        rt.subscribe(keys.action(r), Action, self._on_action)
         rt.subscribe(keys.perception(r), Perception, self._on_perception)
 
-    def _on_action(self, a: Action, key: str) -> None:
-        self.actions[a.seq] = a
-        for old in [s for s in self.actions if s < a.seq - 50]:
-            del self.actions[old]
-
     def _on_perception(self, p: Perception, key: str) -> None:
-        for needed in ("battery",):
-            if needed not in p.sensors:
-                self.rt.reject(key, f"Perception: missing sensor {needed!r} the drives need")
-                return
+        missing = [s for s in self.needs if s not in p.sensors]
+        if missing:
+            self.rt.reject(key, f"Perception: missing sensors {missing} the drives need")
+            return
         updates = self.dms.q.updates
         skill, changed = self.dms.step(p)
         if self.dms.q.updates != updates:
@@ -54,8 +48,10 @@ class DmsService:
             self.rt.log.info("iteration %d: skill %s (motivation %s), drives %s", p.seq, skill.name,
                              skill.motivation, {k: round(v, 2) for k, v in self.dms.drives.items()})
             self.rt.count("motivation_changes")
-        value = satisfaction(skill.motivation, p, self.actions.get(p.seq - 1), self.conf)
+        value = satisfaction(skill.motivation, p, self.conf)
         self.sat_pub.put(Satisfaction(seq=p.seq, value=value, motivation=skill.motivation))
+        dominant = self.dms.dominant(p.seq)
+        self.record.add(self.dms, dominant, skill.name, self.dms.state(p, dominant), p.sensors.get("battery"))
         q_values = self.dms.q_values(p)
         wellbeing = self.dms.wellbeing()
         self.mot_pub.put(Motivation(stamp=p.stamp, seq=p.seq, motivation=skill.motivation, skill=skill.name,
@@ -79,10 +75,16 @@ class DmsService:
 
         self.tracer.submit(log)
 
+    def summary(self) -> dict:
+        return {"policy": self.conf.policy, **self.record.summary(self.dms)}
+
     def close(self) -> None:
         self.store.save(self.dms.q)
         self.store.close()
         self.tracer.close()
+        if self.rt.context.run_dir is not None:
+            path = self.rt.context.run_dir / f"{self.rt.instance}-summary.json"
+            path.write_text(json.dumps(self.summary(), indent=2))
 
 
 def setup(rt: Runtime, conf: DmsConfig) -> DmsService:

@@ -115,8 +115,8 @@ class Island:
         c = self.config
         return Genome.from_vector(self.layers, vector, c.activation, c.output_activation)
 
-    def fits(self, genome: Genome) -> str | None:
-        """Why ``genome`` cannot join this island, or None."""
+    def incompatibility(self, genome: Genome) -> str | None:
+        """Why ``genome`` cannot join this island, or None when it can."""
         c = self.config
         if (genome.layers, genome.activation, genome.output_activation) != \
                 (self.layers, c.activation, c.output_activation):
@@ -152,13 +152,17 @@ class Island:
 
     # --- checkpoints -------------------------------------------------------------------
 
-    def checkpoint(self) -> bytes:
-        return dump(self.state, rng=rng_state(self.rng), stm_version=self.stm_version, layers=self.layers)
+    def checkpoint(self, **extra: object) -> bytes:
+        """Population, algorithm state and generator as bytes, with the caller's ``extra``."""
+        return dump(self.state, rng=rng_state(self.rng), stm_version=self.stm_version, layers=self.layers,
+                    extra=extra)
 
-    def restore(self, data: bytes) -> None:
-        state, extra = load(data)
-        if extra["layers"] != self.layers or state.population.shape[1] != self.n_weights:
-            raise ValueError(f"checkpoint: layers {extra['layers']} differ from this island's {self.layers}")
-        self.state, self.rng = state, rng_from(extra["rng"])
-        self.stm_version = int(extra["stm_version"])
+    def restore(self, data: bytes) -> dict:
+        """Resume from :meth:`checkpoint`'s bytes; returns the ``extra`` stored with them."""
+        state, saved = load(data)
+        if saved["layers"] != self.layers or state.population.shape[1] != self.n_weights:
+            raise ValueError(f"checkpoint: layers {saved['layers']} differ from this island's {self.layers}")
+        self.state, self.rng = state, rng_from(saved["rng"])
+        self.stm_version = int(saved["stm_version"])
         self._stale = True  # the STM is fetched again: score the parents on it
+        return dict(saved.get("extra") or {})

@@ -59,7 +59,7 @@ class BatchedMLP:
         # A copy: snapshots are read-only views of the message's bytes.
         self._x = torch.as_tensor(np.array(inputs, np.float32), device=self.device)
         self._xt = self._x.T.contiguous()                         # (n_in, N)
-        self._yt = torch.as_tensor(np.ascontiguousarray(targets.T, np.float32), device=self.device).unsqueeze(0)
+        self._yt = torch.as_tensor(np.array(targets.T, np.float32, order="C"), device=self.device).unsqueeze(0)
         if weights is None:
             self._w = None
         else:

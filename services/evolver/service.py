@@ -1,11 +1,15 @@
 """The evolver process: one island evolving one model, wherever there is a processor.
 
 It pulls its model's STM snapshot when a new version is announced, evolves (a configured
-few generations per version in ``lockstep`` mode, continuously in ``free`` mode),
-publishes its best with the STM version it was scored on, exchanges migrants with the
-sibling islands of the same model (found by liveliness, no coordinator), seeds from the
-LTM when the data change sharply or the motivation changes, and checkpoints so that a
-restarted worker resumes where it was.
+few generations per version with ``pace = "per_version"``, without end with
+``"continuous"``), publishes its best with the STM version it was scored on, exchanges
+migrants with the sibling islands of the same model (found by liveliness, no
+coordinator), seeds from the LTM when the data change sharply or the STM's context (the
+motivation its samples were taken under) changes, and checkpoints so that a restarted
+worker resumes where it was.
+
+In a lockstep run every island paces itself per version: the robot's next iteration
+waits for each island's best on the newest version (see the behaviour service).
 """
 
 from __future__ import annotations
@@ -14,25 +18,29 @@ import os
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from mdb import keys
 from mdb.config import Config, check_choice, check_range
-from mdb.messages import LtmReply, Migrants, ModelBest, Motivation, StmSnapshot, StmVersion
+from mdb.messages import LtmReply, Migrants, ModelBest, StmSnapshot, StmVersion
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
-from mdb.trace import Tracer, open_recording
+from mdb.trace import Tracer
 from services.evolver.island import Island, IslandConfig
 from services.evolver.population import configure_threads
 
 NAME = "evolver"
-CHUNK_S = 0.02  # evolve in slices this long, so bus messages are handled in between
+CHUNK_S = 0.02  # evolve in slices this long (wall time), so bus messages are handled in between
+PACES = ("per_version", "continuous")
 
 
 class EvolverConfig(Config):
     model: str = ""                   # the model id this island evolves (required)
     island: IslandConfig = IslandConfig()
-    timing: str = "lockstep"          # lockstep: generations_per_version per STM version; free: never stop
+    # per_version: generations_per_version per STM version (gradual learning, the paper's
+    # way); continuous: never stop. A lockstep run always paces per version.
+    pace: str = "per_version"
     generations_per_version: int = 20
     checkpoint_dir: str = ""          # "": <run dir>/checkpoints, or ./checkpoints
     checkpoint_every: int = 50        # generations
@@ -47,7 +55,7 @@ class EvolverConfig(Config):
         if not self.model:
             raise ValueError("model: the model id to evolve is required (e.g. w_ball_angle)")
         keys.check_segment(self.model, "model")
-        check_choice("timing", self.timing, ["lockstep", "free"])
+        check_choice("pace", self.pace, PACES)
         check_range("generations_per_version", self.generations_per_version, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
         check_range("threads", self.threads, 1, 256)
@@ -58,32 +66,40 @@ class Evolver:
         self.rt, self.conf = rt, conf
         configure_threads(conf.threads)
         self.worker = rt.instance
+        self.continuous = conf.pace == "continuous"
+        if self.continuous and rt.context.lockstep:
+            rt.log.warning("pace = continuous ignored: a lockstep run evolves per STM version")
+            self.continuous = False
+        # Each island its own stream: the run seed, the model and the worker, and the
+        # configured seed as an offset.
+        self.island_config = msgspec.structs.replace(
+            conf.island, seed=rt.context.seed_for(NAME, conf.model, self.worker, conf.island.seed))
         self.island: Island | None = None
         self.budget = 0
         self.siblings: set[str] = set()
-        self.motivation: str | None = None
+        self.context: str | None = None
         self.last_checkpoint = 0
+        self.resumed_budget = 0
         self.last_published = (-1, -1)
         self.scheduled = False
         r, m = rt.robot, conf.model
         self.ckpt_path = self._checkpoint_path()
         self.best_pub = rt.publisher(keys.model_best(r, m, self.worker))
         self.migrant_pub = rt.publisher(keys.model_migrants(r, m, self.worker))
-        self.token = rt.session.liveliness().declare_token(keys.island(r, m, self.worker))
-        self.tracer = Tracer(open_recording(f"{NAME}-{m}-{self.worker}"))
+        rt.declare_token(keys.island(r, m, self.worker))
+        self.tracer = Tracer(rt.recording(f"{NAME}-{m}-{self.worker}"))
         rt.subscribe_liveliness(keys.island(r, m), self._sibling_joined, self._sibling_left)
         rt.subscribe(keys.stm_version(r, m), StmVersion, self._on_version)
         rt.subscribe(keys.model_migrants(r, m, "*"), Migrants, self._on_migrants)
-        rt.subscribe(keys.motivation(r), Motivation, self._on_motivation)
         rt.call_soon(self._fetch_stm)      # the memory may already hold data
-        rt.set_status(model=m, timing=conf.timing)
+        rt.set_status(model=m, pace="continuous" if self.continuous else "per_version")
 
     # --- STM ------------------------------------------------------------------------
 
     def _checkpoint_path(self) -> Path:
-        base = self.conf.checkpoint_dir or (
-            str(Path(os.environ["MDB_RUN_DIR"]) / "checkpoints") if os.environ.get("MDB_RUN_DIR") else "checkpoints")
-        return Path(base) / f"{self.conf.model}-{self.worker}.ckpt"
+        base = Path(self.conf.checkpoint_dir) if self.conf.checkpoint_dir else \
+            self.rt.context.path("checkpoints", "checkpoints")
+        return base / f"{self.conf.model}-{self.worker}.ckpt"
 
     def _on_version(self, v: StmVersion, key: str) -> None:
         if v.model != self.conf.model:
@@ -108,18 +124,30 @@ class Evolver:
                                   "an island models one output")
             return
         if self.island is None:
-            self.island = Island(self.conf.island, snap.inputs.cols, 1, self.conf.device)
+            self.island = Island(self.island_config, snap.inputs.cols, 1, self.conf.device)
             self._restore()
         elif snap.inputs.cols != self.island.layers[0]:
             self.rt.reject(where, f"StmSnapshot: {snap.inputs.cols} input columns, the island's networks "
                                   f"take {self.island.layers[0]}")
             return
-        if snap.inputs.rows == 0 or (snap.version == self.island.stm_version and self.island.ready):
+        if snap.inputs.rows == 0:
             return
+        if snap.version == self.island.stm_version and self.island.ready:
+            return
+        resumed = snap.version == self.island.stm_version  # a checkpoint of this very version
         weights = snap.weights.array() if snap.weights is not None else None
         self.island.set_stm(snap.version, snap.inputs.array(), snap.targets.array(), weights)
         self.rt.count("stm_versions")
-        self.budget = self.conf.generations_per_version
+        changed_context = self.context is not None and snap.motivation != self.context
+        self.context = snap.motivation
+        if changed_context and self.conf.seed_on_motivation and self.island.state is not None:
+            self.rt.log.info("the STM's motivation changed to %r: seeding from the LTM", snap.motivation)
+            self._seed_from_ltm("motivation")
+        # A checkpoint of this very version resumes the generations it had left.
+        self.budget = self.resumed_budget if resumed else self.conf.generations_per_version
+        if self.budget <= 0 and not self.continuous:
+            self._publish()
+            return
         self._schedule()
 
     # --- evolution ------------------------------------------------------------------
@@ -134,7 +162,7 @@ class Evolver:
         island = self.island
         if island is None or not island.ready:
             return
-        free = self.conf.timing == "free"
+        free = self.continuous
         deadline = time.monotonic() + CHUNK_S
         while (free or self.budget > 0) and time.monotonic() < deadline:
             step = island.step()
@@ -166,10 +194,11 @@ class Evolver:
             return
         genome, fitness = island.best()
         if not np.isfinite(fitness):
+            self.rt.count("nonfinite_best")
             return
         self.best_pub.put(ModelBest(model=self.conf.model, worker=self.worker, genome=genome,
                                     fitness=fitness, stm_version=island.stm_version,
-                                    generation=island.generation, stamp=time.time()))
+                                    generation=island.generation, stamp=self.rt.clock.time()))
         self.last_published = (island.stm_version, island.generation)
         self.rt.count("bests")
         entity, version, generation = f"evolver/{self.conf.model}/{self.worker}", island.stm_version, island.generation
@@ -185,16 +214,16 @@ class Evolver:
         self.rt.set_status(generation=island.generation, best_fitness=fitness, stm_version=island.stm_version,
                            siblings=sorted(self.siblings))
 
-    # --- islands, LTM, motivation ------------------------------------------------------
+    # --- islands, LTM ---------------------------------------------------------------
 
     def _sibling_joined(self, key: str) -> None:
-        worker = keys.last_segment(key)
+        _, worker = keys.parse_island(key)
         if worker != self.worker:
             self.siblings.add(worker)
             self.rt.log.info("island %s joined", worker)
 
     def _sibling_left(self, key: str) -> None:
-        worker = keys.last_segment(key)
+        _, worker = keys.parse_island(key)
         if worker in self.siblings:
             self.siblings.discard(worker)
             self.rt.log.info("island %s left", worker)
@@ -202,30 +231,23 @@ class Evolver:
     def _on_migrants(self, m: Migrants, key: str) -> None:
         if m.worker == self.worker:
             return
-        if m.model != self.conf.model or keys.last_segment(key) != m.worker:
+        if (m.model, m.worker) != keys.parse_model_migrants(key):
             self.rt.reject(key, f"Migrants: model {m.model!r} from {m.worker!r} on {key}")
             return
         if self.island is None or self.island.state is None:
             return  # nothing to replace yet
-        fits = [g for g in m.genomes if self.island.fits(g) is None]
-        if len(fits) < len(m.genomes):
-            bad = next(g for g in m.genomes if self.island.fits(g) is not None)
-            self.rt.reject(key, f"Migrants: {self.island.fits(bad)}")
+        problems = [p for g in m.genomes if (p := self.island.incompatibility(g))]
+        if problems:
+            self.rt.reject(key, f"Migrants: {problems[0]}")
+        fits = [g for g in m.genomes if self.island.incompatibility(g) is None]
         self.rt.count("migrants_in", self.island.replace_worst(fits))
-
-    def _on_motivation(self, m: Motivation, key: str) -> None:
-        changed = self.motivation is not None and m.motivation != self.motivation
-        self.motivation = m.motivation
-        if changed and self.conf.seed_on_motivation and self.island is not None and self.island.ready:
-            self.rt.log.info("motivation changed to %r: seeding from the LTM", m.motivation)
-            self._seed_from_ltm("motivation")
 
     def _seed_from_ltm(self, why: str) -> None:
         selector = f"{keys.ltm(self.rt.robot, self.conf.model)}?k={self.conf.ltm_seeds}"
         genomes = []
         for ltm in self.rt.query(selector, LtmReply, self.conf.query_timeout_s):
             for entry in ltm.entries:
-                problem = self.island.fits(entry.genome)
+                problem = self.island.incompatibility(entry.genome)
                 if problem:
                     self.rt.reject(selector, f"LtmEntry {entry.entry_id}: {problem}")
                 else:
@@ -240,11 +262,12 @@ class Evolver:
         if not self.ckpt_path.exists():
             return
         try:
-            self.island.restore(self.ckpt_path.read_bytes())
+            extra = self.island.restore(self.ckpt_path.read_bytes())
         except (ValueError, KeyError) as exc:
             self.rt.log.warning("checkpoint %s not used: %s", self.ckpt_path, exc)
             return
         self.last_checkpoint = self.island.generation
+        self.resumed_budget = int(extra.get("budget", 0))
         self.rt.log.info("resumed from %s at generation %d", self.ckpt_path, self.island.generation)
         self.rt.set_status(resumed_generation=self.island.generation)
 
@@ -253,14 +276,13 @@ class Evolver:
             return
         self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.ckpt_path.with_suffix(".tmp")
-        tmp.write_bytes(self.island.checkpoint())
+        tmp.write_bytes(self.island.checkpoint(budget=max(self.budget, 0)))
         os.replace(tmp, self.ckpt_path)  # atomic: a crash never leaves half a checkpoint
         self.last_checkpoint = self.island.generation
         self.rt.count("checkpoints")
 
     def close(self) -> None:
         self.checkpoint()
-        self.token.undeclare()
         self.tracer.close()
 
 

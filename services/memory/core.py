@@ -6,6 +6,7 @@ import logging
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Callable
 
 import msgpack
 import numpy as np
@@ -46,6 +47,35 @@ class MemoryError_(ValueError):
 
 
 @dataclass
+class Ingest:
+    """What one part changed: models whose STM has a new version, iterations now complete."""
+
+    changed: set[str]
+    completed: list[int]
+
+
+def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndarray, float] | None, str]:
+    """A model's sample (normalized inputs, target) from one pair, or (None, why not):
+    ``invalid`` when a target it needs was not seen, ``implausible`` when its target changed
+    more than one iteration can change it (``max_change``: the teacher moved the ball).
+    Raises ``KeyError`` naming a sensor or actuator the pair does not have."""
+    if not all(pair.before.visible.get(t, False) for t in spec.needs_visible_t) or \
+            not all(pair.after.visible.get(t, False) for t in spec.needs_visible_t1):
+        return None, "invalid"
+    source_x = pair.after.sensors if spec.kind == "satisfaction" else pair.before.sensors
+    xs = [d.normalize(n, pair.action.actuators[n] if n in d.actions else source_x[n]) for n in spec.inputs]
+    if spec.kind == "satisfaction":
+        y = d.normalize(spec.target, pair.satisfaction.value)
+    else:
+        limit = d.max_change.get(spec.target)
+        before, after = pair.before.sensors.get(spec.target), pair.after.sensors[spec.target]
+        if limit is not None and before is not None and abs(after - before) > limit:
+            return None, "implausible"
+        y = d.normalize(spec.target, after)
+    return (np.array(xs, np.float32), y), ""
+
+
+@dataclass
 class Memory:
     config: MemoryConfig
     robot: RobotConfig
@@ -57,6 +87,10 @@ class Memory:
     motivation: str = ""
     changed: set[str] = field(default_factory=set)
     dirty: bool = False
+    # Lockstep: slots are never dropped for age, since every part is known to come.
+    join_timeout_s: float | None = None
+    clock: Callable[[], float] = time.monotonic
+    _announced: int = field(default=-1, init=False)
 
     def __post_init__(self) -> None:
         self.division = divide(self.robot, self.config.division)
@@ -65,7 +99,8 @@ class Memory:
         unknown = sorted(set(self.config.stm_models) - set(self.stms))
         if unknown:
             raise ValueError(f"stm_models: unknown model ids {unknown} (models: {sorted(self.stms)})")
-        self.joiner = Joiner(self._on_pair, timeout_s=self.config.join_timeout_s)
+        timeout = self.config.join_timeout_s if self.join_timeout_s is None else self.join_timeout_s
+        self.joiner = Joiner(self._on_pair, timeout_s=timeout, clock=self.clock)
         self.trackers = {m: Tracker(self.config.store) for m in self.stms}
         self._restore()
 
@@ -75,24 +110,43 @@ class Memory:
 
     # --- parts in ------------------------------------------------------------------------
 
-    def add_perception(self, p: Perception) -> set[str]:
+    def add_perception(self, p: Perception) -> Ingest:
         self.joiner.add_perception(p)
-        return self._take_changed()
+        return self._ingest(p.seq)
 
-    def add_action(self, a: Action) -> set[str]:
+    def add_action(self, a: Action) -> Ingest:
         self.joiner.add_action(a)
-        return self._take_changed()
+        return self._ingest(a.seq)
 
-    def add_satisfaction(self, s: Satisfaction) -> set[str]:
+    def add_satisfaction(self, s: Satisfaction) -> Ingest:
         lo, hi = self.division.ranges["satisfaction"]
         if not lo <= s.value <= hi:
             raise MemoryError_(f"Satisfaction: value {s.value} outside the configured range [{lo}, {hi}]")
+        self.motivation = s.motivation or self.motivation
         self.joiner.add_satisfaction(s)
-        return self._take_changed()
+        return self._ingest(s.seq)
 
-    def _take_changed(self) -> set[str]:
+    def _ingest(self, seq: int) -> Ingest:
         changed, self.changed = self.changed, set()
-        return changed
+        # A part of seq can complete iteration seq, or seq + 1 (a late action of seq).
+        completed = [t for t in (seq, seq + 1) if t > self._announced and self._complete(t)]
+        if completed:
+            self._announced = max(completed)
+        return Ingest(changed, completed)
+
+    def _complete(self, seq: int) -> bool:
+        """Iteration ``seq`` is fully taken in: its perception and satisfaction are here,
+        and the pair that ends at it (from ``seq - 1``) went into the STMs, if there is one."""
+        slot = self.joiner.slots.get(seq)
+        if slot is None or slot.perception is None or slot.satisfaction is None:
+            return False
+        before = self.joiner.slots.get(seq - 1)
+        if before is None or before.perception is None:
+            return True
+        return before.emitted_pair and before.emitted_satisfaction
+
+    def versions(self) -> dict[str, int]:
+        return {m: s.version for m, s in self.stms.items()}
 
     def _on_pair(self, pair: Pair, with_satisfaction: bool) -> None:
         self.counters["pairs_satisfaction" if with_satisfaction else "pairs"] += 1
@@ -103,35 +157,21 @@ class Memory:
             if sample is None:
                 continue
             x, y = sample
-            if self.stms[model_id].add(x, y, pair.seq):
+            if self.stms[model_id].add(x, y, pair.seq, context=self.motivation):
                 self.changed.add(model_id)
                 self.dirty = True
                 self.counters[f"stored.{model_id}"] += 1
 
     def _sample(self, spec: ModelSpec, pair: Pair) -> tuple[np.ndarray, float] | None:
-        if not all(pair.before.visible.get(t, False) for t in spec.needs_visible_t) or \
-                not all(pair.after.visible.get(t, False) for t in spec.needs_visible_t1):
-            self.counters[f"invalid.{spec.id}"] += 1  # target not seen: not a valid sample
-            return None
-        d = self.division
-        source_x = pair.after.sensors if spec.kind == "satisfaction" else pair.before.sensors
         try:
-            xs = [d.normalize(n, pair.action.actuators[n] if n in d.actions else source_x[n])
-                  for n in spec.inputs]
-            if spec.kind == "satisfaction":
-                y = d.normalize(spec.target, pair.satisfaction.value)
-            else:
-                limit = d.max_change.get(spec.target)
-                before, after = pair.before.sensors.get(spec.target), pair.after.sensors[spec.target]
-                if limit is not None and before is not None and abs(after - before) > limit:
-                    self.counters[f"implausible.{spec.id}"] += 1  # not the action's doing
-                    return None
-                y = d.normalize(spec.target, after)
+            sample, why = make_sample(self.division, spec, pair)
         except KeyError as exc:
             self.counters["missing_sensor"] += 1
             raise MemoryError_(f"seq {pair.seq}: model {spec.id} needs {exc.args[0]!r}, "
                                "which the perception or action does not have") from None
-        return np.array(xs, np.float32), y
+        if sample is None:
+            self.counters[f"{why}.{spec.id}"] += 1
+        return sample
 
     # --- STM out -------------------------------------------------------------------------
 
@@ -142,7 +182,8 @@ class Memory:
         if max_samples is not None:
             x, y = x[-max_samples:], y[-max_samples:]
         return StmSnapshot(model=model, version=snap.version, inputs=Matrix.of(x), targets=Matrix.of(y),
-                           input_names=list(spec.inputs), target_names=[f"{spec.target}(t+1)"])
+                           input_names=list(spec.inputs), target_names=[f"{spec.target}(t+1)"],
+                           motivation=self.stms[model].context)
 
     def _spec(self, model: str) -> ModelSpec:
         spec = self.models.get(model)

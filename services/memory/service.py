@@ -1,30 +1,28 @@
-"""The memory process: perceptions, actions and satisfactions in; STM versions out; STM
-snapshots and LTM entries served by queryables."""
+"""The memory process: perceptions, actions and satisfactions in; STM versions and the
+iterations taken in out; STM snapshots and LTM entries served by queryables."""
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
-import zenoh
+import math
 
 from mdb import keys
 from mdb.config import resolve_path
-from mdb.messages import Action, LtmEntry, ModelBest, Motivation, Perception, Satisfaction, StmVersion
+from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion
 from mdb.robot_config import load_robot
-from mdb.runtime import QueryError, Runtime
+from mdb.runtime import QueryError, Runtime, run_path
 from mdb.service import ServiceSpec
-from mdb.trace import Tracer, open_recording
-from services.memory.core import Memory, MemoryConfig, MemoryError_
+from mdb.trace import Tracer
+from mdb.transport import Request
+from services.memory.core import Ingest, Memory, MemoryConfig, MemoryError_
 from services.memory.ltm import Ltm
 
 NAME = "memory"
 
 
-def parameters(query: zenoh.Query, allowed: dict[str, tuple[int, int]]) -> dict[str, int]:
+def parameters(request: Request, allowed: dict[str, tuple[int, int]]) -> dict[str, int]:
     """Integer selector parameters, each within its (low, high); anything else is an error."""
     out = {}
-    for name, value in dict(query.parameters).items():
+    for name, value in request.parameters.items():
         if name not in allowed:
             raise QueryError(f"unknown parameter {name!r}; allowed: {sorted(allowed)}")
         try:
@@ -38,30 +36,25 @@ def parameters(query: zenoh.Query, allowed: dict[str, tuple[int, int]]) -> dict[
     return out
 
 
-def ltm_path(conf: MemoryConfig, robot: str) -> str:
-    if conf.ltm_path:
-        return conf.ltm_path
-    run_dir = os.environ.get("MDB_RUN_DIR")
-    return str(Path(run_dir) / "memory.sqlite") if run_dir else f"memory-{robot}.sqlite"
-
-
 class MemoryService:
     def __init__(self, rt: Runtime, conf: MemoryConfig) -> None:
         self.rt = rt
         robot = load_robot(resolve_path(conf.robot_config))
-        self.ltm = Ltm(ltm_path(conf, rt.robot), conf.ltm_max_per_model)
+        self.ltm = Ltm(run_path(rt, conf.ltm_path, "memory.sqlite", f"memory-{rt.robot}.sqlite"),
+                       conf.ltm_max_per_model)
         try:
-            self.memory = Memory(conf, robot, self.ltm)
+            self.memory = Memory(conf, robot, self.ltm, join_timeout_s=math.inf if rt.context.lockstep else None,
+                                 clock=rt.clock.monotonic)
         except ValueError:
             self.ltm.close()
             raise
-        self.tracer = Tracer(open_recording(f"{NAME}-{rt.instance}"))
+        self.tracer = Tracer(rt.recording(f"{NAME}-{rt.instance}"))
         r = rt.robot
         self.version_pubs = {m: rt.publisher(keys.stm_version(r, m)) for m in self.memory.models}
+        self.ingested_pub = rt.publisher(keys.stm_ingested(r))
         rt.subscribe(keys.perception(r), Perception, self._part(self.memory.add_perception))
         rt.subscribe(keys.action(r), Action, self._part(self.memory.add_action))
         rt.subscribe(keys.satisfaction(r), Satisfaction, self._part(self.memory.add_satisfaction))
-        rt.subscribe(keys.motivation(r), Motivation, self._on_motivation)
         rt.subscribe(keys.model_best(r, "*", "*"), ModelBest, self._on_best)
         rt.subscribe(keys.ltm_store(r, "*"), LtmEntry, self._on_store)
         rt.queryable(keys.stm(r, "*"), self._on_stm_query)
@@ -75,21 +68,23 @@ class MemoryService:
     def _part(self, add):
         def handler(message, key: str) -> None:
             try:
-                changed = add(message)
+                ingest: Ingest = add(message)
             except MemoryError_ as exc:
                 self.rt.reject(key, str(exc))
                 return
-            for model in sorted(changed):
+            for model in sorted(ingest.changed):
                 stm = self.memory.stms[model]
-                self.version_pubs[model].put(StmVersion(model=model, version=stm.version, size=stm.size))
+                self.version_pubs[model].put(StmVersion(model=model, version=stm.version, size=stm.size,
+                                                        motivation=stm.context))
+            for seq in ingest.completed:
+                self.ingested_pub.put(StmIngested(
+                    seq=seq, versions=self.memory.versions(), motivation=self.memory.motivation,
+                    sizes={m: s.size for m, s in self.memory.stms.items()}))
         return handler
 
-    def _on_motivation(self, m: Motivation, key: str) -> None:
-        self.memory.motivation = m.motivation
-
     def _on_best(self, best: ModelBest, key: str) -> None:
-        if best.model != keys.last_segment(key.rsplit("/best/", 1)[0]):
-            self.rt.reject(key, f"ModelBest: model {best.model!r} published on another model's key")
+        if (best.model, best.worker) != keys.parse_model_best(key):
+            self.rt.reject(key, f"ModelBest: model {best.model!r} of worker {best.worker!r} on another's key")
             return
         try:
             if self.memory.on_model_best(best):
@@ -100,26 +95,24 @@ class MemoryService:
 
     def _on_store(self, entry: LtmEntry, key: str) -> None:
         try:
-            if entry.model != key.rsplit("/", 2)[-2]:
+            if entry.model != keys.parse_ltm_store(key):
                 raise MemoryError_(f"LtmEntry: model {entry.model!r} sent to another model's key")
             self.memory.store_message(entry)
         except MemoryError_ as exc:
             self.rt.reject(key, str(exc))
 
-    def _on_stm_query(self, query: zenoh.Query):
-        model = keys.last_segment(str(query.key_expr))
-        params = parameters(query, {"max": (1, self.memory.config.max_snapshot_samples)})
+    def _on_stm_query(self, request: Request):
+        params = parameters(request, {"max": (1, self.memory.config.max_snapshot_samples)})
         try:
-            return self.memory.snapshot(model, params.get("max"))
-        except MemoryError_ as exc:
+            return self.memory.snapshot(keys.parse_stm(request.key), params.get("max"))
+        except (MemoryError_, keys.KeySegmentError) as exc:
             raise QueryError(str(exc)) from None
 
-    def _on_ltm_query(self, query: zenoh.Query):
-        model = keys.last_segment(str(query.key_expr))
-        params = parameters(query, {"k": (1, 1000)})
+    def _on_ltm_query(self, request: Request):
+        params = parameters(request, {"k": (1, 1000)})
         try:
-            return self.memory.ltm_best(model, params.get("k", 5))
-        except MemoryError_ as exc:
+            return self.memory.ltm_best(keys.parse_ltm(request.key), params.get("k", 5))
+        except (MemoryError_, keys.KeySegmentError) as exc:
             raise QueryError(str(exc)) from None
 
     def _tick(self) -> None:

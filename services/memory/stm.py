@@ -74,8 +74,9 @@ class Stm:
         self.version = 0
         self._next = 0          # FIFO ring position
         self.predictor: Predictor | None = None
+        self.context = ""       # the motivation the newest stored sample was taken under
 
-    def add(self, x: np.ndarray, y: float, t: int, relevance: float = 1.0) -> bool:
+    def add(self, x: np.ndarray, y: float, t: int, relevance: float = 1.0, context: str = "") -> bool:
         """Offer a sample seen at iteration ``t``; return whether it was stored."""
         x = np.asarray(x, np.float32).reshape(-1)
         if x.shape[0] != self.n_inputs:
@@ -97,6 +98,7 @@ class Stm:
         if self._dist is not None:
             self._update_distances(slot)
         self.version += 1
+        self.context = context
         return True
 
     def _joint(self, n: int) -> np.ndarray:
@@ -155,7 +157,7 @@ class Stm:
 
     def state(self) -> dict:
         n = self.size
-        return {"version": self.version, "next": self._next, "size": n,
+        return {"version": self.version, "next": self._next, "size": n, "context": self.context,
                 "x": self._x[:n].tobytes(), "y": self._y[:n].tobytes(),
                 "time": self._time[:n].tobytes(), "relevance": self._relevance[:n].tobytes()}
 
@@ -167,6 +169,7 @@ class Stm:
         self._time[:n] = np.frombuffer(state["time"], np.int64)[:n]
         self._relevance[:n] = np.frombuffer(state["relevance"], np.float32)[:n]
         self.size, self.version = n, int(state["version"])
+        self.context = str(state.get("context", ""))
         self._next = int(state["next"]) % self.config.capacity
         if self._dist is not None:
             for slot in range(n):

@@ -1,5 +1,12 @@
 """One robot's iteration on the gateway: sensor frame -> perception -> command or fallback
--> action. Bus-agnostic: the service gives it the functions that publish."""
+-> action. Bus-agnostic: the service gives it the functions that publish.
+
+An iteration has two halves: :meth:`RobotLink.sense` (the perception package, then the
+perception goes out) and :meth:`RobotLink.act` (the command for that ``seq``, or the
+reactive executor's fallback at the deadline, then the action goes out). The TCP server
+runs both in one connection thread (:meth:`RobotLink.iteration`); the in-process lab runs
+them around its own bus.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +22,8 @@ from services.robot_gateway.executor import ReactiveExecutor
 from services.robot_gateway.mailbox import CommandMailbox
 from services.robot_gateway.perception import Camera, TargetReading, perceive
 
+Trace = Callable[[str, np.ndarray, dict[str, TargetReading], Perception, Action], None]
+
 
 @dataclass
 class LinkStats:
@@ -26,33 +35,59 @@ class LinkStats:
 
 
 class RobotLink:
-    """Per robot, alive for the whole gateway run (executor state survives reconnects)."""
+    """Per robot, alive for the whole gateway run (executor state survives reconnects).
+
+    ``command_timeout_s``: how long :meth:`act` waits for the command before the executor
+    decides (None: the robot file's ``command_timeout_ms``). With ``lockstep`` it waits
+    until the command comes, telling ``on_wait(seq, waited_s)`` now and then.
+    """
 
     def __init__(self, robot: str, config: RobotConfig,
                  publish_perception: Callable[[Perception], None],
                  publish_action: Callable[[Action], None],
-                 trace: Callable[[str, np.ndarray, dict[str, TargetReading], Perception, Action], None] | None = None,
-                 command_timeout_s: float | None = None) -> None:
+                 trace: Trace | None = None,
+                 command_timeout_s: float | None = None,
+                 lockstep: bool = False,
+                 on_wait: Callable[[int, float], None] | None = None,
+                 abort: threading.Event | None = None) -> None:
         self.robot, self.config = robot, config
         self.camera = Camera(config.camera)
         self.mailbox = CommandMailbox()
         self.executor = ReactiveExecutor(config.actuator_ranges(), config.actuator_defaults(),
                                          config.gateway.fallback, set(config.perception_ranges()))
-        self.timeout_s = config.gateway.command_timeout_ms / 1000 if command_timeout_s is None else command_timeout_s
+        timeout = config.gateway.command_timeout_ms / 1000 if command_timeout_s is None else command_timeout_s
+        self.timeout_s: float | None = None if lockstep else timeout
         self._publish_perception, self._publish_action, self._trace = publish_perception, publish_action, trace
+        self._on_wait, self._abort = on_wait, abort
         self._unseen = {t.name: 0 for t in config.targets}
+        self._sensed: tuple[Perception, np.ndarray, dict[str, TargetReading]] | None = None
         self.stats = LinkStats()
         self._lock = threading.Lock()
 
     def attach(self) -> "RobotLink":
-        self.stats.connected = True
+        with self._lock:
+            self.stats.connected = True
         return self
 
     def detach(self) -> None:
-        self.stats.connected = False
+        with self._lock:
+            self.stats.connected = False
 
-    def iteration(self, seq: int, stamp: float, image: bytes,
-                  sensors: dict[str, float]) -> tuple[dict[str, float], str]:
+    def set_behavior(self, behavior) -> None:
+        """Install a shipped behaviour network (from the bus thread; the executor reads it
+        on the connection thread)."""
+        with self._lock:
+            self.executor.set_behavior(behavior)
+
+    def snapshot(self) -> dict:
+        """The link's statistics, consistent with each other, for status."""
+        with self._lock:
+            s = self.stats
+            return {"iterations": s.iterations, "commanded": s.commanded, "fallbacks": dict(s.fallbacks),
+                    "connected": s.connected, "last_seq": s.last_seq, "stale_commands": self.mailbox.stale}
+
+    def sense(self, seq: int, stamp: float, image: bytes, sensors: dict[str, float]) -> Perception:
+        """The perception package on one frame; the perception is published."""
         cam = self.config.camera
         rgb = np.frombuffer(image, dtype=np.uint8).reshape(cam.height, cam.width, 3)
         readings = perceive(rgb, self.camera, self.config.targets, sensors)
@@ -65,8 +100,17 @@ class RobotLink:
             values[f"{name}_unseen"] = float(min(self._unseen[name], 1000))
             visible[name] = r.visible
         perception = Perception(seq=seq, stamp=stamp, sensors=values, visible=visible)
+        self._sensed = (perception, rgb, readings)
         self._publish_perception(perception)
-        command = self.mailbox.take(seq, self.timeout_s)
+        return perception
+
+    def act(self, seq: int) -> tuple[dict[str, float], str]:
+        """The action for the sensed ``seq``: its command, or the executor's fallback."""
+        if self._sensed is None or self._sensed[0].seq != seq:
+            raise RuntimeError(f"act({seq}): sense that iteration first")
+        perception, rgb, readings = self._sensed
+        on_wait = None if self._on_wait is None else (lambda waited: self._on_wait(seq, waited))
+        command = self.mailbox.take(seq, self.timeout_s, abort=self._abort, on_wait=on_wait)
         with self._lock:
             actuators, source = self.executor.decide(perception, command)
             s = self.stats
@@ -76,8 +120,13 @@ class RobotLink:
                 s.commanded += 1
             else:
                 s.fallbacks[source] = s.fallbacks.get(source, 0) + 1
-        action = Action(seq=seq, stamp=stamp, actuators=actuators, source=source)
+        action = Action(seq=seq, stamp=perception.stamp, actuators=actuators, source=source)
         self._publish_action(action)
         if self._trace is not None:
             self._trace(self.robot, rgb, readings, perception, action)
         return actuators, source
+
+    def iteration(self, seq: int, stamp: float, image: bytes,
+                  sensors: dict[str, float]) -> tuple[dict[str, float], str]:
+        self.sense(seq, stamp, image, sensors)
+        return self.act(seq)

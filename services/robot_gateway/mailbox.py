@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Callable
 
 from mdb.messages import Command
 
@@ -27,18 +28,33 @@ class CommandMailbox:
                     del self._commands[seq]
             self._cv.notify_all()
 
-    def take(self, seq: int, timeout_s: float) -> Command | None:
-        """The command for ``seq``, waiting at most ``timeout_s``; None if none came."""
-        deadline = time.monotonic() + timeout_s
+    def has(self, seq: int) -> bool:
+        with self._cv:
+            return seq in self._commands
+
+    def take(self, seq: int, timeout_s: float | None, *, abort: threading.Event | None = None,
+             on_wait: Callable[[float], None] | None = None, report_every_s: float = 5.0) -> Command | None:
+        """The command for ``seq``, waiting at most ``timeout_s`` (None: until it comes, or
+        ``abort`` is set, telling ``on_wait(waited_s)`` every ``report_every_s``); None if
+        none came."""
+        start = time.monotonic()
+        deadline = None if timeout_s is None else start + timeout_s
+        next_report = start + report_every_s
         with self._cv:
             self._waiting = seq
             for old in [s for s in self._commands if s < seq]:
                 del self._commands[old]
             while seq not in self._commands:
-                left = deadline - time.monotonic()
-                if left <= 0 or not self._cv.wait(left):
-                    if seq not in self._commands:
-                        self._waiting = seq + 1
-                        return None
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    break
+                if abort is not None and abort.is_set():
+                    break
+                if deadline is None and now >= next_report:
+                    if on_wait is not None:
+                        on_wait(now - start)
+                    next_report = now + report_every_s
+                wake = min(t for t in (deadline, next_report, now + 0.5) if t is not None)
+                self._cv.wait(max(wake - now, 0.0))
             self._waiting = seq + 1
-            return self._commands.pop(seq)
+            return self._commands.pop(seq, None)

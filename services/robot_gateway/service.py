@@ -3,6 +3,8 @@ commands and behaviour networks from the bus in."""
 
 from __future__ import annotations
 
+import threading
+
 import msgspec
 import numpy as np
 import rerun as rr
@@ -13,7 +15,7 @@ from mdb.messages import Action, BehaviorCurrent, Command, Perception
 from mdb.robot_config import FALLBACKS, RobotConfig, load_robot
 from mdb.runtime import Runtime
 from mdb.service import ServiceSpec
-from mdb.trace import Tracer, open_recording
+from mdb.trace import Tracer
 from services.robot_gateway import protocol as proto
 from services.robot_gateway.link import RobotLink
 from services.robot_gateway.perception import TargetReading
@@ -49,15 +51,21 @@ def robot_config(conf: GatewayConfig) -> RobotConfig:
 
 
 class Gateway:
-    def __init__(self, rt: Runtime, conf: GatewayConfig) -> None:
+    """``serve_tcp=False`` leaves the robots' TCP server out: the in-process lab drives the
+    links itself."""
+
+    def __init__(self, rt: Runtime, conf: GatewayConfig, serve_tcp: bool = True) -> None:
         self.rt, self.conf = rt, conf
         self.robot = robot_config(conf)
-        self.tracer = Tracer(open_recording(f"{NAME}-{rt.instance}"))
+        self.tracer = Tracer(rt.recording(f"{NAME}-{rt.instance}"))
+        self.stopping = threading.Event()
         self.links: dict[str, RobotLink] = {}
         for entry in self.robot.robots:
             self._add_robot(entry.id)
-        self.server = GatewayServer(self.robot, self._attach, self._on_protocol_error).start()
-        rt.set_status(address=f"{self.server.address[0]}:{self.server.address[1]}")
+        self.server = None
+        if serve_tcp:
+            self.server = GatewayServer(self.robot, self._attach, self._on_protocol_error).start()
+            rt.set_status(address=f"{self.server.address[0]}:{self.server.address[1]}")
         rt.every(1.0, self._report)
 
     def _add_robot(self, robot: str) -> None:
@@ -74,8 +82,14 @@ class Gateway:
             action.put(a)
             rt.count(f"actions.{a.source}")
 
+        def on_wait(seq: int, waited: float) -> None:
+            rt.log.warning("lockstep: robot %s, iteration %d has waited %.0f s for the behaviour's command "
+                           "(see the behaviour's status: waiting_for)", robot, seq, waited)
+            rt.count("lockstep_waits")
+
         link = RobotLink(robot, self.robot, publish_perception, publish_action,
-                         trace=self._trace if self.tracer.enabled else None)
+                         trace=self._trace if self.tracer.enabled else None,
+                         lockstep=rt.context.lockstep, on_wait=on_wait, abort=self.stopping)
         self.links[robot] = link
 
         def on_command(cmd: Command, key: str) -> None:
@@ -84,8 +98,7 @@ class Gateway:
 
         def on_behavior(b: BehaviorCurrent, key: str) -> None:
             try:
-                with link._lock:
-                    link.executor.set_behavior(b)
+                link.set_behavior(b)
             except ValueError as exc:
                 rt.reject(key, str(exc))
                 return
@@ -102,10 +115,8 @@ class Gateway:
         self.rt.reject(f"robot:{who}", err.message)
 
     def _report(self) -> None:
-        self.rt.set_status(robots={
-            robot: {**vars(link.stats),
-                    "stale_commands": link.mailbox.stale}
-            for robot, link in self.links.items()}, trace_dropped=self.tracer.dropped)
+        self.rt.set_status(robots={robot: link.snapshot() for robot, link in self.links.items()},
+                           trace_dropped=self.tracer.dropped)
 
     def _trace(self, robot: str, rgb: np.ndarray, readings: dict[str, TargetReading],
                perception: Perception, action: Action) -> None:
@@ -133,7 +144,9 @@ class Gateway:
         self.tracer.submit(log)
 
     def close(self) -> None:
-        self.server.close()
+        self.stopping.set()
+        if self.server is not None:
+            self.server.close()
         self.tracer.close()
 
 

@@ -1,0 +1,218 @@
+"""Competence: how well the models learned in the first k iterations drive the robot.
+
+The metric (docs/experiment.md):
+
+- Evaluation placements: (distance, bearing) pairs drawn from a placement seed, distance
+  uniform in [0.8, 1.5] m, |bearing| uniform in [10, 28] degrees, sides alternating. The
+  robot stands at the arena's centre; an episode ends at the first catch, a loss, or
+  after 30 iterations (the cap). T is the iterations to the catch (the cap if none).
+- Per placement: T_oracle (steering with the true bearing, clipped to the actuator's
+  range), T_random (mean of 5 uniform-random controllers with fixed seeds), T_learner
+  (the models frozen, driven by the behaviour's own decision code, exploration off).
+  Score = (T_random - T_learner) / (T_random - T_oracle), clipped to [-1, 1.5]: 0 is
+  random, 1 the oracle. Competence = the mean score; competent means >= 0.8.
+- Baselines printed with every figure, valid only while straight < 0.3, wrong sign < 0.1
+  and a proportional controller on the perceived angle > 0.85.
+- Iterations to competence: the smallest checkpoint k from which competence stays >= 0.8
+  at every later checkpoint ("held from"); "first reached" beside it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from mdb.division import Division
+from mdb.messages import Action, Perception
+from mdb.robot_config import RobotConfig
+from services.behavior.imagination import Imagination
+from services.behavior.models import CurrentModels
+from services.behavior.selection import NO_EXPLORATION, ActionSelection
+from services.memory.core import make_sample
+from services.memory.pairs import Pair
+from services.robot_gateway.link import RobotLink
+from sim.reference import oracle_action
+from sim.world import World, WorldConfig
+
+DISTANCE_M = (0.8, 1.5)
+BEARING_DEG = (10.0, 28.0)
+CAP = 30
+RANDOM_CONTROLLERS = 5
+COMPETENT = 0.8
+SCORE_RANGE = (-1.0, 1.5)
+VALIDITY = {"straight": ("<", 0.3), "wrong_sign": ("<", 0.1), "proportional": (">", 0.85)}
+PROPORTIONAL_GAIN = 1.0   # rad/s per rad of perceived bearing
+
+Controller = Callable[[World, Perception], float]   # -> angular speed
+
+
+@dataclass(frozen=True)
+class Placement:
+    distance: float   # m, camera to ball
+    bearing: float    # rad, positive to the left
+
+
+def placements(seed: int, n: int = 22) -> list[Placement]:
+    """The evaluation placements of ``seed``: sides alternate, left first."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        d = float(rng.uniform(*DISTANCE_M))
+        b = math.radians(float(rng.uniform(*BEARING_DEG)))
+        out.append(Placement(d, b if i % 2 == 0 else -b))
+    return out
+
+
+# --- controllers ---------------------------------------------------------------------------
+
+
+def oracle(world: World, p: Perception) -> float:
+    return oracle_action(world)
+
+
+def straight(world: World, p: Perception) -> float:
+    return 0.0
+
+
+def _proportional(gain: float) -> Controller:
+    def control(world: World, p: Perception) -> float:
+        w = world.config.max_angular_speed
+        angle = p.sensors.get("ball_angle", 0.0) if p.visible.get("ball") else 0.0
+        return float(np.clip(gain * angle, -w, w))
+    return control
+
+
+proportional = _proportional(PROPORTIONAL_GAIN)
+wrong_sign = _proportional(-PROPORTIONAL_GAIN)
+
+
+def random_controller(seed: int) -> Controller:
+    rng = np.random.default_rng(seed)
+
+    def control(world: World, p: Perception) -> float:
+        w = world.config.max_angular_speed
+        return float(rng.uniform(-w, w))
+    return control
+
+
+def frozen_controller(models: dict[str, object], division: Division, actions: np.ndarray,
+                      other_actions: dict[str, float], actuator: str = "angular_speed",
+                      seed: int = 0) -> Controller:
+    """The behaviour's own decision code on frozen models, exploration off."""
+    frozen = CurrentModels({m: s.n_inputs for m, s in division.models.items()})
+    for model, genome in models.items():
+        if genome is not None:
+            frozen.slots[model].current = genome
+    selection = ActionSelection(Imagination(division, frozen, actuator), actions, other_actions,
+                                NO_EXPLORATION, np.random.default_rng(seed))
+    return lambda world, p: selection.decide(p).value
+
+
+# --- episodes --------------------------------------------------------------------------------
+
+
+@dataclass
+class FreshData:
+    """Pairs seen while evaluating, turned into each world model's samples as the memory would."""
+
+    division: Division
+    pairs: list[Pair] = field(default_factory=list)
+
+    def mse(self, models: dict[str, object]) -> dict[str, float]:
+        from mdb.genome import mse
+
+        out = {}
+        for model, spec in self.division.models.items():
+            if spec.kind == "satisfaction" or models.get(model) is None:
+                continue
+            rows = [s for p in self.pairs if (s := make_sample(self.division, spec, p)[0]) is not None]
+            if rows:
+                x = np.stack([r[0] for r in rows])
+                y = np.array([[r[1]] for r in rows], np.float32)
+                out[model] = mse(models[model], x, y)
+        return out
+
+
+class Episodes:
+    """Evaluation episodes on one reused world, seen through the gateway's perception."""
+
+    def __init__(self, world: WorldConfig, robot: RobotConfig, cap: int = CAP) -> None:
+        self.world = World(world)
+        self.robot, self.cap = robot, cap
+
+    def run(self, placement: Placement, controller: Controller, fresh: FreshData | None = None) -> int:
+        """Iterations until the first catch; the cap after a loss or without a catch."""
+        seen: list[Perception] = []
+        link = RobotLink("eval", self.robot, seen.append, lambda a: None)
+        frame = self.world.reset(0, placement=(placement.distance, placement.bearing))
+        previous: tuple[Perception, Action] | None = None
+        for i in range(1, self.cap + 1):
+            p = link.sense(frame["seq"], frame["time"], frame["camera"]["data"], frame["sensors"])
+            if fresh is not None and previous is not None:
+                fresh.pairs.append(Pair(previous[0].seq, previous[0], previous[1], p))
+            w = controller(self.world, p)
+            previous = (p, Action(seq=p.seq, stamp=p.stamp, actuators={"angular_speed": w, "linear_speed":
+                                                                        self.world.config.linear_speed}))
+            frame = self.world.step({"angular_speed": w})
+            events = {e["event"] for e in self.world.events}
+            if "catch" in events:
+                return i
+            if "lost" in events:
+                return self.cap
+        return self.cap
+
+    def close(self) -> None:
+        self.world.close()
+
+
+@dataclass
+class Reference:
+    """The oracle's and the random controllers' times on a set of placements."""
+
+    placements: list[Placement]
+    oracle: list[int]
+    random: list[float]
+
+    @classmethod
+    def measure(cls, episodes: Episodes, where: list[Placement]) -> "Reference":
+        o = [episodes.run(p, oracle) for p in where]
+        r = [float(np.mean([episodes.run(p, random_controller(s)) for s in range(RANDOM_CONTROLLERS)]))
+             for p in where]
+        return cls(where, o, r)
+
+    def scores(self, times: list[int]) -> list[float]:
+        out = []
+        for t, o, r in zip(times, self.oracle, self.random):
+            span = r - o
+            score = (r - t) / span if span > 0 else 0.0
+            out.append(float(np.clip(score, *SCORE_RANGE)))
+        return out
+
+    def competence(self, episodes: Episodes, controller: Controller, fresh: FreshData | None = None) -> float:
+        return float(np.mean(self.scores([episodes.run(p, controller, fresh) for p in self.placements])))
+
+    def baselines(self, episodes: Episodes) -> dict[str, dict]:
+        """The three sanity baselines, each with whether it meets its validity condition."""
+        out = {}
+        for name, controller in (("straight", straight), ("wrong_sign", wrong_sign), ("proportional", proportional)):
+            value = self.competence(episodes, controller)
+            op, bound = VALIDITY[name]
+            out[name] = {"competence": value, "valid": value < bound if op == "<" else value > bound,
+                         "condition": f"{op} {bound}"}
+        return out
+
+
+def held_from(curve: dict[int, float], threshold: float = COMPETENT) -> tuple[int | None, int | None, bool]:
+    """(held from, first reached, fell back) of a competence curve {k: competence}."""
+    ks = sorted(curve)
+    first = next((k for k in ks if curve[k] >= threshold), None)
+    held = None
+    for i, k in enumerate(ks):
+        if all(curve[j] >= threshold for j in ks[i:]):
+            held = k
+            break
+    fell_back = first is not None and held != first
+    return held, first, fell_back

@@ -1,0 +1,69 @@
+"""What a run of the DMS did, for its summary and the DMS benchmark: skills chosen under
+each motivation, wellbeing over time, iterations with a flat battery, skill switches, and
+the greedy Q policy in every state visited against the hand-written oracle's choice."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from services.dms.core import Dms
+
+
+@dataclass
+class DmsRecord:
+    block: int = 10                       # wellbeing is kept as sums per block of iterations
+    flat_below: float = 0.001             # battery at or below this is flat
+    iterations: int = 0
+    skill_iterations: Counter = field(default_factory=Counter)   # (motivation, skill) -> iterations
+    switches: int = 0
+    flat_battery: int = 0
+    visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
+    _sums: list[float] = field(default_factory=list)
+    _last_skill: str | None = None
+
+    def add(self, dms: Dms, motivation: str, skill: str, state: dict[str, int], battery: float | None) -> None:
+        if self.iterations % self.block == 0:
+            self._sums.append(0.0)
+        self._sums[-1] += dms.wellbeing()
+        self.iterations += 1
+        self.skill_iterations[(motivation, skill)] += 1
+        if self._last_skill is not None and skill != self._last_skill:
+            self.switches += 1
+        self._last_skill = skill
+        if battery is not None and battery <= self.flat_below:
+            self.flat_battery += 1
+        self.visited[tuple(sorted(state.items()))] = motivation
+
+    def mean_wellbeing(self, start: float, end: float) -> float | None:
+        """Mean wellbeing over the fraction [start, end) of the run, at block resolution."""
+        n = len(self._sums)
+        lo, hi = int(round(start * n)), int(round(end * n))
+        if hi <= lo:
+            return None
+        counts = [min(self.block, self.iterations - i * self.block) for i in range(lo, hi)]
+        return sum(self._sums[lo:hi]) / max(sum(counts), 1)
+
+    def policy(self, dms: Dms) -> list[dict]:
+        """The greedy Q policy in each visited state, beside the oracle's choice there."""
+        rows = []
+        for state, motivation in sorted(self.visited.items()):
+            s = dict(state)
+            rows.append({"motivation": motivation, "in_view": {t: bool(v % 2) for t, v in s.items()},
+                         "greedy": dms.greedy(s), "oracle": dms.oracle(motivation)})
+        return rows
+
+    def summary(self, dms: Dms) -> dict:
+        policy = self.policy(dms)
+        per_motivation: dict[str, dict[str, int]] = {}
+        for (motivation, skill), n in sorted(self.skill_iterations.items()):
+            per_motivation.setdefault(motivation, {})[skill] = n
+        agreement = sum(r["greedy"] == r["oracle"] for r in policy) / len(policy) if policy else None
+        return {"iterations": self.iterations, "skills_per_motivation": per_motivation,
+                "wellbeing": {"first_third": self.mean_wellbeing(0, 1 / 3),
+                              "last_third": self.mean_wellbeing(2 / 3, 1),
+                              "second_half": self.mean_wellbeing(0.5, 1)},
+                "flat_battery_iterations": self.flat_battery,
+                "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
+                "q_updates": dms.q.updates, "alpha": dms.q.alpha,
+                "greedy_policy": policy, "policy_agreement": agreement}
