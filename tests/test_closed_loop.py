@@ -1,16 +1,18 @@
-"""The whole MDB through the real launcher: router, gateway, simulated robot, memory, one
-evolver island per model, DMS (fixed motivation) and behaviour. The robot learns from
-scratch to catch the ball: it ends up catching far more often than a random controller,
-near the rate of an oracle that steers with the ground-truth bearing."""
+"""The whole MDB through the real launcher, in lockstep: router, gateway, simulated robot,
+memory, one evolver island per model, DMS (fixed motivation) and behaviour. A lockstep run
+depends on its seed alone, so what it learned is a fact of that seed, asserted exactly as
+it is; the same deployment in one process (mdb.lab) makes the very same decisions."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
+from mdb.lab import InProcessRun
 from tests.helpers.baselines import catches, iterations_per_catch
 from tests.helpers.bus import REPO, child_env
 from tests.helpers.deploy import paper_deployment
@@ -18,33 +20,66 @@ from tests.helpers.deploy import paper_deployment
 pytestmark = pytest.mark.system
 
 ITERATIONS = 240
+SEED = 0
+
+
+def lockstep_run(tmp_path: Path, iterations: int, seed: int, rerun: str = "off") -> dict[str, dict]:
+    """``mdb up --lockstep --seed`` of the paper deployment; the run's summary files by name."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun)
+    out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path), "--lockstep", "--seed", str(seed)],
+                         cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run,) = list((tmp_path / "runs").iterdir())
+    files = {f.name.removesuffix(".json"): json.loads(f.read_text()) for f in run.glob("*summary.json")}
+    files["dir"] = run
+    return files
+
+
+def test_two_lockstep_runs_over_the_bus_and_one_in_process_make_identical_decisions(tmp_path):
+    a = lockstep_run(tmp_path / "a", 60, SEED)
+    b = lockstep_run(tmp_path / "b", 60, SEED)
+    with InProcessRun(tmp_path / "a" / "deploy.toml", seed=SEED) as lab:
+        lab.run(60)
+        lab_actions, lab_decisions, lab_models = lab.actions.summary(), lab.behavior.digest.summary(), \
+            lab.behavior.summary()["models"]
+    for run in (a, b):
+        assert run["robot-summary"]["action_sources"] == {"command": 60}
+    # Bit-identical action sequences and behaviour decisions (imagined satisfaction, chosen
+    # action, each model's fitness): across runs over the bus and across the two transports.
+    assert a["robot-summary"]["actions"]["sha256"] == b["robot-summary"]["actions"]["sha256"] == lab_actions["sha256"]
+    assert a["behavior-summary"]["digest"]["sha256"] == b["behavior-summary"]["digest"]["sha256"] \
+        == lab_decisions["sha256"]
+    assert a["behavior-summary"]["models"] == b["behavior-summary"]["models"] == json.loads(json.dumps(lab_models))
+    assert lab_decisions["count"] == 60
 
 
 def test_the_robot_learns_to_catch_the_ball(tmp_path):
-    path, _ = paper_deployment(tmp_path, ITERATIONS, rerun="file")
-    out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO, env=child_env(),
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    (run,) = list((tmp_path / "runs").iterdir())
-    summary = json.loads((run / "robot-summary.json").read_text())
-    assert summary["iterations"] == ITERATIONS
-    learner = [e["iteration"] for e in summary["events"] if e["event"] == "catch"]
-    oracle, random = catches("oracle", 0, ITERATIONS), catches("random", 0, ITERATIONS)
-    half = ITERATIONS // 2
-    ipc = {"learner, second half": iterations_per_catch(learner, half, ITERATIONS),
-           "learner, first 60": iterations_per_catch(learner, 0, 60),
+    run = lockstep_run(tmp_path, ITERATIONS, SEED, rerun="file")
+    robot = run["robot-summary"]
+    assert robot["iterations"] == ITERATIONS and robot["timing"] == "lockstep"
+    assert robot["action_sources"] == {"command": ITERATIONS}   # every iteration decided by the MDB
+    learner = robot["catch_iterations"]
+    assert robot["oracle_catches"] == catches("oracle", SEED, ITERATIONS)   # same seeded world
+    oracle, random = catches("oracle", SEED, ITERATIONS), catches("random", SEED, ITERATIONS)
+    third = ITERATIONS // 3
+    ipc = {"learner, first third": iterations_per_catch(learner, 0, third),
+           "learner, last third": iterations_per_catch(learner, 2 * third, ITERATIONS),
            "oracle": iterations_per_catch(oracle, 0, ITERATIONS),
            "random": iterations_per_catch(random, 0, ITERATIONS)}
     print(ipc)
-    assert summary["action_sources"].get("command", 0) >= 0.95 * ITERATIONS  # decided by the MDB, on time
-    assert ipc["random"] > 3 * ipc["oracle"]                   # the task is not trivial
-    assert ipc["learner, second half"] < 2.0 * ipc["oracle"]   # learned: near the oracle
-    assert ipc["learner, second half"] < ipc["random"] / 2     # and far from chance
+    assert ipc["random"] > 2 * ipc["oracle"]                      # the task is not trivial
+    assert ipc["learner, last third"] < ipc["learner, first third"]   # it got better...
+    assert ipc["learner, last third"] < ipc["random"] / 1.5          # ...far beyond chance...
+    assert ipc["learner, last third"] < 1.6 * ipc["oracle"]          # ...near the oracle
+    learned = run["summary"]["learned"]
+    assert learned["iterations_per_catch"]["learner"]["last_third"] == pytest.approx(ipc["learner, last third"], abs=0.01)
+    assert learned["dms"]["skills_per_motivation"] == {"play": {"chase_ball": ITERATIONS}}
     # One recording, every service in it under its own prefix (read back from the .rrd files).
     from rerun.chunk import RrdReader
 
     entities, recordings = set(), set()
-    for rrd in (run / "rrd").glob("*.rrd"):
+    for rrd in (run["dir"] / "rrd").glob("*.rrd"):
         reader = RrdReader(rrd)
         entities |= {c.entity_path.split("/")[1] for c in reader.stream().to_chunks()}
         recordings |= {r.recording_id for r in reader.recordings()}

@@ -27,6 +27,7 @@ from mdb import service as svc
 from mdb.bus import BusOptions
 from mdb.config import ConfigError, resolve_path
 from mdb.deployment import Deployment, ProcessConfig, load_deployment
+from mdb.digest import Digest
 from mdb.localbus import BusStalled, LocalBus
 from mdb.messages import Action, ModelBest, Motivation, Satisfaction
 from mdb.run_context import RunContext
@@ -114,6 +115,7 @@ class InProcessRun:
         self.services: dict[str, Any] = {}     # process name -> the service's state object
         self.runtimes: dict[str, Runtime] = {}
         self.records: list[Iteration] = []
+        self.actions = Digest()   # the same records as the simulated robot's summary digests
         self._edit = edit or (lambda name, conf: conf)
         self._build()
 
@@ -186,6 +188,7 @@ class InProcessRun:
             raise BusStalled(f"iteration {seq}: no command came; the behaviour waits for: "
                              f"{'; '.join(waits) or 'nothing (no behaviour service?)'}")
         actuators, source = self.link.act(seq)
+        self.actions.add([seq, {k: float(v) for k, v in sorted(actuators.items())}, source])
         self.bus.run_until_idle()
         self.bus.advance(self.period_s)
         o = self.observer

@@ -1,0 +1,116 @@
+"""The DMS: does object Q-learning learn which skill to choose?
+
+Each seed runs the full experiment (default deploy/full.toml: drives for play and energy, a
+battery that goes flat within the run unless the robot recharges, the dock, Q-learning over
+chase_ball / recharge / rest) in lockstep on the services' own code (mdb.lab), three times:
+with the learned DMS (`policy = "q"`), with a uniform-random skill choice and with the
+hand-written oracle policy (recharge when energy dominates, chase when play does, rest
+otherwise). Per seed: mean wellbeing over the second half for each policy;
+`normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
+battery; the greedy Q policy in each visited state against the oracle's choice
+(`policy_agreement`); skill switches per 100 iterations.
+
+    python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE] [--json PATH] [--jobs N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+from benchlib import parse_seeds, write_json
+
+POLICIES = ("q", "random", "oracle")
+
+
+def run_policy(config: str, seed: int, policy: str, iterations: int) -> dict:
+    """One lockstep run of ``config`` with the DMS's ``policy``: its DMS summary and catches."""
+    from mdb.lab import InProcessRun, replace_config
+
+    t0 = time.perf_counter()
+    edit = lambda name, conf: replace_config(conf, policy=policy) if hasattr(conf, "policy") else conf  # noqa: E731
+    with InProcessRun(config, seed=seed, edit=edit) as run:
+        if run.dms is None:
+            raise SystemExit(f"{config}: the deployment has no DMS service")
+        run.run(iterations)
+        summary = run.dms.summary()
+        summary["catches"] = len(run.catches())
+        summary["battery_end"] = run.world.battery
+    summary["wall_s"] = round(time.perf_counter() - t0, 1)
+    return summary
+
+
+def _median(values: list[float | None]) -> float | None:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.median(finite)) if finite else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="2 seeds x 150 iterations (under a minute on 2 cores)")
+    ap.add_argument("--seeds", help="A-B or A,B,C (default 0-5; --quick 0-1)")
+    ap.add_argument("--iterations", type=int, help="iterations per run (default 1000; --quick 150)")
+    ap.add_argument("--config", default="deploy/full.toml", help="deployment file (default: the full experiment)")
+    ap.add_argument("--jobs", type=int, help="worker processes (default: one per CPU)")
+    ap.add_argument("--json", metavar="PATH")
+    ns = ap.parse_args(argv)
+    seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-5"))
+    iterations = ns.iterations or (150 if ns.quick else 1000)
+    jobs = ns.jobs or max(1, len(__import__("os").sched_getaffinity(0)))
+    t0 = time.perf_counter()
+    work = [(seed, policy) for seed in seeds for policy in POLICIES]
+    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+        futures = {w: pool.submit(run_policy, ns.config, w[0], w[1], iterations) for w in work}
+        runs = {w: f.result() for w, f in futures.items()}
+    per_seed = []
+    for seed in seeds:
+        by = {p: runs[(seed, p)] for p in POLICIES}
+        w = {p: by[p]["wellbeing"]["second_half"] for p in POLICIES}
+        span = w["oracle"] - w["random"]
+        normalized = (w["q"] - w["random"]) / span if abs(span) > 1e-9 else None
+        per_seed.append({"seed": seed, "wellbeing_second_half": w, "normalized_wellbeing": normalized,
+                         "flat_battery_iterations": {p: by[p]["flat_battery_iterations"] for p in POLICIES},
+                         "policy_agreement": by["q"]["policy_agreement"],
+                         "skill_switches_per_100": {p: by[p]["skill_switches_per_100"] for p in POLICIES},
+                         "catches": {p: by[p]["catches"] for p in POLICIES},
+                         "battery_end": {p: by[p]["battery_end"] for p in POLICIES},
+                         "skills_per_motivation": by["q"]["skills_per_motivation"],
+                         "greedy_policy": by["q"]["greedy_policy"],
+                         "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
+    result = {"config": ns.config, "seeds": seeds, "iterations": iterations,
+              "median_normalized_wellbeing": _median([r["normalized_wellbeing"] for r in per_seed]),
+              "median_policy_agreement": _median([r["policy_agreement"] for r in per_seed]),
+              "flat_battery_iterations": {p: int(sum(r["flat_battery_iterations"][p] for r in per_seed))
+                                          for p in POLICIES},
+              "median_wellbeing_second_half": {p: _median([r["wellbeing_second_half"][p] for r in per_seed])
+                                               for p in POLICIES},
+              "median_skill_switches_per_100": {p: _median([r["skill_switches_per_100"][p] for r in per_seed])
+                                                for p in POLICIES},
+              "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed}
+    fmt = lambda v, spec=".3f": "-" if v is None else format(v, spec)  # noqa: E731
+    print(f"\nDMS, {ns.config}, lockstep on the services' code: {len(seeds)} seed(s) x {iterations} iterations")
+    print(f"{'seed':>4} {'wellbeing q':>12} {'random':>8} {'oracle':>8} {'normalized':>11} {'flat q/rnd/orc':>16}"
+          f" {'agreement':>10} {'switches/100':>13} {'catches q/rnd/orc':>18}")
+    for r in per_seed:
+        w, f, c = r["wellbeing_second_half"], r["flat_battery_iterations"], r["catches"]
+        print(f"{r['seed']:>4} {fmt(w['q']):>12} {fmt(w['random']):>8} {fmt(w['oracle']):>8} "
+              f"{fmt(r['normalized_wellbeing'], '+.2f'):>11} {f['q']:>5}/{f['random']}/{f['oracle']:<6} "
+              f"{fmt(r['policy_agreement'], '.2f'):>10} {fmt(r['skill_switches_per_100']['q'], '.1f'):>13} "
+              f"{c['q']:>8}/{c['random']}/{c['oracle']}")
+    print(f"median normalized wellbeing {fmt(result['median_normalized_wellbeing'], '+.2f')} "
+          f"(0: random choice, 1: the oracle policy); median policy agreement "
+          f"{fmt(result['median_policy_agreement'], '.2f')}; flat-battery iterations (all seeds) "
+          + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
+          + f" ({result['wall_s']} s)")
+    if ns.json:
+        write_json(ns.json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
