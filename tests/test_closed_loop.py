@@ -74,6 +74,8 @@ def test_the_robot_learns_to_catch_the_ball(tmp_path):
     assert ipc["learner, last third"] < 1.6 * ipc["oracle"]          # ...near the oracle
     learned = run["summary"]["learned"]
     assert learned["iterations_per_catch"]["learner"]["last_third"] == pytest.approx(ipc["learner, last third"], abs=0.01)
+    assert learned["iterations_per_catch"]["oracle"]["first_third"] == pytest.approx(
+        iterations_per_catch(oracle, 0, third), abs=0.01)
     assert learned["dms"]["skills_per_motivation"] == {"play": {"chase_ball": ITERATIONS}}
     # One recording, every service in it under its own prefix (read back from the .rrd files).
     from rerun.chunk import RrdReader

@@ -1,0 +1,120 @@
+"""The in-process bus, the competence metric's arithmetic, and the lab's stall report."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import pytest
+
+from mdb.config import resolve_path
+from mdb.deployment import load_deployment
+from mdb.lab import InProcessRun
+from mdb.lab.evaluation import BEARING_DEG, DISTANCE_M, Reference, held_from, placements
+from mdb.localbus import BusStalled, LocalBus
+from mdb.transport import Reply
+
+
+def test_local_bus_delivers_in_publication_order_to_every_matching_subscriber():
+    bus = LocalBus()
+    a, b = bus.transport(), bus.transport()
+    got: list[tuple[str, str, bytes]] = []
+    a.subscribe("mdb/aibo/**", lambda k, p: got.append(("a", k, p)))
+    b.subscribe("mdb/aibo/models/*/best/*", lambda k, p: got.append(("b", k, p)))
+    pub = b.publisher("mdb/aibo/models/w/best/x", reliable=True, express=False)
+    pub.put(b"1")
+    a.publisher("mdb/aibo/action", reliable=True, express=False).put(b"2")
+    pub.put(b"3")
+    assert got == [("a", "mdb/aibo/models/w/best/x", b"1"), ("b", "mdb/aibo/models/w/best/x", b"1"),
+                   ("a", "mdb/aibo/action", b"2"),
+                   ("a", "mdb/aibo/models/w/best/x", b"3"), ("b", "mdb/aibo/models/w/best/x", b"3")]
+    a.close()
+    pub.put(b"4")
+    assert got[-1] == ("b", "mdb/aibo/models/w/best/x", b"4")   # a's subscription went with it
+
+
+def test_local_bus_queries_carry_parameters_and_collect_every_reply():
+    bus = LocalBus()
+    t = bus.transport()
+
+    def answer(query):
+        query.reply(query.request.key, repr(sorted(query.request.parameters.items())).encode())
+        query.finish()
+
+    t.queryable("mdb/aibo/ltm/*", answer)
+    (reply,) = list(t.get("mdb/aibo/ltm/w?limit=3;model=w", timeout=1.0))
+    assert isinstance(reply, Reply) and reply.payload == b"[('limit', '3'), ('model', 'w')]"
+    assert list(t.get("mdb/aibo/stm/w", timeout=1.0)) == []
+
+
+def test_local_bus_liveliness_reports_joins_history_and_leaves():
+    bus = LocalBus()
+    a, b = bus.transport(), bus.transport()
+    early = a.declare_token("mdb/aibo/alive/evolver/e1")
+    seen: list[tuple[str, bool]] = []
+    b.subscribe_liveliness("mdb/aibo/alive/evolver/*", lambda k, j: seen.append((k, j)), history=True)
+    late = a.declare_token("mdb/aibo/alive/evolver/e2")
+    a.declare_token("mdb/aibo/alive/memory/m")
+    early.undeclare()
+    assert seen == [("mdb/aibo/alive/evolver/e1", True), ("mdb/aibo/alive/evolver/e2", True),
+                    ("mdb/aibo/alive/evolver/e1", False)]
+    late.undeclare()
+    assert seen[-1] == ("mdb/aibo/alive/evolver/e2", False)
+
+
+def test_local_bus_timers_fire_in_time_order_on_the_manual_clock():
+    bus = LocalBus()
+    fired: list[tuple[str, float]] = []
+    bus.every(0.3, lambda: fired.append(("slow", bus.clock.monotonic())))
+    bus.every(0.2, lambda: fired.append(("fast", bus.clock.monotonic())))
+    bus.post(lambda: fired.append(("work", bus.clock.monotonic())))
+    bus.advance(0.65)
+    assert [(n, round(t, 2)) for n, t in fired] == [("work", 0.0), ("fast", 0.2), ("slow", 0.3), ("fast", 0.4),
+                                                    ("slow", 0.6), ("fast", 0.6)]
+    assert bus.clock.monotonic() == pytest.approx(0.65)
+
+
+def test_run_until_says_when_the_bus_went_idle_before_the_condition():
+    bus = LocalBus()
+    state = {"n": 0}
+
+    def tick():
+        state["n"] += 1
+        if state["n"] < 3:
+            bus.post(tick)
+
+    bus.post(tick)
+    assert bus.run_until(lambda: state["n"] == 2) and state["n"] == 2
+    assert not bus.run_until(lambda: state["n"] == 10) and state["n"] == 3
+
+
+def test_placements_are_explicit_seeded_alternating_and_within_the_ranges():
+    p = placements(1000, 22)
+    assert p == placements(1000, 22) and p != placements(1001, 22)
+    assert all(DISTANCE_M[0] <= x.distance <= DISTANCE_M[1] for x in p)
+    assert all(math.radians(BEARING_DEG[0]) <= abs(x.bearing) <= math.radians(BEARING_DEG[1]) for x in p)
+    assert [x.bearing > 0 for x in p[:4]] == [True, False, True, False]
+
+
+def test_scores_are_zero_at_random_one_at_the_oracle_and_clipped():
+    ref = Reference(placements=placements(0, 4), oracle=[5, 5, 5, 30], random=[25.0, 25.0, 25.0, 30.0])
+    assert ref.scores([25, 5, 15, 12]) == [0.0, 1.0, 0.5, 0.0]   # last: no span, no credit
+    assert ref.scores([30, 0, 5, 5])[:2] == [-0.25, 1.25]
+    assert ref.scores([100, -100, 5, 5])[:2] == [-1.0, 1.5]
+
+
+@pytest.mark.parametrize("curve, expected", [
+    ({5: 0.1, 10: 0.9, 20: 0.95}, (10, 10, False)),
+    ({5: 0.9, 10: 0.5, 20: 0.85, 40: 0.81}, (20, 5, True)),    # fell back once: counted from 20
+    ({5: 0.9, 10: 0.95, 20: 0.5}, (None, 5, True)),           # not held at the end: not competent
+    ({5: 0.1, 10: 0.2}, (None, None, False)),
+])
+def test_competence_counts_only_when_it_holds_at_every_later_checkpoint(curve, expected):
+    assert held_from(curve) == expected
+
+
+def test_a_lockstep_run_names_the_service_it_waits_for():
+    d = load_deployment(resolve_path("deploy/paper.toml"))
+    without_memory = msgspec.structs.replace(d, process=[p for p in d.process if p.name != "memory"])
+    with InProcessRun(without_memory, seed=0) as run, pytest.raises(BusStalled, match="memory"):
+        run.step()
