@@ -116,3 +116,23 @@ def test_bad_sensors(over, code, fragment):
     with pytest.raises(proto.ProtocolError) as err:
         proto.check_sensors(sensors(**over), 4, 2, RANGES)
     assert err.value.code == code and fragment in err.value.message
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.one_of(st.text(max_size=8), st.binary(max_size=8)),
+                       st.one_of(st.floats(), st.integers(), st.text(max_size=4), st.binary(max_size=4), st.none(),
+                                 st.booleans()), max_size=6))
+def test_sensor_maps_with_keys_of_mixed_types_only_ever_raise_protocol_errors(extra):
+    # Text and binary keys in one map (b"laser" beside "sonar") once broke the error message.
+    raw = {"battery": 0.5, "head_angle": 0.0, **extra}
+    try:
+        proto.check_sensors(sensors(sensors=raw), 4, 2, RANGES)
+    except proto.ProtocolError as err:
+        assert err.code in (proto.BAD_MESSAGE, proto.OUT_OF_RANGE) and err.message.startswith("sensors.sensors")
+
+
+def test_unknown_text_and_binary_sensor_keys_are_named_in_the_error():
+    raw = {"battery": 0.5, "head_angle": 0.0, "sonar": 1.0, b"laser": 1.0}
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.check_sensors(sensors(sensors=raw), 4, 2, RANGES)
+    assert err.value.code == proto.BAD_MESSAGE and "b'laser'" in err.value.message and "'sonar'" in err.value.message

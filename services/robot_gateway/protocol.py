@@ -145,7 +145,8 @@ def check_sensors(message: dict, width: int, height: int,
         if not low <= v <= high:
             raise ProtocolError(OUT_OF_RANGE, f"sensors.sensors.{name}: {v} outside the configured range [{low}, {high}]")
         values[name] = float(v)
-    unknown = sorted(set(raw) - set(ranges))
+    # Keys may be text, bytes or numbers in one map: sort by repr so the message never fails.
+    unknown = sorted((k for k in raw if k not in ranges), key=repr)
     if unknown:
         raise ProtocolError(BAD_MESSAGE, f"sensors.sensors: unknown sensors {unknown}")
     return seq, stamp, data, values
