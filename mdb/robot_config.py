@@ -106,6 +106,9 @@ class GatewaySettings(Config):
     max_frame_bytes: int = 262_144
     heartbeat_s: float = 1.0           # a silent robot is dropped after 3 of these
     stall_timeout_s: float = 2.0       # a frame started but not finished within this
+    handshake_timeout_s: float = 5.0   # a connection must say hello within this
+    max_connections: int = 64          # connections held at once; more are refused with `busy`
+    max_handshaking: int = 16          # of which still before their hello
     command_timeout_ms: float = 50.0   # reactive deadline: act without a command after it
     fallback: str = "hold"             # what the reactive executor does without a command
 
@@ -114,6 +117,9 @@ class GatewaySettings(Config):
         check_range("max_frame_bytes", self.max_frame_bytes, 64, 64 << 20)
         check_range("heartbeat_s", self.heartbeat_s, 0.01, 3600)
         check_range("stall_timeout_s", self.stall_timeout_s, 0.01, 3600)
+        check_range("handshake_timeout_s", self.handshake_timeout_s, 0.01, 3600)
+        check_range("max_connections", self.max_connections, 1, 100_000)
+        check_range("max_handshaking", self.max_handshaking, 1, 100_000)
         check_range("command_timeout_ms", self.command_timeout_ms, 0.0, 3_600_000)
         check_choice("fallback", self.fallback, FALLBACKS)
 

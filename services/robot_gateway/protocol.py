@@ -29,6 +29,7 @@ HANDSHAKE_REQUIRED = "handshake_required"
 BAD_MESSAGE = "bad_message"
 OUT_OF_RANGE = "out_of_range"
 TIMEOUT = "timeout"
+BUSY = "busy"            # refused: the gateway holds as many connections as it is configured for
 
 ROBOT_TYPES = ("hello", "sensors", "heartbeat", "bye")
 

@@ -4,6 +4,13 @@ It knows nothing of the bus: for a robot that completed its handshake it asks ``
 for a link, hands it each sensor frame and sends back the action the link returns. Every
 protocol violation gets an error frame (where the socket still takes one), the connection
 is closed, ``on_error`` is told, and the server goes on serving the other robots.
+
+What a hostile or broken peer can hold is bounded: a frame must be complete within
+``stall_timeout_s`` of its first byte (trickling bytes does not extend it), the hello must
+come within ``handshake_timeout_s``, and at most ``max_connections`` connections (of them
+``max_handshaking`` before their hello) are served at once; more are refused with ``busy``.
+The accept loop survives the operating system's errors (out of file descriptors, out of
+threads): it tells ``on_accept_error``, backs off and goes on accepting.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ log = logging.getLogger("mdb.robot_gateway.server")
 
 READ_CHUNK = 1 << 16
 POLL_S = 0.05
+ACCEPT_BACKOFF_MAX_S = 1.0
 
 
 class Link(Protocol):
@@ -33,11 +41,15 @@ class Link(Protocol):
 class GatewayServer:
     def __init__(self, config: RobotConfig, attach: Callable[[str], Link],
                  on_error: Callable[[str, proto.ProtocolError], None],
-                 bind: str | None = None, port: int | None = None) -> None:
+                 bind: str | None = None, port: int | None = None,
+                 on_accept_error: Callable[[Exception], None] | None = None) -> None:
         self.config = config
         self.settings = config.gateway
         self._attach = attach
         self._on_error = on_error
+        self._on_accept_error = on_accept_error or (lambda exc: None)
+        self._open = 0          # connections being served
+        self._handshaking = 0   # of which before their hello
         self._tokens = {r.id: r.token for r in config.robots}
         self._ranges = config.raw_ranges()
         self._connected: set[str] = set()
@@ -70,19 +82,75 @@ class GatewayServer:
             return sorted(self._connected)
 
     def _accept_loop(self) -> None:
+        backoff = POLL_S
         while not self._stop.is_set():
             try:
                 conn, peer = self._sock.accept()
             except (socket.timeout, TimeoutError):
                 continue
-            except OSError:
+            except OSError as exc:
                 if self._stop.is_set():
                     return
-                raise
-            t = threading.Thread(target=self._serve, args=(conn, f"{peer[0]}:{peer[1]}"),
-                                 name=f"robot-{peer[1]}", daemon=True)
-            t.start()
+                # EMFILE, ENFILE, ENOBUFS, ECONNABORTED...: the listening socket itself is
+                # fine; wait a little (the condition may pass) and accept again.
+                self._accept_failed(exc, backoff)
+                backoff = min(2 * backoff, ACCEPT_BACKOFF_MAX_S)
+                continue
+            backoff = POLL_S
+            name = f"{peer[0]}:{peer[1]}"
+            refusal = self._reserve()
+            if refusal is not None:
+                self._on_error(name, refusal)
+                _send_error(conn, refusal)
+                conn.close()
+                continue
+            try:
+                t = threading.Thread(target=self._serve, args=(conn, name), name=f"robot-{peer[1]}", daemon=True)
+                t.start()
+            except Exception as exc:  # RuntimeError: can't start new thread
+                self._unreserve(welcomed=False)
+                _send_error(conn, proto.ProtocolError(proto.BUSY, "the gateway cannot serve another connection now"))
+                conn.close()
+                self._accept_failed(exc, backoff)
+                continue
             self._threads = [x for x in self._threads if x.is_alive()] + [t]
+
+    def _accept_failed(self, exc: Exception, wait_s: float) -> None:
+        log.warning("accepting a robot connection failed (%s); trying again in %.2f s", exc, wait_s)
+        try:
+            self._on_accept_error(exc)
+        except Exception:
+            log.exception("on_accept_error failed")
+        self._stop.wait(wait_s)
+
+    def _reserve(self) -> proto.ProtocolError | None:
+        s = self.settings
+        with self._lock:
+            if self._open >= s.max_connections:
+                return proto.ProtocolError(proto.BUSY, f"the gateway already serves {self._open} connections "
+                                                       f"(max_connections = {s.max_connections})")
+            if self._handshaking >= s.max_handshaking:
+                return proto.ProtocolError(proto.BUSY, f"{self._handshaking} connections are still before their "
+                                                       f"hello (max_handshaking = {s.max_handshaking})")
+            self._open += 1
+            self._handshaking += 1
+            return None
+
+    def _unreserve(self, welcomed: bool) -> None:
+        with self._lock:
+            self._open -= 1
+            if not welcomed:
+                self._handshaking -= 1
+
+    def _welcomed(self) -> None:
+        with self._lock:
+            self._handshaking -= 1
+
+    @property
+    def open_connections(self) -> tuple[int, int]:
+        """(connections served, of which before their hello)."""
+        with self._lock:
+            return self._open, self._handshaking
 
     # --- one connection ----------------------------------------------------------------
 
@@ -91,9 +159,10 @@ class GatewayServer:
         conn.settimeout(POLL_S)
         robot: str | None = None
         link: Link | None = None
+        welcomed = False
         try:
             reader = _Reader(conn, proto.FrameDecoder(self.settings.max_frame_bytes), self.settings, self._stop)
-            hello = reader.next_frame()
+            hello = reader.next_frame(deadline=time.monotonic() + self.settings.handshake_timeout_s)
             if hello is None:
                 return
             robot, _, token = proto.check_hello(hello)
@@ -104,6 +173,8 @@ class GatewayServer:
                 self._release(robot)
                 raise
             s, c = self.settings, self.config.camera
+            welcomed = True   # no longer before its hello: frees the slot before the peer can react
+            self._welcomed()
             conn.sendall(proto.encode_frame({
                 "type": "welcome", "protocol": proto.PROTOCOL_VERSION, "robot": robot,
                 "heartbeat_s": s.heartbeat_s, "max_frame_bytes": s.max_frame_bytes,
@@ -136,12 +207,15 @@ class GatewayServer:
             _send_error(conn, err)
         except (ConnectionError, OSError) as exc:
             log.info("robot %s (%s) connection lost: %s", robot or "?", peer, exc)
+        except Exception:  # a defect, not the peer's fault: log it, close, keep serving the others
+            log.exception("robot %s (%s): unexpected error; closing the connection", robot or "?", peer)
         finally:
             if link is not None:
                 link.detach()
                 self._release(robot)
                 log.info("robot %s disconnected", robot)
             conn.close()
+            self._unreserve(welcomed)
 
     def _admit(self, robot: str, token: str) -> None:
         if robot not in self._tokens:
@@ -159,37 +233,52 @@ class GatewayServer:
 
 
 class _Reader:
-    """Frames from a socket, enforcing the stall and silence timeouts."""
+    """Frames from a socket, enforcing the stall, silence and handshake timeouts."""
 
     def __init__(self, conn: socket.socket, decoder: proto.FrameDecoder, settings, stop: threading.Event) -> None:
         self.conn, self.decoder, self.settings, self.stop = conn, decoder, settings, stop
         self.frames: list[dict] = []
         self.last_bytes = time.monotonic()
+        self.frame_started: float | None = None   # when the unfinished frame's first byte came
 
-    def next_frame(self) -> dict | None:
-        """The next frame; None when the peer closed or the server stops."""
+    def next_frame(self, deadline: float | None = None) -> dict | None:
+        """The next frame; None when the peer closed or the server stops. ``deadline``
+        (monotonic): the frame must be complete by then (the handshake)."""
         while not self.frames:
             if self.stop.is_set():
                 return None
             try:
                 data = self.conn.recv(READ_CHUNK)
             except (socket.timeout, TimeoutError):
-                self._check_timeouts()
+                self._check_timeouts(deadline)
                 continue
             if not data:
                 if self.decoder.pending:
                     raise proto.ProtocolError(proto.BAD_FRAME,
                                               f"connection closed inside a frame ({self.decoder.pending} bytes pending)")
                 return None
-            self.last_bytes = time.monotonic()
+            now = time.monotonic()
+            self.last_bytes = now
+            if self.frame_started is None:
+                self.frame_started = now
             self.frames.extend(self.decoder.feed(data))
+            if not self.decoder.pending:
+                self.frame_started = None
+            elif self.frames:
+                self.frame_started = now   # one frame ended and the next began in this read
+            self._check_timeouts(deadline)
         return self.frames.pop(0)
 
-    def _check_timeouts(self) -> None:
-        idle = time.monotonic() - self.last_bytes
-        if self.decoder.pending and idle > self.settings.stall_timeout_s:
-            raise proto.ProtocolError(proto.TIMEOUT, f"frame stalled: {self.decoder.pending} bytes, "
-                                                     f"nothing more for {idle:.1f} s")
+    def _check_timeouts(self, deadline: float | None) -> None:
+        now = time.monotonic()
+        if self.frame_started is not None and now - self.frame_started > self.settings.stall_timeout_s:
+            raise proto.ProtocolError(proto.TIMEOUT, f"frame stalled: {self.decoder.pending} bytes in "
+                                                     f"{now - self.frame_started:.1f} s, not complete within "
+                                                     f"stall_timeout_s = {self.settings.stall_timeout_s}")
+        if deadline is not None and now > deadline and not self.frames:
+            raise proto.ProtocolError(proto.TIMEOUT, f"no hello within handshake_timeout_s = "
+                                                     f"{self.settings.handshake_timeout_s}")
+        idle = now - self.last_bytes
         if idle > 3 * self.settings.heartbeat_s:
             raise proto.ProtocolError(proto.TIMEOUT, f"silent for {idle:.1f} s (heartbeat is {self.settings.heartbeat_s} s)")
 

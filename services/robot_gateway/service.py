@@ -64,7 +64,8 @@ class Gateway:
             self._add_robot(entry.id)
         self.server = None
         if serve_tcp:
-            self.server = GatewayServer(self.robot, self._attach, self._on_protocol_error).start()
+            self.server = GatewayServer(self.robot, self._attach, self._on_protocol_error,
+                                        on_accept_error=self._on_accept_error).start()
             rt.set_status(address=f"{self.server.address[0]}:{self.server.address[1]}")
         rt.every(1.0, self._report)
 
@@ -114,9 +115,16 @@ class Gateway:
         self.rt.count(f"protocol.{err.code}")
         self.rt.reject(f"robot:{who}", err.message)
 
+    def _on_accept_error(self, exc: Exception) -> None:
+        self.rt.count("accept_errors")
+        self.rt.set_status(last_accept_error=f"{type(exc).__name__}: {exc}")
+
     def _report(self) -> None:
+        extra = {}
+        if self.server is not None:
+            extra["connections"], extra["handshaking"] = self.server.open_connections
         self.rt.set_status(robots={robot: link.snapshot() for robot, link in self.links.items()},
-                           trace_dropped=self.tracer.dropped)
+                           trace_dropped=self.tracer.dropped, **extra)
 
     def _trace(self, robot: str, rgb: np.ndarray, readings: dict[str, TargetReading],
                perception: Perception, action: Action) -> None:

@@ -1,0 +1,149 @@
+"""The robots' TCP server on real sockets, without the bus: what a hostile or broken peer
+can hold is bounded, and the accept loop outlives the operating system's errors."""
+
+from __future__ import annotations
+
+import errno
+import socket
+import struct
+import threading
+
+import msgspec
+import pytest
+
+from mdb.config import resolve_path
+from mdb.robot_config import load_robot
+from services.robot_gateway import protocol as proto
+from services.robot_gateway import server as srv
+from tests.helpers.robot_client import RawRobot
+
+
+class _Link:
+    def iteration(self, seq, stamp, image, sensors):
+        return {"angular_speed": 0.0, "linear_speed": 0.1}, "command"
+
+    def detach(self) -> None:
+        pass
+
+
+@pytest.fixture
+def serve():
+    started: list[srv.GatewayServer] = []
+
+    def make(**settings) -> tuple[srv.GatewayServer, list[tuple[str, proto.ProtocolError]], list[Exception]]:
+        robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+        robot = msgspec.structs.replace(robot, gateway=msgspec.structs.replace(robot.gateway, **settings))
+        errors: list[tuple[str, proto.ProtocolError]] = []
+        accept_errors: list[Exception] = []
+        s = srv.GatewayServer(robot, lambda r: _Link(), lambda who, e: errors.append((who, e)), port=0,
+                              on_accept_error=accept_errors.append).start()
+        started.append(s)
+        return s, errors, accept_errors
+
+    yield make
+    for s in started:
+        s.close()
+
+
+def test_a_frame_trickled_a_byte_at_a_time_times_out_from_its_first_byte(serve):
+    server, errors, _ = serve(stall_timeout_s=0.5, heartbeat_s=30.0)
+    robot = RawRobot(server.address[1])
+    assert robot.hello()["type"] == "welcome"
+    robot.send_raw(struct.pack(">I", 200))
+    closed = threading.Event()
+
+    def trickle():   # one byte every 0.1 s: each resets the silence timer, none completes the frame
+        while not closed.wait(0.1):
+            try:
+                robot.send_raw(b"\x00")
+            except OSError:
+                return
+
+    threading.Thread(target=trickle, daemon=True).start()
+    try:
+        reply = robot.receive()
+    finally:
+        closed.set()
+    assert reply["type"] == "error" and reply["code"] == proto.TIMEOUT and "stall_timeout_s" in reply["message"]
+    assert robot.receive() is None
+
+
+def test_a_connection_that_never_says_hello_is_closed_after_the_handshake_timeout(serve):
+    server, errors, _ = serve(handshake_timeout_s=0.3, heartbeat_s=30.0)
+    robot = RawRobot(server.address[1])
+    reply = robot.receive()
+    assert reply["code"] == proto.TIMEOUT and "no hello" in reply["message"]
+    assert robot.receive() is None and server.open_connections == (0, 0) or _settled(server)
+
+
+def _settled(server: srv.GatewayServer) -> bool:
+    # The count drops when the serving thread has finished; the peer may see the close first.
+    for t in list(server._threads)[1:]:
+        t.join(5)
+    return server.open_connections == (0, 0)
+
+
+def test_connections_beyond_the_caps_are_refused_with_busy(serve):
+    server, errors, _ = serve(max_connections=2, max_handshaking=1, heartbeat_s=30.0, handshake_timeout_s=30.0)
+    port = server.address[1]
+    silent = RawRobot(port)                       # holds the one pre-hello slot
+    second = RawRobot(port)
+    reply = second.receive()
+    assert reply["code"] == proto.BUSY and "max_handshaking = 1" in reply["message"]
+    assert silent.hello()["type"] == "welcome"    # welcomed: the pre-hello slot is free again
+    other = RawRobot(port)                        # the second of two connections
+    third = RawRobot(port)
+    assert third.receive()["code"] == proto.BUSY
+    other.close()
+    silent.close()
+    assert _settled(server)
+    again = RawRobot(port)                        # freed slots serve new robots
+    assert again.hello()["type"] == "welcome"
+    assert sum(e.code == proto.BUSY for _, e in errors) == 2
+
+
+class _FlakyListener:
+    """The real listening socket, whose accept first fails as a process out of descriptors does."""
+
+    def __init__(self, sock: socket.socket, failures: int) -> None:
+        self.sock, self.failures = sock, failures
+        self.exhausted = threading.Event()
+
+    def accept(self):
+        if self.failures:
+            self.failures -= 1
+            raise OSError(errno.EMFILE, "Too many open files")
+        self.exhausted.set()
+        return self.sock.accept()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_the_accept_loop_survives_os_errors_and_still_welcomes_robots(serve):
+    server, _, accept_errors = serve()
+    server._sock = flaky = _FlakyListener(server._sock, failures=3)
+    assert flaky.exhausted.wait(10)
+    robot = RawRobot(server.address[1])
+    assert robot.hello()["type"] == "welcome"
+    assert [e.errno for e in accept_errors] == [errno.EMFILE] * 3
+
+
+def test_a_thread_that_cannot_start_refuses_that_robot_and_serves_the_next(serve, monkeypatch):
+    server, _, accept_errors = serve()
+    real = threading.Thread
+    calls = {"n": 0}
+
+    class OnceFailing(real):
+        def start(self):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise RuntimeError("can't start new thread")
+            super().start()
+
+    monkeypatch.setattr(srv.threading, "Thread", OnceFailing)
+    first = RawRobot(server.address[1])
+    assert first.receive()["code"] == proto.BUSY
+    second = RawRobot(server.address[1])
+    assert second.hello()["type"] == "welcome"
+    assert isinstance(accept_errors[0], RuntimeError) and server.open_connections[0] == 1
