@@ -8,7 +8,7 @@ import pytest
 from mdb.config import resolve_path
 from mdb.division import DivisionConfig, ModelOverride, divide
 from mdb.genome import Genome, mse
-from mdb.messages import Action, Perception, Satisfaction
+from mdb.messages import Action, ModelBest, Perception, Satisfaction
 from mdb.robot_config import load_robot
 from services.memory.core import Memory, MemoryConfig, MemoryError_
 from services.memory.criterion import StoreCriterion, Tracker
@@ -160,9 +160,8 @@ def test_stm_journal_survives_a_restart(tmp_path):
     for seq in range(6):
         m.add_perception(_perception(seq, d=1.0 + seq / 10))
         m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
-    m.flush()
     before = m.snapshot("w_ball_distance")
-    m.ltm.close()
+    m.close()                                      # a clean shutdown: journaled, versions released
     again = _memory(tmp_path)
     after = again.snapshot("w_ball_distance")
     assert after.version == before.version and after.inputs == before.inputs and after.targets == before.targets
@@ -177,3 +176,39 @@ def test_a_jump_no_action_could_make_stays_out_of_the_world_models(tmp_path):
     changed = m.add_perception(_perception(1, d=1.4)).changed   # the teacher re-placed the ball
     assert "w_ball_distance" not in changed and m.counters["implausible.w_ball_distance"] == 1
     assert "w_ball_angle" in changed                     # the angle's own change was plausible
+
+
+def test_the_store_rule_survives_a_restart_of_the_memory(tmp_path):
+    criterion = StoreCriterion(success_mse=0.01, stable_versions=2, stability=1.0, improve_factor=0.7)
+    genome = Genome.random([3, 4, 1], np.random.default_rng(0), scale=0.5)
+
+    def best(version, fitness):
+        return ModelBest(model="w_ball_angle", worker="x", genome=genome, fitness=fitness, stm_version=version,
+                         generation=version)
+
+    m = _memory(tmp_path, store=criterion)
+    assert not m.on_model_best(best(1, 0.002)) and m.on_model_best(best(2, 0.002))   # stored
+    m.ltm.close()
+    again = _memory(tmp_path, store=criterion)          # the memory restarted (same LTM file)
+    assert not again.on_model_best(best(3, 0.004)) and not again.on_model_best(best(4, 0.004))  # worse: not stored
+    assert again.on_model_best(best(5, 0.001))          # clearly better: stored
+    assert again.ltm.count("w_ball_angle") == 2
+
+
+def test_stm_versions_are_never_reused_after_a_crash(tmp_path):
+    m = _memory(tmp_path)
+    for seq in range(3):
+        m.add_perception(_perception(seq, d=1.0 + seq / 10))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    m.flush()                                      # the journal holds this version...
+    journaled = m.stms["w_ball_angle"].version
+    for seq in range(3, 6):                        # ...these later ones are announced, then a crash
+        m.add_perception(_perception(seq, d=1.0 + seq / 10))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    announced = m.stms["w_ball_angle"].version
+    assert announced > journaled
+    m.ltm.close()                                  # no flush: the journal is older than the bus
+    again = _memory(tmp_path)
+    assert again.stms["w_ball_angle"].size == 2                     # what the journal held
+    again.add_perception(_perception(6, d=1.5))
+    assert again.stms["w_ball_angle"].version > announced

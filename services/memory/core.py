@@ -22,6 +22,7 @@ from services.memory.pairs import Joiner, Pair
 from services.memory.stm import Stm, StmConfig
 
 log = logging.getLogger("mdb.memory")
+VERSION_BLOCK = 1000   # STM versions reserved per database write (unique across restarts)
 
 
 class MemoryConfig(Config):
@@ -161,6 +162,8 @@ class Memory:
                 self.changed.add(model_id)
                 self.dirty = True
                 self.counters[f"stored.{model_id}"] += 1
+                if self.stms[model_id].version >= self._reserved[model_id]:
+                    self._reserve(model_id, self.stms[model_id].version)
 
     def _sample(self, spec: ModelSpec, pair: Pair) -> tuple[np.ndarray, float] | None:
         try:
@@ -252,7 +255,22 @@ class Memory:
             self.ltm.save_stm({m: msgpack.packb(s.state(), use_bin_type=True) for m, s in self.stms.items()})
             self.dirty = False
 
+    def close(self) -> None:
+        """A clean shutdown: the journal holds every announced version, so a restart goes on
+        from it without a jump; then the LTM closes."""
+        self.flush()
+        for model, stm in self.stms.items():
+            self.ltm.reserve_versions(model, stm.version)
+        self.ltm.close()
+
     def _restore(self) -> None:
+        # The store rule ("again only when improve_factor better than the last stored") must
+        # survive a restart, or a restarted memory fills the LTM with worse duplicates.
+        for model, tracker in self.trackers.items():
+            entries = self.ltm.entries(model)
+            if entries:
+                last = max(entries, key=lambda e: (e.created, e.entry_id or 0))
+                tracker.stored_fitness, tracker.stored_motivation = last.fitness, last.motivation
         for model, blob in self.ltm.load_stm().items():
             stm = self.stms.get(model)
             if stm is None:
@@ -263,3 +281,17 @@ class Memory:
                 log.warning("STM of %s not restored (%s): starting it empty", model, exc)
                 continue
             log.info("STM of %s restored: %d samples, version %d", model, stm.size, stm.version)
+        # A version names one STM content, across restarts too: the journal may be older than
+        # the last version announced before a crash, so numbering goes on from the block of
+        # versions reserved in the database (one write per VERSION_BLOCK versions).
+        reserved = self.ltm.reserved_versions()
+        self._reserved: dict[str, int] = {}
+        for model, stm in self.stms.items():
+            if reserved.get(model, 0) > stm.version:
+                log.info("STM of %s: versions go on from %d (announced before a restart)", model, reserved[model])
+                stm.version = reserved[model]
+            self._reserve(model, stm.version)
+
+    def _reserve(self, model: str, version: int) -> None:
+        self._reserved[model] = version + VERSION_BLOCK
+        self.ltm.reserve_versions(model, self._reserved[model])

@@ -42,6 +42,10 @@ CREATE TABLE IF NOT EXISTS stm (
     state BLOB NOT NULL,
     saved REAL NOT NULL
 );
+CREATE TABLE IF NOT EXISTS stm_versions (
+    model TEXT PRIMARY KEY,
+    reserved INTEGER NOT NULL
+);
 """
 
 
@@ -132,6 +136,14 @@ class Ltm:
             self.db.executemany("INSERT OR REPLACE INTO stm (model, state, saved) VALUES (?,?,?)",
                                 [(m, s, now) for m, s in states.items()])
             self.db.execute("COMMIT")
+
+    def reserve_versions(self, model: str, upto: int) -> None:
+        """Record that STM versions of ``model`` below ``upto`` may have been announced."""
+        with self.db:
+            self.db.execute("INSERT OR REPLACE INTO stm_versions (model, reserved) VALUES (?, ?)", (model, upto))
+
+    def reserved_versions(self) -> dict[str, int]:
+        return {m: int(v) for m, v in self.db.execute("SELECT model, reserved FROM stm_versions")}
 
     def load_stm(self) -> dict[str, bytes]:
         return {m: s for m, s in self.db.execute("SELECT model, state FROM stm")}

@@ -140,8 +140,7 @@ class MemoryService:
         self.tracer.submit(log)
 
     def close(self) -> None:
-        self.memory.flush()
-        self.ltm.close()
+        self.memory.close()
         self.tracer.close()
 
 
