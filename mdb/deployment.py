@@ -14,6 +14,8 @@ connect = []                       # other hosts' routers
 name = "gateway"
 command = ["run", "robot_gateway"] # an `mdb` sub-command line
 restart = "on-failure"             # always | on-failure | never
+max_restarts = 5                   # given up on after this many restarts within...
+restart_window_s = 60.0            # ...any window this long (0: the whole run)
 ```
 
 The same file is used on every host of a LAN; ``mdb up FILE --host NAME`` starts only that
@@ -43,13 +45,15 @@ class ProcessConfig(Config):
     command: list[str]
     host: str = ""                 # "": the first host
     restart: str = "on-failure"
-    max_restarts: int = 5
+    max_restarts: int = 5          # restarts allowed within any restart_window_s (see mdb/restart.py)
+    restart_window_s: float = 60.0 # 0: max_restarts counts over the whole run
     main: bool = False             # the run ends when this process exits with 0
     env: dict[str, str] = {}
 
     def __post_init__(self) -> None:
         check_choice("restart", self.restart, RESTART_POLICIES)
         check_range("max_restarts", self.max_restarts, 0)
+        check_range("restart_window_s", self.restart_window_s, 0.0)
         if not self.command:
             raise ValueError("command: an mdb sub-command is needed, e.g. [\"run\", \"robot_gateway\"]")
 

@@ -28,11 +28,11 @@ from mdb.bus import BusOptions, open_session
 from mdb.config import resolve_path
 from mdb.deployment import Deployment, HostConfig, ProcessConfig, service_of
 from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
+from mdb.restart import RestartBudget
 from mdb.run_context import RunContext
 
 log = logging.getLogger("mdb.launcher")
 
-BACKOFF_START_S, BACKOFF_MAX_S = 0.5, 5.0
 
 
 @dataclass
@@ -41,6 +41,7 @@ class Child:
     proc: subprocess.Popen | None = None
     log_file: IO | None = None
     restarts: int = 0
+    budget: RestartBudget | None = None
     started_at: float = 0.0
     next_start: float = 0.0
     exit_codes: list[int] = field(default_factory=list)
@@ -251,20 +252,23 @@ class Launcher:
             log.info("%s exited with %d (restart policy %s)", c.name, rc, c.restart)
             child.done = True
             return
-        if child.restarts >= c.max_restarts:
-            log.error("%s exited with %d and has used its %d restarts; see %s", c.name, rc,
-                      c.max_restarts, self.run_dir / f"{c.name}.log")
+        if child.budget is None:
+            child.budget = RestartBudget(burst=c.max_restarts, window_s=c.restart_window_s)
+        if not child.budget.allow(now):
+            window = f"within {c.restart_window_s:g} s" if c.restart_window_s else "in this run"
+            log.error("%s exited with %d and was restarted %d times %s (max_restarts = %d): giving up; see %s",
+                      c.name, rc, len(child.budget.recent), window, c.max_restarts, self.run_dir / f"{c.name}.log")
             child.done = True
             self.failed = True
             if c.main:
                 self.stopping.set()
             return
         # Quickly failing processes back off; one that ran a while restarts at once.
-        ran = now - child.started_at
-        delay = 0.0 if ran > 30 else min(BACKOFF_MAX_S, BACKOFF_START_S * 2 ** child.restarts)
+        delay = child.budget.delay(now, ran_s=now - child.started_at)
         child.restarts += 1
         child.next_start = now + delay
-        log.warning("%s exited with %d; restart %d/%d in %.1f s", c.name, rc, child.restarts, c.max_restarts, delay)
+        log.warning("%s exited with %d; restart %d (%d of %d within %g s) in %.1f s", c.name, rc, child.restarts,
+                    len(child.budget.recent), c.max_restarts, c.restart_window_s, delay)
 
     def _check_router(self) -> None:
         """A dead router is started again on the same endpoints; Zenoh clients reconnect

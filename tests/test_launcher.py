@@ -152,3 +152,19 @@ def test_bad_deployment_file_is_one_clear_line(tmp_path):
     assert out.returncode == 1
     assert out.stderr.strip() == (f"error: {path}: key 'process[0].restart': expected one of "
                                   "'always', 'on-failure', 'never', got 'sometimes'")
+
+
+def test_a_crash_looping_process_is_given_up_on_after_max_restarts_within_the_window(tmp_path):
+    from tests.helpers.bus import free_port
+
+    path = tmp_path / "deploy.toml"
+    path.write_text(f'name = "crash"\nrun_dir = "{tmp_path / "runs"}"\nrerun = "off"\n'
+                    f'[[hosts]]\nname = "local"\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
+                    '[[process]]\nname = "broken"\ncommand = ["run", "memory", "--config", "/nonexistent/memory.toml"]\n'
+                    'restart = "always"\nmax_restarts = 2\nrestart_window_s = 600\nmain = true\n')
+    proc = up(path)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 1
+    assert "broken exited with 2 and was restarted 2 times within 600 s (max_restarts = 2): giving up" in err
+    summary = json.loads((run_dir(tmp_path) / "summary.json").read_text())
+    assert summary["failed"] and summary["processes"]["broken"]["exit_codes"] == [2, 2, 2]
