@@ -134,6 +134,7 @@ class Runtime:
         self._last_error = ""
         self._history: collections.deque[tuple[float, dict[str, int]]] = collections.deque()
         self._extra: dict[str, Any] = {}
+        self._providers: list[Callable[[], dict[str, Any]]] = []
         self._burst = BurstLog(self.log)
         self._stack = contextlib.ExitStack()
         self._declared: list[Handle | PublisherHandle] = []
@@ -344,6 +345,11 @@ class Runtime:
         with self._lock:
             self._extra.update(values)
 
+    def status_provider(self, provide: Callable[[], dict[str, Any]]) -> None:
+        """``provide()`` is called on every status query and its values shown in status: for
+        figures that must be current and consistent with each other when asked for."""
+        self._providers.append(provide)
+
     def reject(self, where: str, reason: str) -> None:
         """Count and log (once per burst) a message rejected at the boundary."""
         with self._lock:
@@ -371,6 +377,11 @@ class Runtime:
             extra = dict(self._extra)
             last_error = self._last_error
             oldest = self._history[0] if self._history else None
+        for provide in list(self._providers):
+            try:
+                extra.update(provide())
+            except Exception:  # status must answer even when a provider is broken
+                log.exception("status provider failed")
         rates: dict[str, float] = {}
         if oldest is not None:
             dt = self.clock.monotonic() - oldest[0]

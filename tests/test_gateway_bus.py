@@ -105,12 +105,19 @@ def test_iteration_without_command_acts_on_time_with_the_fallback(session, gatew
     assert reply == {"type": "action", "seq": 0, "source": "hold",
                      "actuators": {"angular_speed": 0.0, "linear_speed": 0.1}}
     assert 0.015 < elapsed < 1.0  # waited for the 20 ms deadline, no longer
-    assert perceptions.wait_for(lambda xs: len(xs) == 1)
+    # The test's subscriptions may reach the gateway after its first publications (a loaded
+    # machine): more frames, each an exchange, until both inboxes have one.
+    seq = 0
+    while not (perceptions.wait_len(1, timeout=0.5) and actions.wait_len(1, timeout=0.5)):
+        seq += 1
+        assert seq < 40, "no perception or action reached the test's subscribers"
+        robot.send(sensors_frame(seq, W, H))
+        assert robot.receive()["seq"] == seq
     p = perceptions.items[0]
-    assert p.seq == 0 and p.visible == {"ball": False}
+    assert p.visible == {"ball": False}
     assert set(p.sensors) == {"head_angle", "battery", "bump", "ball_distance", "ball_angle",
                               "ball_visible", "ball_unseen"}
-    assert actions.wait_for(lambda xs: len(xs) == 1) and actions.items[0].source == "hold"
+    assert actions.items[0].source == "hold"
     robot.close()
 
 
@@ -272,3 +279,24 @@ def test_behaviour_network_drives_the_reactive_executor(router, session, tmp_pat
     finally:
         terminate(proc)
         watch.close()
+
+
+def test_robot_status_is_current_and_consistent_when_asked(session, gateway):
+    from tests.helpers.bus import query_status
+
+    _, port = gateway
+    robot = RawRobot(port)
+    assert robot.hello()["type"] == "welcome"
+    for seq in range(3):
+        robot.send(sensors_frame(seq, W, H))
+        assert robot.receive()["type"] == "action"
+    # Asked right after the third action: no refresh period to wait for, figures agree.
+    (st,) = query_status(session, "aibo", "robot_gateway")
+    aibo = st.extra["robots"]["aibo"]
+    assert aibo["connected"] and aibo["iterations"] == 3 and aibo["last_seq"] == 2
+    assert aibo["commanded"] + sum(aibo["fallbacks"].values()) == aibo["iterations"]
+    assert st.extra["connections"] == 1 and st.extra["handshaking"] == 0
+    robot.send({"type": "bye"})
+    assert robot.receive() is None                    # the gateway closed: the link is detached
+    (st,) = query_status(session, "aibo", "robot_gateway")
+    assert not st.extra["robots"]["aibo"]["connected"]

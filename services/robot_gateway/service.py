@@ -67,7 +67,7 @@ class Gateway:
             self.server = GatewayServer(self.robot, self._attach, self._on_protocol_error,
                                         on_accept_error=self._on_accept_error).start()
             rt.set_status(address=f"{self.server.address[0]}:{self.server.address[1]}")
-        rt.every(1.0, self._report)
+        rt.status_provider(self._status)
 
     def _add_robot(self, robot: str) -> None:
         rt = self.rt
@@ -119,12 +119,14 @@ class Gateway:
         self.rt.count("accept_errors")
         self.rt.set_status(last_accept_error=f"{type(exc).__name__}: {exc}")
 
-    def _report(self) -> None:
-        extra = {}
+    def _status(self) -> dict:
+        """Asked for on every status query: each robot's figures are taken together under
+        its link's lock, so they agree with each other and with its connection state."""
+        extra = {"robots": {robot: link.snapshot() for robot, link in self.links.items()},
+                 "trace_dropped": self.tracer.dropped}
         if self.server is not None:
             extra["connections"], extra["handshaking"] = self.server.open_connections
-        self.rt.set_status(robots={robot: link.snapshot() for robot, link in self.links.items()},
-                           trace_dropped=self.tracer.dropped, **extra)
+        return extra
 
     def _trace(self, robot: str, rgb: np.ndarray, readings: dict[str, TargetReading],
                perception: Perception, action: Action) -> None:
