@@ -147,3 +147,51 @@ def test_a_thread_that_cannot_start_refuses_that_robot_and_serves_the_next(serve
     second = RawRobot(server.address[1])
     assert second.hello()["type"] == "welcome"
     assert isinstance(accept_errors[0], RuntimeError) and server.open_connections[0] == 1
+
+
+class _CountingLink(_Link):
+    def __init__(self) -> None:
+        self.seqs: list[int] = []
+
+    def iteration(self, seq, stamp, image, sensors):
+        self.seqs.append(seq)
+        return {"angular_speed": 0.01 * seq, "linear_speed": 0.1}, "command"
+
+
+def _frame(seq: int) -> dict:
+    from tests.helpers.robot_client import sensors_frame
+
+    return sensors_frame(seq, 160, 120, body_roll=0.0, body_pitch=0.0)
+
+
+def test_seq_increases_per_robot_across_reconnects_and_a_resent_frame_gets_the_same_answer():
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    link = _CountingLink()
+    errors: list = []
+    server = srv.GatewayServer(robot, lambda r: link, lambda who, e: errors.append(e), port=0).start()
+    try:
+        port = server.address[1]
+        first = RawRobot(port)
+        assert first.hello()["next_seq"] == 0
+        for seq in (1, 2, 3):
+            first.send(_frame(seq))
+            assert first.receive()["seq"] == seq
+        first.close()                              # the connection breaks while it waits on 3
+        assert _settled(server)
+        again = RawRobot(port)
+        assert again.hello()["next_seq"] == 4     # where a robot that lost count goes on
+        again.send(_frame(3))                      # resends the frame it was waiting on
+        reply = again.receive()
+        assert reply["seq"] == 3 and reply["actuators"]["angular_speed"] == pytest.approx(0.03)
+        again.send(_frame(4))
+        assert again.receive()["seq"] == 4
+        assert link.seqs == [1, 2, 3, 4]           # the resent frame was not sensed twice
+        again.close()
+        assert _settled(server)
+        restarted = RawRobot(port)                 # a robot that starts over at 1 is refused
+        assert restarted.hello()["type"] == "welcome"
+        restarted.send(_frame(1))
+        reply = restarted.receive()
+        assert reply["code"] == proto.BAD_MESSAGE and "1 after 4 (its previous session's last)" in reply["message"]
+    finally:
+        server.close()

@@ -49,6 +49,10 @@ class GatewayServer:
         self._on_error = on_error
         self._on_accept_error = on_accept_error or (lambda exc: None)
         self._open = 0          # connections being served
+        # seq increases per robot across its sessions, for as long as this server runs; the
+        # last answer is kept so that a robot that reconnects may resend the frame it was
+        # waiting on and get the same action (nothing is published twice).
+        self._last: dict[str, tuple[int, dict[str, float] | None, str]] = {}
         self._handshaking = 0   # of which before their hello
         self._tokens = {r.id: r.token for r in config.robots}
         self._ranges = config.raw_ranges()
@@ -179,9 +183,10 @@ class GatewayServer:
                 "type": "welcome", "protocol": proto.PROTOCOL_VERSION, "robot": robot,
                 "heartbeat_s": s.heartbeat_s, "max_frame_bytes": s.max_frame_bytes,
                 "camera": {"width": c.width, "height": c.height, "encoding": "rgb8"},
-                "sensors": sorted(self._ranges), "actuators": self.config.actuator_defaults()}))
+                "sensors": sorted(self._ranges), "actuators": self.config.actuator_defaults(),
+                "next_seq": self._last.get(robot, (-1, None, ""))[0] + 1}))
             log.info("robot %s connected from %s", robot, peer)
-            last_seq = -1
+            resumed = robot in self._last
             while not self._stop.is_set():
                 frame = reader.next_frame()
                 if frame is None:
@@ -189,11 +194,24 @@ class GatewayServer:
                 kind = frame["type"]
                 if kind == "sensors":
                     seq, stamp, image, values = proto.check_sensors(frame, c.width, c.height, self._ranges)
-                    if seq <= last_seq:
-                        raise proto.ProtocolError(proto.BAD_MESSAGE,
-                                                  f"sensors.seq: {seq} after {last_seq}; seq must increase")
-                    last_seq = seq
+                    last_seq, last_actuators, last_source = self._last.get(robot, (-1, None, ""))
+                    if seq == last_seq and resumed:
+                        resumed = False
+                        if last_actuators is not None:
+                            # The frame it was waiting on when the connection broke: the same answer.
+                            conn.sendall(proto.encode_frame(
+                                {"type": "action", "seq": seq, "actuators": last_actuators, "source": last_source}))
+                            continue
+                        # Sensed but never answered (the break came inside the iteration): again.
+                    elif seq <= last_seq:
+                        where = " (its previous session's last)" if resumed else ""
+                        raise proto.ProtocolError(
+                            proto.BAD_MESSAGE, f"sensors.seq: {seq} after {last_seq}{where}; seq must increase per "
+                                               "robot, across reconnects, while the gateway runs")
+                    resumed = False
+                    self._last[robot] = (seq, None, "")
                     actuators, source = link.iteration(seq, stamp, image, values)
+                    self._last[robot] = (seq, dict(actuators), source)
                     conn.sendall(proto.encode_frame(
                         {"type": "action", "seq": seq, "actuators": actuators, "source": source}))
                 elif kind == "heartbeat":
