@@ -56,7 +56,11 @@ def secure_router(tmp_path):
     threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
     yield tmp_path
     proc.terminate()
-    proc.wait(10)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
 
 
 def session_as(d: Path, user: str, password: str | None = None):
@@ -112,3 +116,33 @@ def test_a_role_cannot_publish_another_roles_keys(secure_router):
         assert received["command"] and all(p == b"behaviour commanding" for p in received["command"])
         for s in subs:
             s.undeclare()
+
+
+def test_a_role_cannot_announce_another_service_or_answer_its_queries(secure_router):
+    joined: list[str] = []
+    seen = threading.Event()
+
+    def on_token(sample):
+        joined.append(str(sample.key_expr))
+        seen.set()
+
+    with session_as(secure_router, "observer") as observer, session_as(secure_router, "evolver") as evolver, \
+            session_as(secure_router, "memory") as memory:
+        watch = observer.liveliness().declare_subscriber(keys.alive("aibo", "*", "*"), on_token)
+        fake = evolver.liveliness().declare_token(keys.alive("aibo", "robot_gateway", "fake"))
+        fake_stm = evolver.declare_queryable(keys.stm("aibo", "w"), lambda q: q.reply(keys.stm("aibo", "w"), b"forged"))
+        own = evolver.liveliness().declare_token(keys.alive("aibo", "evolver", "e1"))   # a positive control
+        assert seen.wait(10) and joined == [keys.alive("aibo", "evolver", "e1")]
+        # No forged snapshot reaches the querier; the memory's own answer does.
+        assert [r.ok for r in observer.get(keys.stm("aibo", "w"), timeout=2) if r.ok is not None] == []
+        real = memory.declare_queryable(keys.stm("aibo", "w"), lambda q: q.reply(keys.stm("aibo", "w"), b"real"))
+        answers: list[bytes] = []
+        for _ in range(100):   # until the memory's queryable is known at the router
+            answers = [r.ok.payload.to_bytes() for r in observer.get(keys.stm("aibo", "w"), timeout=2)
+                       if r.ok is not None]
+            if answers:
+                break
+        assert answers == [b"real"]
+        for h in (watch, fake, fake_stm, own, real):
+            h.undeclare()
+        assert keys.alive("aibo", "robot_gateway", "fake") not in joined
