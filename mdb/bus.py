@@ -82,10 +82,10 @@ class BusOptions:
         return env
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+def add_bus_arguments(parser: argparse.ArgumentParser, default_config: str = "broker_config/client.json5") -> None:
     g = parser.add_argument_group("bus")
     g.add_argument("--zenoh-config", metavar="FILE",
-                   help="Zenoh JSON5 configuration (default: broker_config/client.json5; env MDB_ZENOH_CONFIG)")
+                   help=f"Zenoh JSON5 configuration (default: {default_config}; env MDB_ZENOH_CONFIG)")
     g.add_argument("--mode", choices=["client", "peer", "router"],
                    help="Zenoh mode, overriding the file (env MDB_MODE)")
     g.add_argument("-e", "--connect", action="append", metavar="ENDPOINT",

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="run the embedded Zenoh router",
                        description="Run eclipse-zenoh in router mode from a JSON5 file "
                                    "(default broker_config/router.json5) until Ctrl-C.")
-    add_bus_arguments(p)
+    add_bus_arguments(p, default_config="broker_config/router.json5")
     p.add_argument("--log-level", default=None)
 
     p = sub.add_parser("run", help="run one service in the foreground", add_help=False,
@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    sub.add_parser("contract", help="print the bus contract table, from the services' declarations",
+                   description="Every key of the bus with who publishes, subscribes, answers and asks "
+                               "(mdb/contract.py), as the Markdown table of the README.")
     return parser
 
 
@@ -122,6 +126,11 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_router(ns)
         if ns.command == "status":
             return _cmd_status(ns)
+        if ns.command == "contract":
+            from mdb.contract import markdown, shipped_specs
+
+            print(markdown(shipped_specs()))
+            return 0
         if ns.command == "view":
             from mdb.dashboard import view
 

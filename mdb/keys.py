@@ -28,9 +28,28 @@ def check_segment(value: str, what: str) -> str:
     return value
 
 
+_PLACEHOLDER = re.compile(r"^<[a-z_]+>$")
+
+
 def _seg(value: str, what: str) -> str:
-    # '*' is allowed where a caller builds a selector (e.g. every robot).
-    return value if value in ("*", "**") else check_segment(value, what)
+    # '*' is allowed where a caller builds a selector (e.g. every robot); '<name>' where
+    # shape() writes a key's form for documentation.
+    if value in ("*", "**") or (isinstance(value, str) and _PLACEHOLDER.match(value)):
+        return value
+    return check_segment(value, what)
+
+
+def shape(builder) -> str:
+    """A builder's key form, every segment named: ``shape(stm)`` is ``mdb/<robot>/stm/<model>``."""
+    import inspect
+
+    names = list(inspect.signature(builder).parameters)
+    return builder(*[f"<{n}>" for n in names])
+
+
+def selector(builder) -> str:
+    """A builder's key form with every named segment a wildcard (for matching)."""
+    return re.sub(r"<[a-z_]+>", "*", shape(builder))
 
 
 def robot_root(robot: str) -> str:

@@ -205,28 +205,37 @@ class LocalTransport:
         self.clock = bus.clock
         self.scheduler = bus
         self._handles: list[_Handle] = []
+        # (kind, key) of everything declared or asked through this view, in the words of
+        # mdb.contract: what the contract test compares with a service's declared ports.
+        self.declared: list[tuple[str, str]] = []
 
     def _keep(self, handle: _Handle) -> _Handle:
         self._handles.append(handle)
         return handle
 
     def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> _Handle:
+        self.declared.append(("subscribes", key))
         return self._keep(self.bus._add(self.bus._subs, key, callback, self))
 
     def publisher(self, key: str, *, reliable: bool, express: bool) -> _Publisher:
+        self.declared.append(("publishes", key))
         return _Publisher(self.bus, key)
 
     def queryable(self, key: str, callback: Callable[[Query], None]) -> _Handle:
+        self.declared.append(("answers", key))
         return self._keep(self.bus._add(self.bus._queryables, key, callback, self))
 
     def get(self, selector: str, timeout: float) -> Iterable[Reply]:
+        self.declared.append(("asks", selector.partition("?")[0]))
         return self.bus.get(selector, timeout)
 
     def declare_token(self, key: str) -> _Handle:
+        self.declared.append(("announces", key))
         tid = self.bus.declare_token(key)
         return self._keep(_Handle(lambda: self.bus.undeclare_token(tid)))
 
     def subscribe_liveliness(self, key: str, callback: Callable[[str, bool], None], history: bool) -> _Handle:
+        self.declared.append(("watches", key))
         handle = self._keep(self.bus._add(self.bus._live_subs, key, callback, self))
         if history:
             k = zenoh.KeyExpr(key)

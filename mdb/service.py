@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from mdb import config as cfg
+from mdb.contract import Port
 from mdb.bus import BusError, BusOptions, add_bus_arguments
 from mdb.logs import setup_logging
 from mdb.run_context import RunContext, add_run_arguments
@@ -43,6 +44,8 @@ class ServiceSpec:
     setup: Callable[[Runtime, Any], Any]
     # Deliberative services run at lower CPU priority than the reactive path.
     nice: int = 0
+    # What it publishes, subscribes to, answers, asks and announces (mdb/contract.py).
+    ports: tuple[Port, ...] = ()
 
 
 def load_spec(name: str) -> ServiceSpec:

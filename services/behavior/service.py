@@ -26,6 +26,7 @@ from mdb.genome import forward
 from mdb.messages import BehaviorCurrent, Command, ModelBest, Perception, StmIngested, StmSnapshot, StmVersion
 from mdb.robot_config import load_robot
 from mdb.runtime import Runtime
+from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.behavior.barrier import LockstepBarrier
@@ -297,5 +298,16 @@ def setup(rt: Runtime, conf: BehaviorConfig) -> Behavior:
     return Behavior(rt, conf)
 
 
-SPEC = ServiceSpec(name=NAME, summary="current models, action selection by imagination, behaviour evolution",
+PORTS = (
+    Port("subscribes", keys.model_best, "ModelBest"),
+    Port("subscribes", keys.stm_version, "StmVersion"),
+    Port("subscribes", keys.perception, "Perception"),
+    Port("subscribes", keys.stm_ingested, "StmIngested", lockstep_only=True),
+    Port("watches", keys.island, lockstep_only=True),
+    Port("asks", keys.stm, "StmSnapshot"),
+    Port("publishes", keys.command, "Command"),
+    Port("publishes", keys.behavior_current, "BehaviorCurrent"),
+)
+
+SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="current models, action selection by imagination, behaviour evolution",
                    config=BehaviorConfig, setup=setup, nice=0)

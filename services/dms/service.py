@@ -10,6 +10,7 @@ import rerun as rr
 from mdb import keys
 from mdb.messages import Motivation, Perception, Satisfaction
 from mdb.runtime import Runtime, run_path
+from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.dms.core import Dms, DmsConfig, satisfaction
@@ -91,5 +92,11 @@ def setup(rt: Runtime, conf: DmsConfig) -> DmsService:
     return DmsService(rt, conf)
 
 
-SPEC = ServiceSpec(name=NAME, summary="drives, wellbeing, motivation and object Q-learning; satisfaction per iteration",
+PORTS = (
+    Port("subscribes", keys.perception, "Perception"),
+    Port("publishes", keys.satisfaction, "Satisfaction", note="the satisfaction of seq"),
+    Port("publishes", keys.motivation, "Motivation", note="motivation, skill, drives, wellbeing, Q values"),
+)
+
+SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="drives, wellbeing, motivation and object Q-learning; satisfaction per iteration",
                    config=DmsConfig, setup=setup, nice=5)

@@ -25,6 +25,7 @@ from mdb import keys
 from mdb.config import Config, check_choice, check_range
 from mdb.messages import LtmReply, Migrants, ModelBest, StmSnapshot, StmVersion
 from mdb.runtime import Runtime
+from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.evolver.island import Island, IslandConfig
@@ -290,5 +291,16 @@ def setup(rt: Runtime, conf: EvolverConfig) -> Evolver:
     return Evolver(rt, conf)
 
 
-SPEC = ServiceSpec(name=NAME, summary="one island evolving one model from its STM", config=EvolverConfig,
+PORTS = (
+    Port("subscribes", keys.stm_version, "StmVersion"),
+    Port("asks", keys.stm, "StmSnapshot"),
+    Port("asks", keys.ltm, "LtmReply"),
+    Port("publishes", keys.model_best, "ModelBest"),
+    Port("publishes", keys.model_migrants, "Migrants", note="to the sibling islands of the model"),
+    Port("subscribes", keys.model_migrants, "Migrants"),
+    Port("announces", keys.island, note="sibling islands of a model find each other"),
+    Port("watches", keys.island),
+)
+
+SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="one island evolving one model from its STM", config=EvolverConfig,
                    setup=setup, nice=10)

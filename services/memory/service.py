@@ -10,6 +10,7 @@ from mdb.config import resolve_path
 from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion
 from mdb.robot_config import load_robot
 from mdb.runtime import QueryError, Runtime, run_path
+from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from mdb.transport import Request
@@ -148,5 +149,17 @@ def setup(rt: Runtime, conf: MemoryConfig) -> MemoryService:
     return MemoryService(rt, conf)
 
 
-SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite",
+PORTS = (
+    Port("subscribes", keys.perception, "Perception"),
+    Port("subscribes", keys.action, "Action"),
+    Port("subscribes", keys.satisfaction, "Satisfaction"),
+    Port("subscribes", keys.model_best, "ModelBest", note="genome, fitness, generation, the STM version it was scored on"),
+    Port("subscribes", keys.ltm_store, "LtmEntry", note="a model handed to the LTM to keep (no shipped service does)"),
+    Port("publishes", keys.stm_version, "StmVersion", note="new STM content"),
+    Port("publishes", keys.stm_ingested, "StmIngested", note="the STM versions that include an iteration"),
+    Port("answers", keys.stm, "StmSnapshot", parameters="max=N", note="version, inputs, targets, motivation"),
+    Port("answers", keys.ltm, "LtmReply", parameters="k=K", note="the best K stored models, re-scored on the current STM"),
+)
+
+SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite", ports=PORTS,
                    config=MemoryConfig, setup=setup, nice=5)

@@ -14,6 +14,7 @@ from mdb.config import Config, check_choice, resolve_path
 from mdb.messages import Action, BehaviorCurrent, Command, Perception
 from mdb.robot_config import FALLBACKS, RobotConfig, load_robot
 from mdb.runtime import Runtime
+from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.robot_gateway import protocol as proto
@@ -164,5 +165,13 @@ def setup(rt: Runtime, conf: GatewayConfig) -> Gateway:
     return Gateway(rt, conf)
 
 
-SPEC = ServiceSpec(name=NAME, summary="TCP server for robots: perception, reactive executor, bus I/O",
+PORTS = (
+    Port("publishes", keys.perception, "Perception", note="every iteration: seq, sensors by name, visible per target"),
+    Port("publishes", keys.action, "Action",
+         note="the action applied for seq, with its source: command, hold, stop, behavior"),
+    Port("subscribes", keys.command, "Command", note="the action chosen for seq; late or out-of-range ones are rejected"),
+    Port("subscribes", keys.behavior_current, "BehaviorCurrent", note="ANN controller for the reactive executor"),
+)
+
+SPEC = ServiceSpec(name=NAME, summary="TCP server for robots: perception, reactive executor, bus I/O", ports=PORTS,
                    config=GatewayConfig, setup=setup)
