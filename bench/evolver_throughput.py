@@ -20,8 +20,8 @@ import torch
 from scipy.optimize import differential_evolution
 
 from mdb.genome import n_weights, unpack
-from services.evolver.algorithms import AlgorithmConfig, make
-from services.evolver.population import BatchedMLP, configure_threads
+from mdb.evolution.algorithms import AlgorithmConfig, make
+from mdb.evolution.population import BatchedMLP, configure_threads
 
 SIZES = [  # (population, layers, samples)
     (40, [3, 8, 1], 100),

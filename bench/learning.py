@@ -16,12 +16,10 @@ the world models' MSE on fresh data (the evaluation episodes' pairs).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from pathlib import Path
 
 import numpy as np
 
@@ -157,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     ipc = result["median_iterations_per_catch"]
     print("iterations per catch over the run (median): " + ", ".join(
         f"{w} {'-' if v is None else f'{v:.1f}'}" for w, v in ipc.items()))
-    print(f"world models' MSE on fresh data (normalized, median): "
+    print("world models' MSE on fresh data (normalized, median): "
           + ", ".join(f"{m} {v:.4f}" for m, v in result["median_model_mse_fresh"].items() if v is not None))
     print(f"({result['wall_s']} s)")
     if not result["baselines_valid"]:

@@ -86,9 +86,11 @@ class Division:
         lo, hi = self.ranges[name]
         return float(np.clip(2.0 * (value - lo) / (hi - lo) - 1.0, -1.0, 1.0))
 
-    def denormalize(self, name: str, value: float) -> float:
+    def denormalize(self, name: str, value):
+        """From the models' [-1, 1] back to the sensor's units (a number or an array)."""
         lo, hi = self.ranges[name]
-        return float(lo + (value + 1.0) * (hi - lo) / 2.0)
+        out = lo + (value + 1.0) * (hi - lo) / 2.0
+        return out if isinstance(out, np.ndarray) else float(out)
 
 
 def _target_of(sensor: str, targets: list[str]) -> str | None:

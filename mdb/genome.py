@@ -91,10 +91,6 @@ class Genome(msgspec.Struct, kw_only=True, frozen=True):
     def n_outputs(self) -> int:
         return self.layers[-1]
 
-    def same_architecture(self, other: "Genome") -> bool:
-        return (self.layers, self.activation, self.output_activation) == (
-            other.layers, other.activation, other.output_activation)
-
 
 def unpack(layers: Sequence[int], vector: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Split a flat weight vector into ``[(W, b), ...]`` views, per the layout above."""

@@ -218,7 +218,7 @@ class Launcher:
             return True
         if now - self.started < self.d.ready_timeout_s:
             return False
-        names = ", ".join(k.split("/", 3)[-1] for k in missing)
+        names = ", ".join("/".join(keys.parse_alive(k)[1:]) for k in missing)
         if self.d.timing == "lockstep":
             log.error("lockstep: %s not up after %.0f s; the robot does not start", names, self.d.ready_timeout_s)
             self.failed = True

@@ -10,7 +10,6 @@ ignored by older receivers.
 from __future__ import annotations
 
 import math
-import time
 from typing import Any, TypeVar
 
 import msgspec
@@ -45,10 +44,6 @@ def _finite_map(field: str, values: dict[str, float]) -> None:
 def _non_negative(field: str, value: int) -> None:
     if value < 0:
         raise ValueError(f"{field}: must be >= 0, got {value}")
-
-
-def now() -> float:
-    return time.time()
 
 
 class Matrix(msgspec.Struct, kw_only=True, frozen=True):

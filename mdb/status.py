@@ -34,8 +34,10 @@ def collect(session: zenoh.Session, robot: str = "*", timeout: float = 2.0) -> l
     for reply in session.get(keys.status(robot), timeout=timeout):
         if reply.ok is None:
             continue
-        parts = str(reply.ok.key_expr).split("/")
-        ident = (parts[1], parts[3], parts[4]) if len(parts) == 5 else None
+        try:
+            ident = keys.parse_status(str(reply.ok.key_expr))
+        except keys.KeySegmentError:
+            continue
         try:
             statuses[ident] = decode(Status, reply.ok.payload.to_bytes())
         except MessageError as exc:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.evolver.algorithms import REGISTRY, AlgorithmConfig, dump, load, make, rng_from, rng_state
+from mdb.evolution.algorithms import REGISTRY, AlgorithmConfig, dump, load, make, rng_from, rng_state
 
 
 def sphere(x):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mdb.genome import Genome, forward
-from services.evolver.algorithms import AlgorithmConfig
+from mdb.evolution.algorithms import AlgorithmConfig
 from services.evolver.island import Island, IslandConfig
 
 

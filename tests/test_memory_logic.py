@@ -10,7 +10,7 @@ from mdb.division import DivisionConfig, ModelOverride, divide
 from mdb.genome import Genome, mse
 from mdb.messages import Action, ModelBest, Perception, Satisfaction
 from mdb.robot_config import load_robot
-from services.memory.core import Memory, MemoryConfig, MemoryError_
+from services.memory.core import Memory, MemoryConfig, MemoryInputError
 from services.memory.criterion import StoreCriterion, Tracker
 from services.memory.ltm import Entry, Ltm
 
@@ -142,15 +142,15 @@ def test_invisible_targets_give_no_world_sample(tmp_path):
 
 def test_memory_refuses_what_it_cannot_use(tmp_path):
     m = _memory(tmp_path)
-    with pytest.raises(MemoryError_, match="unknown model 'w_sonar'"):
+    with pytest.raises(MemoryInputError, match="unknown model 'w_sonar'"):
         m.snapshot("w_sonar")
-    with pytest.raises(MemoryError_, match="outside the configured range"):
+    with pytest.raises(MemoryInputError, match="outside the configured range"):
         m.add_satisfaction(Satisfaction(seq=1, value=7.0, motivation="play"))
-    with pytest.raises(MemoryError_, match=r"network \[2, 1\] does not fit model w_ball_angle"):
+    with pytest.raises(MemoryInputError, match=r"network \[2, 1\] does not fit model w_ball_angle"):
         m.check_genome("w_ball_angle", Genome.random([2, 1], np.random.default_rng(0)), "ModelBest")
     m.add_perception(Perception(seq=0, stamp=0.0, visible={"ball": True}, sensors={"ball_distance": 1.0}))
     m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0}))
-    with pytest.raises(MemoryError_, match="needs 'ball_angle'"):
+    with pytest.raises(MemoryInputError, match="needs 'ball_angle'"):
         m.add_perception(_perception(1))
     assert m.stms["w_ball_distance"].size == 0
 

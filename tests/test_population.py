@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mdb.genome import Genome, forward, n_weights
-from services.evolver.population import BatchedMLP
+from mdb.evolution.population import BatchedMLP
 
 
 @pytest.mark.parametrize("layers, act, out", [

@@ -16,7 +16,7 @@ from mdb.config import Config
 from mdb.division import Division
 from mdb.genome import Genome, forward, n_weights, unpack
 from services.behavior.models import CurrentModels
-from services.evolver.algorithms import AlgorithmConfig, make
+from mdb.evolution.algorithms import AlgorithmConfig, make
 
 
 class ControllerConfig(Config):

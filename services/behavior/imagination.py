@@ -67,12 +67,10 @@ class Imagination:
                 y = forward(genome, self._inputs(spec, now, actions, other_actions))[:, 0]
             except KeyError:
                 return None
-            lo, hi = self.d.ranges[spec.target]
-            predicted[spec.target] = lo + (np.clip(y, -1, 1) + 1) * (hi - lo) / 2
+            predicted[spec.target] = self.d.denormalize(spec.target, np.clip(y, -1, 1))
         s = self.satisfaction
         if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
             return None
         x = np.stack([np.array([self.d.normalize(n, v) for v in predicted[n]]) for n in s.inputs], axis=1)
         sat = forward(self.models.get(s.id), x.astype(np.float32))[:, 0]
-        lo, hi = self.d.ranges[s.target]
-        return Imagined(actions, lo + (np.clip(sat, -1, 1) + 1) * (hi - lo) / 2, predicted)
+        return Imagined(actions, self.d.denormalize(s.target, np.clip(sat, -1, 1)), predicted)

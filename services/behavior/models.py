@@ -74,6 +74,3 @@ class CurrentModels:
     def get(self, model: str) -> Genome | None:
         return self.slots[model].current
 
-    @property
-    def complete(self) -> bool:
-        return all(s.current is not None for s in self.slots.values())

@@ -16,8 +16,8 @@ import numpy as np
 
 from mdb.config import Config, check_range
 from mdb.genome import Genome, n_weights
-from services.evolver.algorithms import AlgorithmConfig, State, dump, load, make, rng_from, rng_state
-from services.evolver.population import BatchedMLP
+from mdb.evolution.algorithms import AlgorithmConfig, State, dump, load, make, rng_from, rng_state
+from mdb.evolution.population import BatchedMLP
 
 
 class IslandConfig(Config):

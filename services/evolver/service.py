@@ -29,7 +29,7 @@ from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.evolver.island import Island, IslandConfig
-from services.evolver.population import configure_threads
+from mdb.evolution.population import configure_threads
 
 NAME = "evolver"
 CHUNK_S = 0.02  # evolve in slices this long (wall time), so bus messages are handled in between

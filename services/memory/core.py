@@ -43,7 +43,7 @@ class MemoryConfig(Config):
         check_range("stm_flush_s", self.stm_flush_s, 0.01)
 
 
-class MemoryError_(ValueError):
+class MemoryInputError(ValueError):
     """A request or message the memory cannot take; the text says why."""
 
 
@@ -122,7 +122,7 @@ class Memory:
     def add_satisfaction(self, s: Satisfaction) -> Ingest:
         lo, hi = self.division.ranges["satisfaction"]
         if not lo <= s.value <= hi:
-            raise MemoryError_(f"Satisfaction: value {s.value} outside the configured range [{lo}, {hi}]")
+            raise MemoryInputError(f"Satisfaction: value {s.value} outside the configured range [{lo}, {hi}]")
         self.motivation = s.motivation or self.motivation
         self.joiner.add_satisfaction(s)
         return self._ingest(s.seq)
@@ -170,7 +170,7 @@ class Memory:
             sample, why = make_sample(self.division, spec, pair)
         except KeyError as exc:
             self.counters["missing_sensor"] += 1
-            raise MemoryError_(f"seq {pair.seq}: model {spec.id} needs {exc.args[0]!r}, "
+            raise MemoryInputError(f"seq {pair.seq}: model {spec.id} needs {exc.args[0]!r}, "
                                "which the perception or action does not have") from None
         if sample is None:
             self.counters[f"{why}.{spec.id}"] += 1
@@ -191,7 +191,7 @@ class Memory:
     def _spec(self, model: str) -> ModelSpec:
         spec = self.models.get(model)
         if spec is None:
-            raise MemoryError_(f"unknown model {model!r}; models are {sorted(self.models)}")
+            raise MemoryInputError(f"unknown model {model!r}; models are {sorted(self.models)}")
         return spec
 
     # --- models, LTM ---------------------------------------------------------------------
@@ -199,7 +199,7 @@ class Memory:
     def check_genome(self, model: str, genome: Genome, what: str) -> None:
         spec = self._spec(model)
         if genome.n_inputs != spec.n_inputs or genome.n_outputs != 1:
-            raise MemoryError_(f"{what}: network {genome.layers} does not fit model {model} "
+            raise MemoryInputError(f"{what}: network {genome.layers} does not fit model {model} "
                                f"({spec.n_inputs} inputs -> 1 output)")
 
     def on_model_best(self, best: ModelBest) -> bool:

@@ -14,7 +14,7 @@ from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from mdb.transport import Request
-from services.memory.core import Ingest, Memory, MemoryConfig, MemoryError_
+from services.memory.core import Ingest, Memory, MemoryConfig, MemoryInputError
 from services.memory.ltm import Ltm
 
 NAME = "memory"
@@ -70,7 +70,7 @@ class MemoryService:
         def handler(message, key: str) -> None:
             try:
                 ingest: Ingest = add(message)
-            except MemoryError_ as exc:
+            except MemoryInputError as exc:
                 self.rt.reject(key, str(exc))
                 return
             for model in sorted(ingest.changed):
@@ -91,29 +91,29 @@ class MemoryService:
             if self.memory.on_model_best(best):
                 self.rt.log.info("LTM: stored %s (fitness %.3g, motivation %r)", best.model, best.fitness,
                                  self.memory.motivation)
-        except MemoryError_ as exc:
+        except MemoryInputError as exc:
             self.rt.reject(key, str(exc))
 
     def _on_store(self, entry: LtmEntry, key: str) -> None:
         try:
             if entry.model != keys.parse_ltm_store(key):
-                raise MemoryError_(f"LtmEntry: model {entry.model!r} sent to another model's key")
+                raise MemoryInputError(f"LtmEntry: model {entry.model!r} sent to another model's key")
             self.memory.store_message(entry)
-        except MemoryError_ as exc:
+        except MemoryInputError as exc:
             self.rt.reject(key, str(exc))
 
     def _on_stm_query(self, request: Request):
         params = parameters(request, {"max": (1, self.memory.config.max_snapshot_samples)})
         try:
             return self.memory.snapshot(keys.parse_stm(request.key), params.get("max"))
-        except (MemoryError_, keys.KeySegmentError) as exc:
+        except (MemoryInputError, keys.KeySegmentError) as exc:
             raise QueryError(str(exc)) from None
 
     def _on_ltm_query(self, request: Request):
         params = parameters(request, {"k": (1, 1000)})
         try:
             return self.memory.ltm_best(keys.parse_ltm(request.key), params.get("k", 5))
-        except (MemoryError_, keys.KeySegmentError) as exc:
+        except (MemoryInputError, keys.KeySegmentError) as exc:
             raise QueryError(str(exc)) from None
 
     def _tick(self) -> None:

@@ -80,11 +80,6 @@ class GatewayServer:
             t.join(timeout=5)
         self._sock.close()
 
-    @property
-    def connected(self) -> list[str]:
-        with self._lock:
-            return sorted(self._connected)
-
     def _accept_loop(self) -> None:
         backoff = POLL_S
         while not self._stop.is_set():

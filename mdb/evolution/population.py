@@ -8,7 +8,7 @@ broadcast against them. Fitness is the (optionally sample-weighted) MSE; an indi
 whose outputs are not finite gets ``inf``, the worst fitness, never an exception.
 
 Buffers for the population and the STM are reused across generations: allocating the
-large temporaries anew each call doubled the time per generation (TECH-NOTES).
+large temporaries anew each call doubled the time per generation (measured).
 """
 
 from __future__ import annotations
