@@ -134,6 +134,9 @@ def add_arguments(parser: argparse.ArgumentParser, schema: type[Config],
     """Add a ``--flag`` for every simple field of ``schema``; defaults stay in the schema."""
     hints = typing.get_type_hints(schema)
     defaults = {f.name: f.default for f in msgspec.structs.fields(schema)}
+    # A schema may explain its fields for --help: ``FLAG_HELP = {"port": "..."}`` (a plain
+    # class attribute, not a field).
+    explained: dict[str, str] = getattr(schema, "FLAG_HELP", {})
     for name in schema.__struct_fields__:
         if name in skip:
             continue
@@ -143,6 +146,8 @@ def add_arguments(parser: argparse.ArgumentParser, schema: type[Config],
         tp, is_list = simple
         default = defaults.get(name, msgspec.NODEFAULT)
         shown = "" if default is msgspec.NODEFAULT else f" (default: {default!r})"
+        if name in explained:
+            shown = f": {explained[name]}{shown}"
         if tp is bool:
             parser.add_argument(_flag(name), dest=name, default=None,
                                 action=argparse.BooleanOptionalAction, help=f"{name}{shown}")

@@ -37,7 +37,7 @@ log = logging.getLogger("mdb.sim")
 PROTOCOL = 1
 
 
-class RobotConfig(cfg.Config):
+class SimConfig(cfg.Config):
     host: str = "127.0.0.1"
     port: int = 7600
     robot: str = "aibo"
@@ -100,7 +100,7 @@ class SimRobot:
     with no period of its own; free-running it keeps its period and gives up on a silent
     gateway after ``connect_timeout_s``."""
 
-    def __init__(self, config: RobotConfig, stop: threading.Event | None = None,
+    def __init__(self, config: SimConfig, stop: threading.Event | None = None,
                  run: RunContext | None = None) -> None:
         self.config = config
         self.run_context = run or RunContext()
@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gui", action="store_true", help="show the PyBullet window")
     parser.add_argument("--log-level", default=None)
     add_run_arguments(parser)
-    cfg.add_arguments(parser, RobotConfig, skip=("seed",))
+    cfg.add_arguments(parser, SimConfig, skip=("seed",))
     return parser
 
 
@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         if ns.config:
             ns.config = cfg.resolve_path(ns.config)
             section = "sim" if isinstance(cfg.read_toml(ns.config).get("sim"), dict) else None
-        conf = cfg.from_args(ns, RobotConfig, ns.config, section)
+        conf = cfg.from_args(ns, SimConfig, ns.config, section)
         if ns.gui:
             conf = msgspec.structs.replace(conf, world=msgspec.structs.replace(conf.world, gui=True))
         run = RunContext.from_env().with_args(ns)

@@ -68,7 +68,7 @@ class _Observer:
 
 def _sim_config(process: ProcessConfig):
     from mdb import config as cfg
-    from sim.robot import RobotConfig as SimConfig
+    from sim.robot import SimConfig
     from sim.robot import build_parser
 
     ns = build_parser().parse_args(process.command[1:])

@@ -4,6 +4,7 @@ commands and behaviour networks from the bus in."""
 from __future__ import annotations
 
 import threading
+from typing import ClassVar
 
 import msgspec
 import numpy as np
@@ -33,6 +34,15 @@ class GatewayConfig(Config):
     fallback: str = ""              # "": the robot configuration's policy
     command_timeout_ms: float = -1  # < 0: the robot configuration's deadline
     trace_image_every: int = 1      # log every n-th camera image to Rerun
+
+    FLAG_HELP: ClassVar[dict[str, str]] = {
+        "robot_config": "the robot file (robots, camera, targets, sensors, actuators, [gateway])",
+        "port": "TCP port for robots; -1: the robot file's [gateway] port (7600), 0: any free port",
+        "bind": "address to listen on; '': the robot file's [gateway] bind (127.0.0.1)",
+        "fallback": "hold | stop | behavior when no command comes in time; '': the robot file's",
+        "command_timeout_ms": "reactive deadline; < 0: the robot file's command_timeout_ms (50)",
+        "trace_image_every": "log every n-th camera image to Rerun",
+    }
 
     def __post_init__(self) -> None:
         if self.fallback:
