@@ -195,3 +195,57 @@ def test_seq_increases_per_robot_across_reconnects_and_a_resent_frame_gets_the_s
         assert reply["code"] == proto.BAD_MESSAGE and "1 after 4 (its previous session's last)" in reply["message"]
     finally:
         server.close()
+
+
+def _packed(obj) -> bytes:
+    import msgpack
+
+    body = msgpack.packb(obj)
+    return struct.pack(">I", len(body)) + body
+
+
+def _nan_sensors() -> dict:
+    return _frame(0) | {"sensors": {**_frame(0)["sensors"], "body_roll": float("nan")}}
+
+
+HELLO = {"type": "hello", "robot": "aibo", "protocol": 1, "token": ""}
+
+
+# The table of docs/robot-protocol.md: each violation and the error code it gets.
+@pytest.mark.parametrize("after_hello, data, code", [
+    (True, lambda: _packed(_nan_sensors()), proto.BAD_MESSAGE),                 # a NaN sensor
+    (True, lambda: _packed({"seq": 1}), proto.BAD_MESSAGE),                     # a frame without type
+    (True, lambda: _packed({"type": "dance"}), proto.BAD_MESSAGE),              # an unknown type
+    (True, lambda: struct.pack(">I", 0), proto.BAD_FRAME),                      # an empty frame
+    (False, lambda: _packed({"type": "heartbeat", "time": 0.0}), proto.HANDSHAKE_REQUIRED),
+    (False, lambda: _packed(_frame(0)), proto.HANDSHAKE_REQUIRED),             # sensors before hello
+    (True, lambda: _packed(HELLO), proto.BAD_MESSAGE),                          # a second hello
+    (False, lambda: b"GET / HTTP/1.1\r\n\r\n", proto.FRAME_TOO_LARGE),         # unframed bytes
+    (False, lambda: _packed({**HELLO, "protocol": 9}), proto.BAD_VERSION),
+    (False, lambda: struct.pack(">I", 3) + b"\xc1\xc1\xc1", proto.BAD_FRAME),   # not MessagePack
+    (False, lambda: _packed([1, 2]), proto.BAD_FRAME),                          # not a map
+    (False, lambda: _packed({**HELLO, "robot": "rex"}), proto.UNKNOWN_ROBOT),
+], ids=["nan-sensor", "no-type", "unknown-type", "empty-frame", "heartbeat-before-hello", "sensors-before-hello",
+        "second-hello", "unframed-bytes", "bad-version", "not-msgpack", "not-a-map", "unknown-robot"])
+def test_each_violation_gets_its_documented_code(serve, after_hello, data, code):
+    server, errors, _ = serve()
+    robot = RawRobot(server.address[1])
+    if after_hello:
+        assert robot.hello()["type"] == "welcome"
+    robot.send_raw(data())
+    reply = robot.receive()
+    assert reply["type"] == "error" and reply["code"] == code, reply
+    assert robot.receive() is None                      # then the connection is closed
+    assert [e.code for _, e in errors] == [code]        # and counted
+
+
+def test_a_hello_without_token_is_welcomed_when_the_robot_has_none_and_bye_ends_the_session(serve):
+    server, errors, _ = serve()
+    robot = RawRobot(server.address[1])
+    robot.send({"type": "hello", "robot": "aibo", "protocol": 1})
+    welcome = robot.receive()
+    assert welcome["type"] == "welcome" and welcome["sensors"] == sorted(welcome["sensors"])
+    robot.send({"type": "heartbeat", "time": 1.0})
+    assert robot.receive()["type"] == "heartbeat"
+    robot.send({"type": "bye"})
+    assert robot.receive() is None and errors == []
