@@ -168,3 +168,42 @@ def test_a_crash_looping_process_is_given_up_on_after_max_restarts_within_the_wi
     assert "broken exited with 2 and was restarted 2 times within 600 s (max_restarts = 2): giving up" in err
     summary = json.loads((run_dir(tmp_path) / "summary.json").read_text())
     assert summary["failed"] and summary["processes"]["broken"]["exit_codes"] == [2, 2, 2]
+
+
+def test_an_island_started_by_hand_joins_the_runs_recording(tmp_path):
+    from mdb.messages import ModelBest
+    from tests.helpers.bus import Inbox, terminate
+    from tests.helpers.deploy import paper_deployment
+
+    path, zport = paper_deployment(tmp_path, 0, rerun="file")   # iterations 0: until stopped
+    proc = up(path, "--run-id", "byhand")
+    worker = None
+    try:
+        opts = BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[f"tcp/127.0.0.1:{zport}"])
+        with open_session_retry(opts) as s:
+            watch = AliveWatch(s, keys.alive("aibo"))
+            watch.wait_join("evolver", timeout=90)
+            bests = Inbox(s, keys.model_best("aibo", "w_ball_angle", "by-hand"), ModelBest)
+            # The README's way to scale a model: one more worker, told the run's id and sink.
+            worker = subprocess.Popen(
+                [sys.executable, "-m", "mdb", "run", "evolver", "--config", str(tmp_path / "paper.toml"),
+                 "--model", "w_ball_angle", "--instance", "by-hand", "--run-id", "byhand",
+                 "--rerun", f"file:{tmp_path / 'runs' / 'byhand' / 'rrd'}", "--connect", f"tcp/127.0.0.1:{zport}"],
+                cwd=REPO, env=child_env())
+            assert bests.wait_len(3, timeout=120), "the hand-started island published no best"
+            assert terminate(worker, timeout=30) == 0
+            watch.close()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        for p in (worker, proc):
+            if p is not None and p.poll() is None:
+                p.kill()
+    merged = subprocess.run([sys.executable, "-m", "mdb", "view", str(tmp_path / "runs" / "byhand"), "--no-open"],
+                            cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=120)
+    assert merged.returncode == 0, merged.stderr
+    reader = RrdReader(tmp_path / "runs" / "byhand" / "all.rrd")
+    entities = {c.entity_path for c in reader.stream().to_chunks()}
+    islands = {e.split("/")[3] for e in entities if e.startswith("/evolver/w_ball_angle/")}
+    assert islands == {"evolver-angle", "by-hand"}, islands
+    assert {r.recording_id for r in reader.recordings()} == {"byhand"}
