@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="the run directory, e.g. runs/paper-20261213-120000")
     p.add_argument("--no-open", action="store_true", help="only merge")
     p.add_argument("--web", action="store_true", help="serve the web viewer instead of the native one")
+    p.add_argument("--no-compact", dest="compact", action="store_false",
+                   help="merge without compacting small chunks into few (faster to write, larger)")
 
     sub.add_parser("sim", help="run the simulated robot (a TCP client of the gateway)", add_help=False)
 
@@ -134,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         if ns.command == "view":
             from mdb.dashboard import view
 
-            return view(ns.run, open_viewer=not ns.no_open, web=ns.web)
+            return view(ns.run, open_viewer=not ns.no_open, web=ns.web, compact=ns.compact)
         if ns.command == "up":
             from mdb.launcher import up
 

@@ -61,8 +61,10 @@ def rerun_cli() -> str:
     return found
 
 
-def merge(run_dir: Path, robot: str = "aibo") -> Path:
-    """All of a run's recordings and the blueprint in one file, ``<run>/all.rrd``."""
+def merge(run_dir: Path, robot: str = "aibo", compact: bool = True) -> Path:
+    """All of a run's recordings and the blueprint in one file, ``<run>/all.rrd``; with
+    ``compact``, small chunks are compacted into few (``rerun rrd optimize``): smaller, and
+    faster to open."""
     run_dir = Path(run_dir)
     parts = sorted((run_dir / "rrd").glob("*.rrd"))
     if not parts:
@@ -70,15 +72,16 @@ def merge(run_dir: Path, robot: str = "aibo") -> Path:
     out = run_dir / "all.rrd"
     env = {**os.environ, "RUST_LOG": "warn"}
     with open(out, "wb") as f:
-        done = subprocess.run([rerun_cli(), "rrd", "merge", *map(str, parts), str(save_blueprint(run_dir, robot))],
+        command = ["optimize", "--max-size", "4MiB"] if compact else ["merge"]
+        done = subprocess.run([rerun_cli(), "rrd", *command, *map(str, parts), str(save_blueprint(run_dir, robot))],
                               stdout=f, stderr=subprocess.PIPE, text=True, env=env)
     if done.returncode != 0:
-        raise RuntimeError(f"rerun rrd merge failed: {done.stderr.strip()[-500:]}")
+        raise RuntimeError(f"rerun rrd {command[0]} failed: {done.stderr.strip()[-500:]}")
     return out
 
 
-def view(run_dir: str, open_viewer: bool = True, web: bool = False) -> int:
-    path = merge(Path(run_dir))
+def view(run_dir: str, open_viewer: bool = True, web: bool = False, compact: bool = True) -> int:
+    path = merge(Path(run_dir), compact=compact)
     print(f"merged {path}")
     if open_viewer:
         args = [rerun_cli(), str(path)] + (["--web-viewer"] if web else [])

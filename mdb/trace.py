@@ -17,6 +17,7 @@ import logging
 import queue
 import threading
 import uuid
+from datetime import timedelta
 from pathlib import Path
 from typing import Callable
 
@@ -27,6 +28,8 @@ from mdb.run_context import RunContext
 log = logging.getLogger("mdb.trace")
 
 APP_ID = "mdb"
+FILE_FLUSH_TICK_S = 2.0
+FILE_FLUSH_BYTES = 4 << 20
 
 
 def open_recording(process: str, run: RunContext) -> rr.RecordingStream | None:
@@ -34,7 +37,14 @@ def open_recording(process: str, run: RunContext) -> rr.RecordingStream | None:
     spec = run.rerun
     if spec in ("", "off"):
         return None
-    rec = rr.RecordingStream(APP_ID, recording_id=run.run_id or uuid.uuid4().hex[:12])
+    if spec.startswith("file:"):
+        # A file is read later: batch small logs for seconds, not the default 0.2 s, so that a
+        # long run writes a few large chunks rather than many tiny ones.
+        batching = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=FILE_FLUSH_TICK_S),
+                                         flush_num_bytes=FILE_FLUSH_BYTES)
+    else:
+        batching = None
+    rec = rr.RecordingStream(APP_ID, recording_id=run.run_id or uuid.uuid4().hex[:12], batcher_config=batching)
     if spec.startswith("file:"):
         directory = Path(spec[5:])
         directory.mkdir(parents=True, exist_ok=True)

@@ -104,3 +104,13 @@ def test_burst_log_logs_first_then_a_summary(caplog):
         burst.flush()
     assert [r.getMessage() for r in caplog.records] == [
         "bad 0", "99 more like this on k in the last 5 s; last: bad 99"]
+
+
+def test_the_gateways_recording_settings_are_checked():
+    from services.robot_gateway.service import GatewayConfig
+
+    with pytest.raises(ValueError, match="trace_image_every"):
+        GatewayConfig(trace_image_every=0)
+    with pytest.raises(ValueError, match="trace_image_scale"):
+        GatewayConfig(trace_image_scale=0)
+    assert GatewayConfig(trace_image_every=5, trace_image_scale=2).trace_image_scale == 2

@@ -11,7 +11,7 @@ import numpy as np
 import rerun as rr
 
 from mdb import keys
-from mdb.config import Config, check_choice, resolve_path
+from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.messages import Action, BehaviorCurrent, Command, Perception
 from mdb.robot_config import FALLBACKS, RobotConfig, load_robot
 from mdb.runtime import Runtime
@@ -34,6 +34,7 @@ class GatewayConfig(Config):
     fallback: str = ""              # "": the robot configuration's policy
     command_timeout_ms: float = -1  # < 0: the robot configuration's deadline
     trace_image_every: int = 1      # log every n-th camera image to Rerun
+    trace_image_scale: int = 1      # ... keeping every n-th pixel of every n-th row
 
     FLAG_HELP: ClassVar[dict[str, str]] = {
         "robot_config": "the robot file (robots, camera, targets, sensors, actuators, [gateway])",
@@ -41,12 +42,15 @@ class GatewayConfig(Config):
         "bind": "address to listen on; '': the robot file's [gateway] bind (127.0.0.1)",
         "fallback": "hold | stop | behavior when no command comes in time; '': the robot file's",
         "command_timeout_ms": "reactive deadline; < 0: the robot file's command_timeout_ms (50)",
-        "trace_image_every": "log every n-th camera image to Rerun",
+        "trace_image_every": "log every n-th camera image to Rerun (the recording's largest part)",
+        "trace_image_scale": "log camera images at 1/n of their width and height",
     }
 
     def __post_init__(self) -> None:
         if self.fallback:
             check_choice("fallback", self.fallback, FALLBACKS)
+        check_range("trace_image_every", self.trace_image_every, 1)
+        check_range("trace_image_scale", self.trace_image_scale, 1)
 
 
 def robot_config(conf: GatewayConfig) -> RobotConfig:
@@ -141,8 +145,8 @@ class Gateway:
 
     def _trace(self, robot: str, rgb: np.ndarray, readings: dict[str, TargetReading],
                perception: Perception, action: Action) -> None:
-        every = max(1, self.conf.trace_image_every)
-        image = rgb.copy() if perception.seq % every == 0 else None
+        every, scale = self.conf.trace_image_every, self.conf.trace_image_scale
+        image = rgb[::scale, ::scale].copy() if perception.seq % every == 0 else None
 
         def log(rec: rr.RecordingStream) -> None:
             base = f"gateway/{robot}"
@@ -152,8 +156,9 @@ class Gateway:
                 rec.log(f"{base}/camera", rr.Image(image))
                 blobs = [(n, r.blob) for n, r in readings.items() if r.blob is not None]
                 rec.log(f"{base}/camera/blobs", rr.Boxes2D(
-                    mins=[(b.box[0], b.box[1]) for _, b in blobs] or np.zeros((0, 2)),
-                    sizes=[(b.box[2] - b.box[0] + 1, b.box[3] - b.box[1] + 1) for _, b in blobs] or np.zeros((0, 2)),
+                    mins=[(b.box[0] / scale, b.box[1] / scale) for _, b in blobs] or np.zeros((0, 2)),
+                    sizes=[((b.box[2] - b.box[0] + 1) / scale, (b.box[3] - b.box[1] + 1) / scale)
+                           for _, b in blobs] or np.zeros((0, 2)),
                     labels=[f"{n} {readings[n].distance:.2f} m {np.degrees(readings[n].angle):+.0f}°" for n, _ in blobs],
                     colors=[BLOB_COLOURS[i % len(BLOB_COLOURS)] for i in range(len(blobs))]))
             for name, value in perception.sensors.items():
