@@ -95,15 +95,25 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def load(path: str | Path, schema: type[C], section: str | None = None,
-         overrides: dict[str, Any] | None = None) -> C:
-    """Load ``schema`` from a TOML file (optionally one ``[section]``), flags on top."""
+         overrides: dict[str, Any] | None = None, shared: tuple[str, ...] = ()) -> C:
+    """Load ``schema`` from a TOML file (optionally one ``[section]``), flags on top.
+
+    ``shared`` names top-level tables several sections use (``[division]``, for the memory
+    and the behaviour): each is taken into the section, which must not also give it."""
     data = read_toml(path)
     source = str(path)
     if section is not None:
         sub = data.get(section, {})
         if not isinstance(sub, dict):
             raise ConfigError(f"{path}: key '{section}': expected a table")
-        data, source = sub, f"{path} [{section}]"
+        top = data
+        data, source = dict(sub), f"{path} [{section}]"
+        for name in shared:
+            if name in top:
+                if name in data:
+                    raise ConfigError(f"{path}: key '{section}.{name}': the file's [{name}] table is shared by "
+                                      f"every service; give it once, not also in [{section}]")
+                data[name] = top[name]
     data = {**data, **(overrides or {})}
     return convert(data, schema, source)
 
@@ -166,10 +176,10 @@ def overrides(ns: argparse.Namespace, schema: type[Config]) -> dict[str, Any]:
 
 
 def from_args(ns: argparse.Namespace, schema: type[C], path: str | Path | None = None,
-              section: str | None = None) -> C:
+              section: str | None = None, shared: tuple[str, ...] = ()) -> C:
     given = overrides(ns, schema)
     if path is not None:
-        return load(path, schema, section, given)
+        return load(path, schema, section, given, shared)
     return convert(given, schema, "command line")
 
 

@@ -46,6 +46,8 @@ class ServiceSpec:
     nice: int = 0
     # What it publishes, subscribes to, answers, asks and announces (mdb/contract.py).
     ports: tuple[Port, ...] = ()
+    # Top-level tables of an experiment file this service shares with others ([division]).
+    shared: tuple[str, ...] = ()
 
 
 def load_spec(name: str) -> ServiceSpec:
@@ -104,7 +106,8 @@ def parse(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = N
     ns = build_parser(spec, prog).parse_args(argv)
     if ns.config:
         ns.config = cfg.resolve_path(ns.config)
-    conf = cfg.from_args(ns, spec.config, ns.config, _section(ns.config, spec.name) if ns.config else None)
+    conf = cfg.from_args(ns, spec.config, ns.config, _section(ns.config, spec.name) if ns.config else None,
+                         spec.shared)
     return Invocation(conf=conf, bus=BusOptions.from_env(env=env).with_args(ns),
                       run=RunContext.from_env(env).with_args(ns),
                       instance=ns.instance or env.get("MDB_INSTANCE"), log_level=ns.log_level,

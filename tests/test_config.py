@@ -114,3 +114,17 @@ def test_the_gateways_recording_settings_are_checked():
     with pytest.raises(ValueError, match="trace_image_scale"):
         GatewayConfig(trace_image_scale=0)
     assert GatewayConfig(trace_image_every=5, trace_image_scale=2).trace_image_scale == 2
+
+
+def test_the_division_is_one_table_shared_by_the_memory_and_the_behaviour(tmp_path):
+    from mdb import service as svc
+
+    shared = tmp_path / "exp.toml"
+    shared.write_text('[division]\ntargets = ["ball"]\ninternal = false\n[memory]\n[behavior]\n')
+    for name in ("memory", "behavior"):
+        conf = svc.parse(svc.load_spec(name), ["--config", str(shared)], env={}).conf
+        assert conf.division.targets == ["ball"] and conf.division.internal is False, name
+    twice = tmp_path / "twice.toml"
+    twice.write_text('[division]\ntargets = ["ball"]\n[memory]\n[memory.division]\ntargets = ["dock"]\n')
+    with pytest.raises(cfg.ConfigError, match=r"'memory.division': the file's \[division\] table is shared"):
+        svc.parse(svc.load_spec("memory"), ["--config", str(twice)], env={})

@@ -40,7 +40,7 @@ NAME = "behavior"
 
 class BehaviorConfig(Config):
     robot_config: str = "deploy/robots/aibo.toml"
-    division: DivisionConfig = DivisionConfig()   # must be the memory's division
+    division: DivisionConfig = DivisionConfig()   # the memory's: one [division] table of the experiment
     actuator: str = "angular_speed"
     candidates: int = 11                          # actions imagined per decision
     selection: str = "direct"                     # direct: command each iteration; evolved: ship controllers
@@ -310,4 +310,4 @@ PORTS = (
 )
 
 SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="current models, action selection by imagination, behaviour evolution",
-                   config=BehaviorConfig, setup=setup, nice=0)
+                   config=BehaviorConfig, setup=setup, shared=("division",), nice=0)

@@ -162,4 +162,4 @@ PORTS = (
 )
 
 SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite", ports=PORTS,
-                   config=MemoryConfig, setup=setup, nice=5)
+                   config=MemoryConfig, setup=setup, shared=("division",), nice=5)
