@@ -56,10 +56,33 @@ def _join(path: str, field: str) -> str:
     return f"{path}.{field}" if path else field
 
 
-def describe(exc: msgspec.ValidationError) -> str:
+def _literal_choices(schema: Any, path: str) -> tuple | None:
+    """The allowed values of the Literal field at ``path`` (``a.b[0].c``) of ``schema``."""
+    tp = schema
+    for part in re.findall(r"[A-Za-z_]\w*|\[\d+\]", path):
+        while typing.get_origin(tp) in (list, tuple, typing.Union, types.UnionType):
+            args = [a for a in typing.get_args(tp) if a is not type(None) and a is not Ellipsis]
+            tp = args[0] if args else tp
+        if part.startswith("["):
+            continue
+        try:
+            tp = typing.get_type_hints(tp).get(part)
+        except TypeError:
+            return None
+        if tp is None:
+            return None
+    return typing.get_args(tp) if typing.get_origin(tp) is typing.Literal else None
+
+
+def describe(exc: msgspec.ValidationError, schema: Any = None) -> str:
     """msgspec's message -> "key 'a.b': problem" with the key written as in the file."""
     m = _AT.match(str(exc))
     msg, path = m.group("msg"), (m.group("path") or "").lstrip(".")
+    if msg.startswith("Invalid enum value") and schema is not None:
+        choices = _literal_choices(schema, path)
+        if choices:
+            got = msg.removeprefix("Invalid enum value").strip()
+            return f"key '{path}': expected one of {', '.join(map(str, choices))}, got {got}"
     if u := _UNKNOWN.match(msg):
         return f"key '{_join(path, u.group('field'))}': unknown key"
     if u := _MISSING.match(msg):
@@ -77,7 +100,7 @@ def convert(data: Any, schema: type[C], source: str) -> C:
     try:
         return msgspec.convert(data, schema, strict=False)
     except msgspec.ValidationError as exc:
-        raise ConfigError(f"{source}: {describe(exc)}") from None
+        raise ConfigError(f"{source}: {describe(exc, schema)}") from None
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

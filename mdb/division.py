@@ -17,26 +17,29 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import typing
+from typing import Literal
+
 import numpy as np
 
-from mdb.config import Config, check_choice
+from mdb.config import Config
 from mdb.keys import check_segment
 from mdb.robot_config import RobotConfig
 
 SATISFACTION = "satisfaction"
-KINDS = ("world", "internal", "satisfaction")
+ModelKind = Literal["world", "internal", "satisfaction"]
+KINDS: tuple[ModelKind, ...] = typing.get_args(ModelKind)
 
 
 class ModelOverride(Config):
     """One model given explicitly in the experiment file."""
 
     id: str
-    kind: str
+    kind: ModelKind
     inputs: list[str]
     target: str
 
     def __post_init__(self) -> None:
-        check_choice("kind", self.kind, KINDS)
         check_segment(self.id, "id")
 
 
@@ -63,7 +66,7 @@ class ModelSpec:
     """One model: its inputs at t, its target at t+1, and when a sample is valid."""
 
     id: str
-    kind: str
+    kind: ModelKind
     inputs: tuple[str, ...]
     target: str
     # Targets whose visibility gates the sample: (at t, at t+1).

@@ -25,7 +25,9 @@ form, the paper-faithful mode.
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass, field
+from typing import Literal
 
 import msgspec
 import numpy as np
@@ -36,13 +38,15 @@ from services.dms.qlearning import ObjectQLearning, QConfig
 
 REST = "rest"
 POLICIES = ("q", "random", "oracle")
-DRIVE_KINDS = ("growing", "deficit")
+DriveKind = Literal["growing", "deficit"]
+DRIVE_KINDS: tuple[DriveKind, ...] = typing.get_args(DriveKind)
+SkillState = Literal["ready", "activated", "blocked"]
 
 
 class DriveConfig(Config):
     name: str                    # the motivation this drive raises
     target: str                  # its interaction target: what satisfies it (and whose catch relieves it)
-    kind: str = "growing"        # growing: with time, relieved by a catch; deficit: 1 - sensor
+    kind: DriveKind = "growing"  # growing: with time, relieved by a catch; deficit: 1 - sensor
     sensor: str = ""             # deficit: the sensor it is the deficit of
     growth_per_s: float = 0.004  # growing: per second of robot time
     relief: float = 0.5          # growing: drop per catch
@@ -50,7 +54,6 @@ class DriveConfig(Config):
     weight: float = 1.0          # in wellbeing
 
     def __post_init__(self) -> None:
-        check_choice("kind", self.kind, DRIVE_KINDS)
         if self.kind == "deficit" and not self.sensor:
             raise ValueError("sensor: a deficit drive needs the sensor it is the deficit of")
         if self.name == REST:
@@ -180,7 +183,7 @@ class Dms:
     seed: int = 0
     q: ObjectQLearning | None = None
     drives: dict[str, float] = field(default_factory=dict)
-    states: dict[str, str] = field(default_factory=dict)   # skill name -> ready | activated | blocked
+    states: dict[str, SkillState] = field(default_factory=dict)   # skill name -> its state
     active: Decision | None = None
     last_stamp: float | None = None
     iteration: int = 0
