@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import typing
 from typing import Literal
 
 import numpy as np
@@ -28,7 +27,6 @@ from mdb.robot_config import RobotConfig
 
 SATISFACTION = "satisfaction"
 ModelKind = Literal["world", "internal", "satisfaction"]
-KINDS: tuple[ModelKind, ...] = typing.get_args(ModelKind)
 
 
 class ModelOverride(Config):

@@ -25,7 +25,6 @@ form, the paper-faithful mode.
 
 from __future__ import annotations
 
-import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -39,7 +38,6 @@ from services.dms.qlearning import ObjectQLearning, QConfig
 REST = "rest"
 POLICIES = ("q", "random", "oracle")
 DriveKind = Literal["growing", "deficit"]
-DRIVE_KINDS: tuple[DriveKind, ...] = typing.get_args(DriveKind)
 SkillState = Literal["ready", "activated", "blocked"]
 
 
