@@ -57,8 +57,10 @@ def secure_router(tmp_path):
     yield tmp_path
     proc.terminate()
     try:
-        proc.wait(60)
+        proc.wait(10)
     except subprocess.TimeoutExpired:
+        # After a refused login the secured router may not stop on SIGTERM (seen under load):
+        # the test is about access, not shutdown, so it is killed.
         proc.kill()
         proc.wait(10)
 
