@@ -82,18 +82,41 @@ def main(argv: list[str] | None = None) -> int:
                          "skills_per_motivation": by["q"]["skills_per_motivation"],
                          "greedy_policy": by["q"]["greedy_policy"],
                          "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
-    result = {"config": ns.config, "seeds": seeds, "iterations": iterations,
-              "median_normalized_wellbeing": _median([r["normalized_wellbeing"] for r in per_seed]),
+    result = {"config": ns.config, "seeds": seeds, "iterations": iterations, **summarize(per_seed),
+              "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed}
+    report(result)
+    if ns.json:
+        write_json(ns.json, result)
+    return 0
+
+
+# The oracle policy must beat random choice by this much for a seed's normalized wellbeing
+# to mean anything (a ratio of two small differences is noise).
+MIN_SPAN = 0.05
+
+
+def summarize(per_seed: list[dict]) -> dict:
+    for r in per_seed:
+        w = r["wellbeing_second_half"]
+        r["oracle_beats_random"] = w["oracle"] - w["random"] >= MIN_SPAN
+    valid = [r for r in per_seed if r["oracle_beats_random"]]
+    return {"median_normalized_wellbeing": _median([r["normalized_wellbeing"] for r in per_seed]),
+            "seeds_where_oracle_beats_random": [r["seed"] for r in valid],
+            "median_normalized_wellbeing_where_valid": _median([r["normalized_wellbeing"] for r in valid]),
               "median_policy_agreement": _median([r["policy_agreement"] for r in per_seed]),
               "flat_battery_iterations": {p: int(sum(r["flat_battery_iterations"][p] for r in per_seed))
                                           for p in POLICIES},
               "median_wellbeing_second_half": {p: _median([r["wellbeing_second_half"][p] for r in per_seed])
                                                for p in POLICIES},
               "median_skill_switches_per_100": {p: _median([r["skill_switches_per_100"][p] for r in per_seed])
-                                                for p in POLICIES},
-              "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed}
+                                                for p in POLICIES}}
+
+
+def report(result: dict) -> None:
+    per_seed = result["per_seed"]
     fmt = lambda v, spec=".3f": "-" if v is None else format(v, spec)  # noqa: E731
-    print(f"\nDMS, {ns.config}, lockstep on the services' code: {len(seeds)} seed(s) x {iterations} iterations")
+    print(f"\nDMS, {result['config']}, lockstep on the services' code: {len(per_seed)} seed(s) x "
+          f"{result['iterations']} iterations")
     print(f"{'seed':>4} {'wellbeing q':>12} {'random':>8} {'oracle':>8} {'normalized':>11} {'flat q/rnd/orc':>16}"
           f" {'agreement':>10} {'switches/100':>13} {'catches q/rnd/orc':>18}")
     for r in per_seed:
@@ -106,10 +129,12 @@ def main(argv: list[str] | None = None) -> int:
           f"(0: random choice, 1: the oracle policy); median policy agreement "
           f"{fmt(result['median_policy_agreement'], '.2f')}; flat-battery iterations (all seeds) "
           + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
-          + f" ({result['wall_s']} s)")
-    if ns.json:
-        write_json(ns.json, result)
-    return 0
+          + f" ({result.get('wall_s', '-')} s)")
+    valid = result["seeds_where_oracle_beats_random"]
+    if len(valid) < len(per_seed):
+        print(f"WARNING: the oracle policy beats random choice by >= {MIN_SPAN} wellbeing on "
+              f"{len(valid)}/{len(per_seed)} seeds only; elsewhere the normalized figure is noise "
+              f"(median where valid: {fmt(result['median_normalized_wellbeing_where_valid'], '+.2f')})")
 
 
 if __name__ == "__main__":
