@@ -58,6 +58,16 @@ class ProcessConfig(Config):
             raise ValueError("command: an mdb sub-command is needed, e.g. [\"run\", \"robot_gateway\"]")
 
 
+class GoalConfig(Config):
+    """What the progress line counts from the perceptions: the robot reaching ``target``
+    (within ``distance`` m and ``angle`` rad), shown as ``name``. No target: nothing counted."""
+
+    target: str = ""
+    distance: float = 0.35
+    angle: float = 0.5
+    name: str = "reached"
+
+
 class Deployment(Config):
     hosts: list[HostConfig]
     process: list[ProcessConfig] = []
@@ -71,6 +81,7 @@ class Deployment(Config):
     # `main` processes (the robot) start once every other service of the deployment is up
     # on the bus; after this long without them the run starts anyway (free) or fails (lockstep).
     ready_timeout_s: float = 60.0
+    goal: GoalConfig = GoalConfig()
 
     def __post_init__(self) -> None:
         if not self.hosts:

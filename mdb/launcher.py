@@ -10,6 +10,7 @@ with 0 ends the run. Logs, Rerun recordings and the summary go to the run direct
 from __future__ import annotations
 
 import json
+import math
 import logging
 import os
 import signal
@@ -26,7 +27,7 @@ import msgspec
 from mdb import keys
 from mdb.bus import BusOptions, open_session
 from mdb.config import resolve_path
-from mdb.deployment import Deployment, HostConfig, ProcessConfig, service_of
+from mdb.deployment import Deployment, GoalConfig, HostConfig, ProcessConfig, service_of
 from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
 from mdb.restart import RestartBudget
 from mdb.run_context import RunContext
@@ -55,16 +56,16 @@ class Child:
 
 
 class Progress:
-    """What the progress line shows, from the bus: iterations and who decided them,
-    catches as the robot perceives them, the DMS's motivation, each model's latest error."""
+    """What the progress line shows, from the bus: iterations and who decided them, the
+    deployment's goal as the robot perceives it (e.g. catches of the ball), the DMS's
+    motivation, each model's latest error."""
 
-    CATCH_DISTANCE, CATCH_ANGLE = 0.35, 0.5
-
-    def __init__(self) -> None:
+    def __init__(self, goal: GoalConfig | None = None) -> None:
+        self.goal = goal or GoalConfig()
         self.iterations = 0
         self.last_seq = -1
         self.sources: dict[str, int] = {}
-        self.catches = 0
+        self.reached = 0
         self._near = False
         self.motivation = ""
         self.errors: dict[str, float] = {}
@@ -85,11 +86,14 @@ class Progress:
             p = decode(Perception, sample.payload.to_bytes())
         except MessageError:
             return
-        near = bool(p.visible.get("ball")) and p.sensors.get("ball_distance", 9.0) < self.CATCH_DISTANCE \
-            and abs(p.sensors.get("ball_angle", 9.0)) < self.CATCH_ANGLE
+        g = self.goal
+        if not g.target:
+            return
+        near = bool(p.visible.get(g.target)) and p.sensors.get(f"{g.target}_distance", math.inf) < g.distance \
+            and abs(p.sensors.get(f"{g.target}_angle", math.inf)) < g.angle
         with self._lock:
             if near and not self._near:
-                self.catches += 1
+                self.reached += 1
             self._near = near
 
     def on_motivation(self, sample) -> None:
@@ -112,8 +116,9 @@ class Progress:
         with self._lock:
             src = ",".join(f"{k}={v}" for k, v in sorted(self.sources.items()))
             errs = " ".join(f"{m}={e:.2g}" for m, e in sorted(self.errors.items()))
-            return (f"iteration {self.iterations} ({self.iterations / max(elapsed, 1e-9):.1f}/s) [{src}] "
-                    f"catches~{self.catches}" + (f" | {self.motivation}" if self.motivation else "")
+            return (f"iteration {self.iterations} ({self.iterations / max(elapsed, 1e-9):.1f}/s) [{src}]"
+                    + (f" {self.goal.name}~{self.reached}" if self.goal.target else "")
+                    + (f" | {self.motivation}" if self.motivation else "")
                     + (f" | err {errs}" if errs else ""))
 
 
@@ -143,7 +148,7 @@ class Launcher:
         self.router_restarts = 0
         self.stopping = threading.Event()
         self.failed = False
-        self.progress = Progress()
+        self.progress = Progress(deployment.goal)
         self.started = time.monotonic()
 
     # --- environment ---------------------------------------------------------------------
@@ -350,7 +355,8 @@ class Launcher:
             "run_id": self.run_id, "host": self.host.name, "run_dir": str(self.run_dir),
             "wall_time_s": round(time.monotonic() - self.started, 2), "failed": self.failed,
             "iterations_seen": self.progress.iterations, "action_sources": self.progress.sources,
-            "catches_perceived": self.progress.catches, "model_errors": self.progress.errors,
+            "goal_perceived": {self.d.goal.name: self.progress.reached} if self.d.goal.target else {},
+            "model_errors": self.progress.errors,
             "router_restarts": self.router_restarts,
             "processes": {c.config.name: {"restarts": c.restarts, "exit_codes": c.exit_codes} for c in self.children},
         }
@@ -366,27 +372,12 @@ class Launcher:
         return 1 if self.failed else 0
 
 
-def _per_catch(catches: list[int], start: int, end: int) -> float | None:
-    n = sum(start <= i < end for i in catches)
-    return round((end - start) / n, 2) if n else None
-
-
 def learned(summary: dict) -> dict:
-    """What the run shows was learned: catching against the oracle on the same seed, per
-    third of the run, and the DMS's choices, wellbeing and final greedy policy."""
+    """What the run shows was learned: every process summary's own ``learned`` part."""
     out: dict = {}
-    robot = next((d for d in summary.values() if isinstance(d, dict) and "catch_iterations" in d), None)
-    if robot is not None and robot.get("iterations"):
-        n = robot["iterations"]
-        thirds = {"first_third": (0, n // 3), "last_third": (n - n // 3, n)}
-        out["iterations_per_catch"] = {
-            who: {k: _per_catch(catches, *span) for k, span in thirds.items()}
-            for who, catches in (("learner", robot["catch_iterations"]), ("oracle", robot.get("oracle_catches")))
-            if catches is not None}
-    dms = next((d for d in summary.values() if isinstance(d, dict) and "skills_per_motivation" in d), None)
-    if dms is not None:
-        out["dms"] = {k: dms[k] for k in ("policy", "skills_per_motivation", "wellbeing", "greedy_policy",
-                                          "policy_agreement", "flat_battery_iterations") if k in dms}
+    for data in summary.values():
+        if isinstance(data, dict) and isinstance(data.get("learned"), dict):
+            out.update(data["learned"])
     return out
 
 
@@ -398,30 +389,10 @@ def format_summary(summary: dict) -> str:
              f"{'PROCESS':<{width}}  {'RESTARTS':>8}  EXIT CODES"]
     for name, p in summary["processes"].items():
         lines.append(f"{name:<{width}}  {p['restarts']:>8}  {p['exit_codes']}")
-    for name, data in summary.items():
-        if isinstance(data, dict) and "iterations" in data and "catches" in data:
-            lines.append(f"{name}: {data['iterations']} iterations, {data['catches']} catches, "
-                         f"{data.get('lost', 0)} lost, {data.get('iterations_per_s', 0)} it/s, "
-                         f"battery {data.get('battery')}")
-    got = summary.get("learned", {})
-    ipc = got.get("iterations_per_catch", {})
-    if ipc:
-        fmt = lambda v: "no catch" if v is None else f"{v:.1f}"  # noqa: E731
-        row = "; ".join(f"{who} {fmt(v['first_third'])} -> {fmt(v['last_third'])}" for who, v in ipc.items())
-        lines.append(f"iterations per catch, first third -> last third: {row}")
-    dms = got.get("dms")
-    if dms and dms.get("skills_per_motivation"):
-        lines.append("skills chosen per motivation (iterations): " + "; ".join(
-            f"{m}: " + ", ".join(f"{s} {n}" for s, n in skills.items())
-            for m, skills in dms["skills_per_motivation"].items()))
-        w = dms.get("wellbeing", {})
-        if w.get("first_third") is not None:
-            lines.append(f"wellbeing: first third {w['first_third']:.2f}, last third {w['last_third']:.2f}")
-        if dms.get("policy") == "q" and dms.get("greedy_policy"):
-            lines.append("greedy Q policy (state -> skill; oracle): " + "; ".join(
-                f"{r['motivation']}"
-                + "".join(f"+{t}" for t, v in r["in_view"].items() if v)
-                + f" -> {r['greedy']} ({r['oracle']})" for r in dms["greedy_policy"]))
+    for name in names:   # each process's own lines (the robot's catches, the DMS's choices)
+        data = summary.get(name)
+        if isinstance(data, dict):
+            lines += [str(line) for line in data.get("report", [])]
     return "\n".join(lines)
 
 

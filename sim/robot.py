@@ -30,6 +30,7 @@ from mdb.digest import Digest
 from mdb.logs import setup_logging
 from mdb.run_context import RunContext, add_run_arguments
 from mdb.trace import open_recording
+from sim import summary as run_summary
 from sim.reference import oracle_catches
 from sim.world import World, WorldConfig
 
@@ -183,6 +184,9 @@ class SimRobot:
         if c.oracle_reference and summary["iterations"]:
             log.info("driving the same seeded world with the oracle, for comparison")
             summary["oracle_catches"] = oracle_catches(c.world, self.seed, summary["iterations"])
+        summary["learned"] = run_summary.learned(summary["iterations"], summary["catch_iterations"],
+                                                 summary.get("oracle_catches"))
+        summary["report"] = run_summary.report(summary)
         return summary
 
     def summary(self, wall_s: float) -> dict[str, Any]:

@@ -67,3 +67,20 @@ class DmsRecord:
                 "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
                 "greedy_policy": policy, "policy_agreement": agreement}
+
+
+def report(summary: dict) -> list[str]:
+    """The DMS's lines of a run's closing summary."""
+    lines = []
+    if summary.get("skills_per_motivation"):
+        lines.append("skills chosen per motivation (iterations): " + "; ".join(
+            f"{m}: " + ", ".join(f"{s} {n}" for s, n in skills.items())
+            for m, skills in summary["skills_per_motivation"].items()))
+    w = summary.get("wellbeing", {})
+    if w.get("first_third") is not None and w.get("last_third") is not None:
+        lines.append(f"wellbeing: first third {w['first_third']:.2f}, last third {w['last_third']:.2f}")
+    if summary.get("policy") == "q" and summary.get("greedy_policy"):
+        lines.append("greedy Q policy (state -> skill; oracle): " + "; ".join(
+            f"{r['motivation']}" + "".join(f"+{t}" for t, v in r["in_view"].items() if v)
+            + f" -> {r['greedy']} ({r['oracle']})" for r in summary["greedy_policy"]))
+    return lines

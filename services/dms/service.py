@@ -14,7 +14,7 @@ from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.dms.core import Dms, DmsConfig, satisfaction
-from services.dms.record import DmsRecord
+from services.dms.record import DmsRecord, report
 from services.dms.store import QStore
 
 NAME = "dms"
@@ -77,7 +77,11 @@ class DmsService:
         self.tracer.submit(log)
 
     def summary(self) -> dict:
-        return {"policy": self.conf.policy, **self.record.summary(self.dms)}
+        out = {"policy": self.conf.policy, **self.record.summary(self.dms)}
+        out["learned"] = {"dms": {k: out[k] for k in ("policy", "skills_per_motivation", "wellbeing", "greedy_policy",
+                                                      "policy_agreement", "flat_battery_iterations")}}
+        out["report"] = report(out)
+        return out
 
     def close(self) -> None:
         self.store.save(self.dms.q)
