@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.records import iterations_of
 from sim.world import World, WorldConfig
 
 
@@ -23,7 +24,7 @@ def oracle_catches(config: WorldConfig, seed: int, iterations: int) -> list[int]
         world.reset(seed)
         for _ in range(iterations):
             world.step({"angular_speed": oracle_action(world)})
-        return [e["iteration"] for e in world.events if e["event"] == "catch"]
+        return iterations_of(world.events, "catch")
 
 
 def random_catches(config: WorldConfig, seed: int, iterations: int, controller_seed: int = 0) -> list[int]:
@@ -34,4 +35,4 @@ def random_catches(config: WorldConfig, seed: int, iterations: int, controller_s
         world.reset(seed)
         for _ in range(iterations):
             world.step({"angular_speed": float(rng.uniform(-w, w))})
-        return [e["iteration"] for e in world.events if e["event"] == "catch"]
+        return iterations_of(world.events, "catch")

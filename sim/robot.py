@@ -31,6 +31,7 @@ from mdb.logs import setup_logging
 from mdb.run_context import RunContext, add_run_arguments
 from mdb.trace import open_recording
 from sim import summary as run_summary
+from sim.records import SensorFrame, iterations_of
 from sim.reference import oracle_catches
 from sim.world import World, WorldConfig
 
@@ -135,16 +136,16 @@ class SimRobot:
                 delay = min(delay * 2, 1.0)
         raise Stopped()
 
-    def _exchange(self, frame: dict[str, Any]) -> dict[str, Any]:
+    def _exchange(self, frame: SensorFrame) -> dict[str, Any]:
         """Send one sensors frame, return the action for it (reconnecting as needed)."""
         while True:
             if self.conn is None:
                 self.conn = self._connect()
             try:
-                self.conn.send({"type": "sensors", **frame})
+                self.conn.send(frame.message())
                 while True:
                     reply = self.conn.receive()
-                    if reply.get("type") == "action" and reply.get("seq") == frame["seq"]:
+                    if reply.get("type") == "action" and reply.get("seq") == frame.seq:
                         return reply
             except (ConnectionError, OSError) as exc:
                 log.warning("lost the gateway (%s); reconnecting", exc)
@@ -165,7 +166,7 @@ class SimRobot:
                 source = reply.get("source", "?")
                 self.sources[source] = self.sources.get(source, 0) + 1
                 actuators = reply.get("actuators", {})
-                self.actions.add([frame["seq"], {k: float(v) for k, v in sorted(actuators.items())}, source])
+                self.actions.add([frame.seq, {k: float(v) for k, v in sorted(actuators.items())}, source])
                 frame = self.world.step(actuators)
                 self._trace()
                 if c.period_s > 0 and not self.lockstep:  # a real robot iterates at its own pace
@@ -197,12 +198,12 @@ class SimRobot:
             "sim_time_s": round(w.time, 3), "wall_time_s": round(wall_s, 3),
             "iterations_per_s": round(w.seq / wall_s, 2) if wall_s > 0 else 0.0,
             "catches": w.truth.catches,
-            "lost": sum(e["event"] == "lost" for e in events),
-            "robot_moved": sum(e["event"] == "robot_moved" for e in events),
+            "lost": len(iterations_of(events, "lost")),
+            "robot_moved": len(iterations_of(events, "robot_moved")),
             "battery": round(w.battery, 4), "upright": w.truth.upright,
             "action_sources": self.sources, "reconnects": self.reconnects,
-            "catch_iterations": [e["iteration"] for e in events if e["event"] == "catch"],
-            "actions": self.actions.summary(), "events": events,
+            "catch_iterations": iterations_of(events, "catch"),
+            "actions": self.actions.summary(), "events": [e.as_dict() for e in events],
         }
 
     def _trace(self) -> None:

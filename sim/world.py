@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -22,6 +21,7 @@ import pybullet as p
 from mdb.config import Config, check_range
 from sim import quadruped
 from sim.gait import GaitParams, TrotGait
+from sim.records import Event, EventKind, SensorFrame
 from sim.teacher import Teacher, TeacherConfig
 
 PHYSICS_HZ = 240
@@ -90,7 +90,7 @@ class World:
         self._urdf = quadruped.write_urdf()
         self.teacher = Teacher(config.teacher)
         self.truth = Truth()
-        self.events: list[dict[str, Any]] = []
+        self.events: list[Event] = []
         self.seq = 0
         self._rng = np.random.default_rng(config.seed)
         self._built = False
@@ -111,7 +111,7 @@ class World:
         self.close()
 
     def reset(self, seed: int | None = None,
-              placement: tuple[float, float] | None = None) -> dict[str, Any]:
+              placement: tuple[float, float] | None = None) -> SensorFrame:
         """Rebuild the world; return the first sensor frame.
 
         ``placement`` = (distance m, bearing rad, positive to the left) puts the first ball
@@ -194,7 +194,7 @@ class World:
 
     # --- stepping ---------------------------------------------------------------------
 
-    def step(self, action: dict[str, float]) -> dict[str, Any]:
+    def step(self, action: dict[str, float]) -> SensorFrame:
         """Apply ``action`` (``angular_speed``, optional ``linear_speed``) for one iteration."""
         cfg = self.config
         w = float(np.clip(action.get("angular_speed", 0.0), -cfg.max_angular_speed, cfg.max_angular_speed))
@@ -254,10 +254,10 @@ class World:
         verdict = self.teacher.judge(self.truth.ball_distance, self.truth.ball_bearing, visible)
         if verdict == "caught":
             self.truth.catches += 1
-            self._event("catch", iteration=self.seq)
+            self._event("catch")
             self._place_ball(reason="caught")
         elif verdict == "lost":
-            self._event("lost", iteration=self.seq)
+            self._event("lost")
             self._place_ball(reason="lost")
         self._update_truth()
 
@@ -272,13 +272,13 @@ class World:
             p.resetBasePositionAndOrientation(self.robot, (0.0, 0.0, pos[2]),
                                               p.getQuaternionFromEuler((0, 0, heading)),
                                               physicsClientId=c)
-            self._event("robot_moved", iteration=self.seq, to=(0.0, 0.0, heading))
+            self._event("robot_moved", at=(0.0, 0.0, float(heading)))
             spot = self.teacher.place(0.0, 0.0, heading, cfg.arena_size / 2 - 0.3)
         bx, by = spot
         p.resetBasePositionAndOrientation(self.ball, (bx, by, cfg.ball_radius), (0, 0, 0, 1),
                                           physicsClientId=c)
         p.resetBaseVelocity(self.ball, (0, 0, 0), (0, 0, 0), physicsClientId=c)
-        self._event("ball_placed", iteration=self.seq, reason=reason, at=(bx, by))
+        self._event("ball_placed", reason=reason, at=(float(bx), float(by)))
 
     def _put_ball(self, distance: float, bearing: float) -> None:
         x, y, yaw = self._robot_pose()
@@ -287,10 +287,10 @@ class World:
         p.resetBasePositionAndOrientation(self.ball, (bx, by, self.config.ball_radius), (0, 0, 0, 1),
                                           physicsClientId=self.client)
         self.teacher.unseen, self.teacher.age = 0, 0
-        self._event("ball_placed", iteration=self.seq, reason="placement", at=(bx, by))
+        self._event("ball_placed", reason="placement", at=(float(bx), float(by)))
 
-    def _event(self, kind: str, **data: Any) -> None:
-        self.events.append({"event": kind, "time": round(self.time, 4), **data})
+    def _event(self, kind: EventKind, reason: str = "", at: tuple[float, ...] = ()) -> None:
+        self.events.append(Event(kind, self.seq, round(self.time, 4), reason, at))
 
     # --- sensing ----------------------------------------------------------------------
 
@@ -358,13 +358,8 @@ class World:
         return {"head_angle": float(head), "body_roll": float(roll), "body_pitch": float(pitch),
                 "battery": float(self.battery), "bump": 1.0 if bump else 0.0}
 
-    def _frame(self, bump: bool) -> dict[str, Any]:
+    def _frame(self, bump: bool) -> SensorFrame:
         """The raw sensor frame of the robot protocol (what the robot itself senses)."""
         image = self.render()
-        return {
-            "seq": self.seq,
-            "time": round(self.time, 6),
-            "camera": {"width": image.shape[1], "height": image.shape[0], "encoding": "rgb8",
-                       "data": image.tobytes()},
-            "sensors": self.sensors(bump),
-        }
+        return SensorFrame(seq=self.seq, time=round(self.time, 6), width=image.shape[1], height=image.shape[0],
+                           image=image.tobytes(), sensors=self.sensors(bump))

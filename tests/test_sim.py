@@ -80,14 +80,14 @@ def test_same_seed_same_actions_same_trajectory():
         with World(WorldConfig(seed=5)) as w:
             w.reset()
             frames = [w.step(a) for a in actions]
-            runs.append((list(w.truth.path), [e for e in w.events], frames[-1]["camera"]["data"],
+            runs.append((list(w.truth.path), list(w.events), frames[-1].image,
                          w.battery))
     assert runs[0] == runs[1]
     with World(WorldConfig(seed=6)) as w:  # another seed: the teacher places the ball elsewhere
         w.reset()
         for a in actions:
             w.step(a)
-        assert w.events[0]["at"] != runs[0][1][0]["at"]
+        assert w.events[0].at != runs[0][1][0].at
 
 
 def test_teacher_replaces_a_caught_ball_and_counts_it(world):
@@ -96,8 +96,8 @@ def test_teacher_replaces_a_caught_ball_and_counts_it(world):
         world.step({"angular_speed": float(np.clip(world.truth.ball_bearing, -0.25, 0.25))})
         if world.truth.catches >= 2:
             break
-    catches = [e for e in world.events if e["event"] == "catch"]
-    placed = [e for e in world.events if e["event"] == "ball_placed" and e["reason"] == "caught"]
+    catches = [e for e in world.events if e.kind == "catch"]
+    placed = [e for e in world.events if e.kind == "ball_placed" and e.reason == "caught"]
     assert len(catches) >= 2 and len(placed) == len(catches)
 
 
@@ -117,10 +117,11 @@ def test_battery_drains_walking_and_recharges_at_the_dock():
 
 def test_frame_holds_only_what_the_robot_senses(world):
     frame = world.reset(seed=0)
-    assert set(frame) == {"seq", "time", "camera", "sensors"}
-    assert set(frame["sensors"]) == {"head_angle", "body_roll", "body_pitch", "battery", "bump"}
-    cam = frame["camera"]
-    assert len(cam["data"]) == cam["width"] * cam["height"] * 3
+    message = frame.message()
+    assert set(message) == {"type", "seq", "time", "camera", "sensors"} and message["type"] == "sensors"
+    assert set(frame.sensors) == {"head_angle", "body_roll", "body_pitch", "battery", "bump"}
+    cam = message["camera"]
+    assert len(cam["data"]) == cam["width"] * cam["height"] * 3 and cam["encoding"] == "rgb8"
 
 
 def test_perception_against_ground_truth_over_random_placements():

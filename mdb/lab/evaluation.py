@@ -150,14 +150,14 @@ class Episodes:
         frame = self.world.reset(0, placement=(placement.distance, placement.bearing))
         previous: tuple[Perception, Action] | None = None
         for i in range(1, self.cap + 1):
-            p = link.sense(frame["seq"], frame["time"], frame["camera"]["data"], frame["sensors"])
+            p = link.sense(frame.seq, frame.time, frame.image, frame.sensors)
             if fresh is not None and previous is not None:
                 fresh.pairs.append(Pair(previous[0].seq, previous[0], previous[1], p))
             w = controller(self.world, p)
             previous = (p, Action(seq=p.seq, stamp=p.stamp, actuators={"angular_speed": w, "linear_speed":
                                                                         self.world.config.linear_speed}))
             frame = self.world.step({"angular_speed": w})
-            events = {e["event"] for e in self.world.events}
+            events = {e.kind for e in self.world.events}
             if "catch" in events:
                 return i
             if "lost" in events:

@@ -181,8 +181,8 @@ class InProcessRun:
     def step(self) -> Iteration:
         """One iteration: frame -> perception -> (the whole brain, in lockstep) -> action."""
         f = self.frame
-        seq = f["seq"]
-        self.link.sense(seq, f["time"], f["camera"]["data"], f["sensors"])
+        seq = f.seq
+        self.link.sense(seq, f.time, f.image, f.sensors)
         if not self.bus.run_until(lambda: self.link.mailbox.has(seq)):
             waits = self.behavior.barrier.missing(seq) if self.behavior is not None else []
             raise BusStalled(f"iteration {seq}: no command came; the behaviour waits for: "
@@ -213,7 +213,9 @@ class InProcessRun:
         return self.records
 
     def catches(self) -> list[int]:
-        return [e["iteration"] for e in self.world.events if e["event"] == "catch"]
+        from sim.records import iterations_of
+
+        return iterations_of(self.world.events, "catch")
 
     def close(self) -> None:
         self._stack.close()
