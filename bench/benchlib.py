@@ -25,11 +25,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start(args: list[str], ready: str | None = None) -> subprocess.Popen:
-    """``python -m mdb <args>``; with ``ready``, wait for that text on its stderr."""
+def start(args: list[str], ready: str | None = None, quiet: bool = False) -> subprocess.Popen:
+    """``python -m mdb <args>``; with ``ready``, wait for that text on its stderr; ``quiet``:
+    its standard output goes nowhere."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
     proc = subprocess.Popen([sys.executable, "-m", "mdb", *args], cwd=REPO, env=env,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, stdout=subprocess.DEVNULL if quiet else None)
     if ready:
         for line in proc.stderr:
             if ready in line:
@@ -41,7 +42,7 @@ def start(args: list[str], ready: str | None = None) -> subprocess.Popen:
 def percentiles(samples_s: list[float]) -> dict[str, float]:
     a = np.array(samples_s) * 1000
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+            "p999_ms": float(np.percentile(a, 99.9)), "max_ms": float(a.max()), "mean_ms": float(a.mean())}
 
 
 def parse_seeds(text: str) -> list[int]:

@@ -2,9 +2,11 @@
 action frame out, through a real router and the real gateway process on loopback.
 
 Side by side: the bare Zenoh round trip through the same router (what the bus alone costs),
-and the simulator's own iterations per second (physics + camera).
+and the simulator's own iterations per second (physics + camera). Then the same again,
+loaded: the full experiment's brain running on the same machine with its evolvers
+evolving free (as on a robot's own computer).
 
-    python bench/loop_latency.py [--quick] [--json PATH]
+    python bench/loop_latency.py [--quick] [--no-loaded] [--mode client|peer] [--json PATH]
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 import json
 import socket
 import struct
+import subprocess
 import sys
 import threading
 import time
@@ -21,7 +24,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import zenoh
-from benchlib import free_port, percentiles, start
+from benchlib import REPO, free_port, percentiles, start
 
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, MSGPACK, BusOptions, open_session
@@ -133,21 +136,13 @@ def sim_rate(iterations: int) -> float:
         return iterations / (time.perf_counter() - t0)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer iterations (well under a minute)")
-    ap.add_argument("--iterations", type=int, default=None)
-    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    ap.add_argument("--mode", choices=["client", "peer"], default="client",
-                    help="Zenoh mode of the gateway and the controller (client: through the router)")
-    ns = ap.parse_args(argv)
-    n = ns.iterations or (1000 if ns.quick else 5000)
-
+def measure(n: int, mode: str) -> dict[str, dict]:
+    """The gateway loop and the bare Zenoh round trip on a fresh router and gateway."""
     zport, gport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     router = start(["router", "--listen", endpoint], ready="listening on")
     gateway = start(["run", "robot_gateway", "--connect", endpoint, "--port", str(gport),
-                     "--command-timeout-ms", "1000", "--log-level", "WARNING", *mode_args(ns.mode)])
+                     "--command-timeout-ms", "1000", "--log-level", "WARNING", *mode_args(mode)])
     try:
         for _ in range(200):  # the gateway's TCP port answers once it is up
             try:
@@ -157,33 +152,107 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.05)
         image = camera_frame()
         time.sleep(0.5)  # let the gateway's command subscription meet our publisher
-        rtts, perceived = gateway_loop(endpoint, gport, image, n, ns.mode)
-        bare = bare_zenoh_rtt(endpoint, n, ns.mode)
+        rtts, perceived = gateway_loop(endpoint, gport, image, n, mode)
+        bare = bare_zenoh_rtt(endpoint, n, mode)
     finally:
         for proc in (gateway, router):
             proc.terminate()
             proc.wait(10)
+    return {"loop": percentiles(rtts), "frame_to_perception": percentiles(perceived),
+            "bare_zenoh_rtt": percentiles(bare)}
+
+
+class Load:
+    """The full experiment's brain on this machine, its evolvers running free (a generation
+    after another, not per STM version), fed by the simulated robot: what a robot's own
+    computer carries beside the reactive loop. Its own router and ports."""
+
+    def __init__(self) -> None:
+        import tempfile
+
+        self.tmp = Path(tempfile.mkdtemp(prefix="mdb-load-"))
+        zport, rport = free_port(), free_port()
+        exp = (REPO / "deploy/experiments/full.toml").read_text()
+        exp = exp.replace('pace = "per_version"', 'pace = "continuous"').replace("iterations = 600", "iterations = 0")
+        exp = exp.replace("port = 7600", f"port = {rport}")
+        (self.tmp / "exp.toml").write_text(exp)
+        text = (REPO / "deploy/full.toml").read_text().replace("deploy/experiments/full.toml", str(self.tmp / "exp.toml"))
+        text = text.replace('run_dir = "runs"', f'run_dir = "{self.tmp / "runs"}"').replace('rerun = "file"', 'rerun = "off"')
+        text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}").replace(
+            '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
+        (self.tmp / "deploy.toml").write_text(text)
+        self.endpoint = f"tcp/127.0.0.1:{zport}"
+        self.proc = start(["up", str(self.tmp / "deploy.toml")], quiet=True)
+
+    def wait_busy(self, timeout: float = 120.0) -> None:
+        """Until every evolver of the load has published a best (they are evolving)."""
+        from mdb.bus import BusError
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                with open_session(BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[self.endpoint])) as s:
+                    seen: set[str] = set()
+                    sub = s.declare_subscriber(keys.model_best("aibo", "*", "*"),
+                                               lambda sample: seen.add(str(sample.key_expr)))
+                    while time.monotonic() < deadline and len(seen) < 6:
+                        time.sleep(0.2)
+                    sub.undeclare()
+                    if len(seen) >= 6:
+                        return
+            except BusError:
+                time.sleep(0.5)
+        raise SystemExit("the load's evolvers did not start evolving")
+
+    def close(self) -> None:
+        import signal
+
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer iterations (well under a minute)")
+    ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    ap.add_argument("--mode", choices=["client", "peer"], default="client",
+                    help="Zenoh mode of the gateway and the controller (client: through the router)")
+    ap.add_argument("--no-loaded", dest="loaded", action="store_false",
+                    help="skip the loaded scenario (the full experiment's evolvers running free beside the loop)")
+    ns = ap.parse_args(argv)
+    n = ns.iterations or (1000 if ns.quick else 5000)
+    idle = measure(n, ns.mode)
+    loaded = None
+    if ns.loaded:
+        load = Load()
+        try:
+            load.wait_busy()
+            loaded = measure(n, ns.mode)
+        finally:
+            load.close()
     sim_its = sim_rate(50 if ns.quick else 200)
 
-    rows = {
-        "gateway loop (frame in -> action out)": percentiles(rtts),
-        "  of which frame in -> perception at the controller": percentiles(perceived),
-        "bare zenoh round trip, same sessions' mode": percentiles(bare),
-    }
     print(f"\nReactive loop on loopback, {n} iterations, 160x120 camera frames, zenoh {ns.mode} mode")
-    print(f"{'path':<52} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}")
-    for name, r in rows.items():
-        print(f"{name:<52} {r['p50_ms']:>8.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.3f}")
-    print(f"{'simulator (physics + camera), iterations per second':<52} {sim_its:>8.1f}")
-    result = {
-        "iterations": n,
-        "zenoh_mode": ns.mode,
-        "loop": rows["gateway loop (frame in -> action out)"],
-        "frame_to_perception": rows["  of which frame in -> perception at the controller"],
-        "bare_zenoh_rtt": rows["bare zenoh round trip, same sessions' mode"],
-        "sim_iterations_per_s": sim_its,
-        "sim_realtime_factor": sim_its * 0.8,
-    }
+    print(f"{'path':<58} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}")
+    names = {"loop": "gateway loop (frame in -> action out)",
+             "frame_to_perception": "  of which frame in -> perception at the controller",
+             "bare_zenoh_rtt": "bare zenoh round trip, same sessions' mode"}
+    for label, figures in (("", idle), ("loaded: ", loaded)):
+        if figures is None:
+            continue
+        for key, name in names.items():
+            r = figures[key]
+            print(f"{label + name:<58} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['p999_ms']:>7.3f} {r['max_ms']:>7.3f}")
+    if loaded is not None:
+        ratio = loaded["loop"]["p99_ms"] / loaded["bare_zenoh_rtt"]["p99_ms"]
+        print(f"loaded: loop p99 / bare round trip p99 = {ratio:.1f} (goal: within 3x)")
+    print(f"{'simulator (physics + camera), iterations per second':<58} {sim_its:>7.1f}")
+    result = {"iterations": n, "zenoh_mode": ns.mode, **idle, "loaded": loaded,
+              "sim_iterations_per_s": sim_its, "sim_realtime_factor": sim_its * 0.8}
     if ns.json:
         Path(ns.json).write_text(json.dumps(result, indent=2))
     return 0
