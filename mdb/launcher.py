@@ -132,7 +132,7 @@ def _client_endpoint(host: HostConfig) -> list[str]:
 class Launcher:
     def __init__(self, deployment: Deployment, host: HostConfig, run_id: str, run_dir: Path,
                  rerun: str | None = None) -> None:
-        self.d, self.host, self.run_id, self.run_dir = deployment, host, run_id, run_dir
+        self.deployment, self.host, self.run_id, self.run_dir = deployment, host, run_id, run_dir
         self.rerun = rerun or deployment.rerun
         sink = {"off": "off", "file": f"file:{run_dir / 'rrd'}"}.get(self.rerun, self.rerun)
         self.context = RunContext(run_id=run_id, run_dir=run_dir, rerun=sink, seed=deployment.seed,
@@ -155,7 +155,7 @@ class Launcher:
 
     def _env(self, child: Child | None = None) -> dict[str, str]:
         env = dict(os.environ)
-        env.update(BusOptions(connect=_client_endpoint(self.host), robot=self.d.robot,
+        env.update(BusOptions(connect=_client_endpoint(self.host), robot=self.deployment.robot,
                               zenoh_config=None).to_env())
         env.pop("MDB_ZENOH_CONFIG", None)
         env.update(self.context.to_env())
@@ -221,16 +221,16 @@ class Launcher:
             missing = sorted(self.expected - self.alive)
         if not missing:
             return True
-        if now - self.started < self.d.ready_timeout_s:
+        if now - self.started < self.deployment.ready_timeout_s:
             return False
         names = ", ".join("/".join(keys.parse_alive(k)[1:]) for k in missing)
-        if self.d.timing == "lockstep":
-            log.error("lockstep: %s not up after %.0f s; the robot does not start", names, self.d.ready_timeout_s)
+        if self.deployment.timing == "lockstep":
+            log.error("lockstep: %s not up after %.0f s; the robot does not start", names, self.deployment.ready_timeout_s)
             self.failed = True
             self.stopping.set()
             return False
         if not self._ready_reported:
-            log.warning("%s not up after %.0f s; starting the robot anyway", names, self.d.ready_timeout_s)
+            log.warning("%s not up after %.0f s; starting the robot anyway", names, self.deployment.ready_timeout_s)
             self._ready_reported = True
         return True
 
@@ -292,9 +292,9 @@ class Launcher:
             if child.proc.poll() is None:
                 child.proc.send_signal(signal.SIGTERM)
             try:
-                child.proc.wait(self.d.stop_timeout_s)
+                child.proc.wait(self.deployment.stop_timeout_s)
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s; killing it", child.config.name, self.d.stop_timeout_s)
+                log.warning("%s did not stop in %.0f s; killing it", child.config.name, self.deployment.stop_timeout_s)
                 child.proc.kill()
                 child.proc.wait()
             child.exit_codes.append(child.proc.returncode)
@@ -323,8 +323,8 @@ class Launcher:
             signal.signal(sig, lambda *_: self.stopping.set())
         if self.host.router:
             self.start_router()
-        with open_session(BusOptions(connect=_client_endpoint(self.host), robot=self.d.robot)) as session:
-            r, p = self.d.robot, self.progress
+        with open_session(BusOptions(connect=_client_endpoint(self.host), robot=self.deployment.robot)) as session:
+            r, p = self.deployment.robot, self.progress
             subs = [session.declare_subscriber(keys.action(r), p.on_action),
                     session.declare_subscriber(keys.perception(r), p.on_perception),
                     session.declare_subscriber(keys.motivation(r), p.on_motivation),
@@ -355,7 +355,7 @@ class Launcher:
             "run_id": self.run_id, "host": self.host.name, "run_dir": str(self.run_dir),
             "wall_time_s": round(time.monotonic() - self.started, 2), "failed": self.failed,
             "iterations_seen": self.progress.iterations, "action_sources": self.progress.sources,
-            "goal_perceived": {self.d.goal.name: self.progress.reached} if self.d.goal.target else {},
+            "goal_perceived": {self.deployment.goal.name: self.progress.reached} if self.deployment.goal.target else {},
             "model_errors": self.progress.errors,
             "router_restarts": self.router_restarts,
             "processes": {c.config.name: {"restarts": c.restarts, "exit_codes": c.exit_codes} for c in self.children},

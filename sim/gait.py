@@ -41,21 +41,21 @@ class TrotGait:
     """Stateful trot: call :meth:`targets` every physics step."""
 
     def __init__(self, params: GaitParams = GaitParams()) -> None:
-        self.p = params
+        self.params = params
         self.reset()
 
     def reset(self) -> None:
-        self.t = 0.0
+        self.elapsed_s = 0.0
         self.moving_for = 0.0
         self.yaw_rate = 0.0
         self.integral = 0.0
         self.roll = 0.0
 
     def targets(self, dt: float, linear: float, angular: float, gyro_yaw: float) -> dict[str, float]:
-        p = self.p
+        p = self.params
         moving = abs(linear) > 1e-6 or abs(angular) > 1e-6
         self.moving_for = self.moving_for + dt if moving else 0.0
-        self.t += dt
+        self.elapsed_s += dt
         a = dt / (p.yaw_filter_s + dt)
         self.yaw_rate += a * (gyro_yaw - self.yaw_rate)
         if moving:
@@ -72,7 +72,7 @@ class TrotGait:
         stride = min(p.max_stride, p.stride_per_mps * abs(linear)) * math.copysign(1, linear) * ramp
         roll = self.roll * ramp
         lift = p.knee_lift * ramp if moving else 0.0
-        phase = 2 * math.pi * p.frequency_hz * self.t
+        phase = 2 * math.pi * p.frequency_hz * self.elapsed_s
         out: dict[str, float] = {}
         for leg in LEGS:
             psi = phase + (0.0 if leg in ("fl", "rr") else math.pi)

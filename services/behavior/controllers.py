@@ -30,7 +30,7 @@ class ControllerConfig(Config):
 class ControllerEvolver:
     def __init__(self, division: Division, models: CurrentModels, actuator: str, inputs: list[str],
                  config: ControllerConfig, seed: int = 0) -> None:
-        self.d, self.models, self.actuator, self.inputs, self.c = division, models, actuator, inputs, config
+        self.division, self.models, self.actuator, self.inputs, self.config = division, models, actuator, inputs, config
         self.layers = [len(inputs), config.hidden, 1]
         self.algo = make(AlgorithmConfig(name="jade", population=config.population, bound=3.0))
         self.rng = np.random.default_rng(seed)
@@ -44,7 +44,7 @@ class ControllerEvolver:
         p, s = len(population), len(starts)
         z = np.tile(starts, (p, 1))                       # (P*S, n_in), normalized
         total = np.zeros(p * s)
-        for _ in range(self.c.horizon):
+        for _ in range(self.config.horizon):
             actions = np.concatenate([
                 np.clip(forward(Genome.from_vector(self.layers, population[i]), z[i * s:(i + 1) * s])[:, 0], -1, 1)
                 for i in range(p)])
@@ -56,7 +56,7 @@ class ControllerEvolver:
             z = nxt
             x = np.stack([z[:, self.inputs.index(n)] for n in self.satisfaction.inputs], 1).astype(np.float32)
             total += forward(self.models.get(self.satisfaction.id), x)[:, 0]
-        return (total / self.c.horizon).reshape(p, s).mean(1)
+        return (total / self.config.horizon).reshape(p, s).mean(1)
 
     def ready(self) -> bool:
         needed = [s.id for s in self.dynamics] + [self.satisfaction.id]
@@ -65,14 +65,14 @@ class ControllerEvolver:
 
     def evolve(self, starts: np.ndarray) -> tuple[Genome, float]:
         """A few generations on the current models; the best (normalized genome, fitness)."""
-        starts = starts[self.rng.choice(len(starts), min(self.c.starts, len(starts)), replace=False)]
+        starts = starts[self.rng.choice(len(starts), min(self.config.starts, len(starts)), replace=False)]
         fitness = lambda pop: -self._rollout(pop, starts)  # noqa: E731 (the engine minimizes)
         if self.state is None:
-            pop = self.rng.uniform(-1, 1, (self.c.population, n_weights(self.layers))).astype(np.float32)
+            pop = self.rng.uniform(-1, 1, (self.config.population, n_weights(self.layers))).astype(np.float32)
             self.state = self.algo.init(pop, fitness(pop))
         else:  # the models changed: re-score the parents
             self.state.fitness = fitness(self.state.population)
-        for _ in range(self.c.generations):
+        for _ in range(self.config.generations):
             trials, self.state = self.algo.ask(self.state, self.rng)
             self.state = self.algo.tell(self.state, trials, fitness(trials))
         i = self.state.best_index
@@ -84,11 +84,11 @@ class ControllerEvolver:
     def export(self, genome: Genome) -> Genome:
         """The same controller on raw sensors, giving the actuator's real value."""
         (w1, b1), (w2, b2) = [(w.astype(np.float64), b.astype(np.float64)) for w, b in unpack(genome.layers, genome.vector())]
-        lo = np.array([self.d.ranges[n][0] for n in self.inputs])
-        hi = np.array([self.d.ranges[n][1] for n in self.inputs])
+        lo = np.array([self.division.ranges[n][0] for n in self.inputs])
+        hi = np.array([self.division.ranges[n][1] for n in self.inputs])
         a, c = 2.0 / (hi - lo), -2.0 * lo / (hi - lo) - 1.0      # x_n = a x + c
         w1r, b1r = a[:, None] * w1, b1 + c @ w1
-        alo, ahi = self.d.ranges[self.actuator]
+        alo, ahi = self.division.ranges[self.actuator]
         scale, mid = (ahi - alo) / 2, (ahi + alo) / 2
         w2r, b2r = w2 * scale, b2 * scale + mid
         vec = np.concatenate([w1r.ravel(), b1r, w2r.ravel(), b2r]).astype(np.float32)

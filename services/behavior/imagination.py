@@ -35,7 +35,7 @@ class Imagined:
 
 class Imagination:
     def __init__(self, division: Division, models: CurrentModels, actuator: str) -> None:
-        self.d, self.models, self.actuator = division, models, actuator
+        self.division, self.models, self.actuator = division, models, actuator
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
         self.satisfaction = next((s for s in specs if s.kind == "satisfaction"), None)
@@ -45,11 +45,11 @@ class Imagination:
         cols = []
         for name in spec.inputs:
             if name == self.actuator:
-                cols.append(np.array([self.d.normalize(name, a) for a in actions]))
-            elif name in self.d.actions:
-                cols.append(np.full(len(actions), self.d.normalize(name, other_actions.get(name, 0.0))))
+                cols.append(np.array([self.division.normalize(name, a) for a in actions]))
+            elif name in self.division.actions:
+                cols.append(np.full(len(actions), self.division.normalize(name, other_actions.get(name, 0.0))))
             else:
-                cols.append(np.array([self.d.normalize(name, v) for v in np.broadcast_to(sensors[name], actions.shape)]))
+                cols.append(np.array([self.division.normalize(name, v) for v in np.broadcast_to(sensors[name], actions.shape)]))
         return np.stack(cols, axis=1).astype(np.float32)
 
     def imagine(self, p: Perception, actions: np.ndarray, other_actions: dict[str, float]) -> Imagined | None:
@@ -67,10 +67,10 @@ class Imagination:
                 y = forward(genome, self._inputs(spec, now, actions, other_actions))[:, 0]
             except KeyError:
                 return None
-            predicted[spec.target] = self.d.denormalize(spec.target, np.clip(y, -1, 1))
+            predicted[spec.target] = self.division.denormalize(spec.target, np.clip(y, -1, 1))
         s = self.satisfaction
         if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
             return None
-        x = np.stack([np.array([self.d.normalize(n, v) for v in predicted[n]]) for n in s.inputs], axis=1)
+        x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in s.inputs], axis=1)
         sat = forward(self.models.get(s.id), x.astype(np.float32))[:, 0]
-        return Imagined(actions, self.d.denormalize(s.target, np.clip(sat, -1, 1)), predicted)
+        return Imagined(actions, self.division.denormalize(s.target, np.clip(sat, -1, 1)), predicted)

@@ -76,7 +76,7 @@ class Camera:
 
     def __post_init__(self) -> None:
         c = self.config
-        self.f = (c.width / 2) / math.tan(math.radians(c.hfov_deg) / 2)
+        self.focal_px = (c.width / 2) / math.tan(math.radians(c.hfov_deg) / 2)
         self.pitch = math.radians(c.pitch_deg)
         self.cu, self.cv = c.width / 2 - 0.5, c.height / 2 - 0.5
         self.orient(0.0, 0.0, 0.0)
@@ -87,7 +87,7 @@ class Camera:
 
     def ray(self, u: float, v: float) -> tuple[float, float, float]:
         """Unit ray (forward, left, up) of pixel (u, v) in the level frame."""
-        r = self._rot @ np.array([1.0, -(u - self.cu) / self.f, -(v - self.cv) / self.f])
+        r = self._rot @ np.array([1.0, -(u - self.cu) / self.focal_px, -(v - self.cv) / self.focal_px])
         r /= np.linalg.norm(r)
         return float(r[0]), float(r[1]), float(r[2])
 
@@ -101,7 +101,7 @@ class Camera:
 
     def off_axis_cos(self, u: float, v: float) -> float:
         du, dv = u - self.cu, v - self.cv
-        return self.f / math.sqrt(self.f * self.f + du * du + dv * dv)
+        return self.focal_px / math.sqrt(self.focal_px * self.focal_px + du * du + dv * dv)
 
 
 RATIO_SCALE = 16  # ratios compared in integers: a * 16 > round(k * 16) * b
@@ -182,7 +182,7 @@ def _sphere_distance(cam: Camera, blob: Blob, radius: float, mount_height: float
     else:
         diameter_px = 2.0 * math.sqrt(blob.pixels / math.pi)
     diameter_px *= cam.off_axis_cos(blob.cx, blob.cy) ** 1.5
-    alpha = 2.0 * math.atan(diameter_px / (2.0 * cam.f))
+    alpha = 2.0 * math.atan(diameter_px / (2.0 * cam.focal_px))
     los = radius / math.sin(alpha / 2.0)
     drop = mount_height - radius
     return math.sqrt(max(los * los - drop * drop, 0.0))
