@@ -12,6 +12,7 @@ from mdb import __version__
 from mdb.bus import DEFAULT_ROUTER_CONFIG, BusError, BusOptions, add_bus_arguments, open_session
 from mdb.config import ConfigError
 from mdb.logs import setup_logging
+from mdb.supervision import die_with_supervisor
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
@@ -110,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    die_with_supervisor()
     parser = build_parser()
     if argv[:1] == ["sim"]:
         from sim.robot import main as sim_main

@@ -30,6 +30,7 @@ from mdb.config import resolve_path
 from mdb.deployment import Deployment, GoalConfig, HostConfig, ProcessConfig, service_of
 from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
 from mdb.restart import RestartBudget
+from mdb.supervision import ENV as SUPERVISOR_ENV
 from mdb.run_context import RunContext
 
 log = logging.getLogger("mdb.launcher")
@@ -160,6 +161,7 @@ class Launcher:
         env.pop("MDB_ZENOH_CONFIG", None)
         env.update(self.context.to_env())
         env["PYTHONUNBUFFERED"] = "1"
+        env[SUPERVISOR_ENV] = str(os.getpid())   # the children die with this launcher
         if child is not None:
             env["MDB_INSTANCE"] = child.config.name
             env.update(child.config.env)

@@ -207,3 +207,30 @@ def test_an_island_started_by_hand_joins_the_runs_recording(tmp_path):
     islands = {e.split("/")[3] for e in entities if e.startswith("/evolver/w_ball_angle/")}
     assert islands == {"evolver-angle", "by-hand"}, islands
     assert {r.recording_id for r in reader.recordings()} == {"byhand"}
+
+
+def test_a_killed_launcher_leaves_no_process_behind(tmp_path):
+    path, zport, _ = tiny_deployment(tmp_path, iterations=0)   # the robot never finishes
+    proc = up(path)
+    try:
+        opts = BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[f"tcp/127.0.0.1:{zport}"])
+        with open_session_retry(opts) as s:
+            watch = AliveWatch(s, keys.alive("aibo"))
+            watch.wait_join("robot_gateway", timeout=60)
+            (st,) = query_status(s, "aibo", "robot_gateway")
+            watch.close()
+        children = [int(p) for p in (open(f"/proc/{proc.pid}/task/{proc.pid}/children").read().split())]
+        assert st.pid in children
+        proc.kill()                        # SIGKILL: the launcher cannot stop anything itself
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    import time
+
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and any(os.path.exists(f"/proc/{pid}") for pid in children):
+        time.sleep(0.05)                   # waiting for the kernel's parent-death signal to act
+    alive = [pid for pid in children if os.path.exists(f"/proc/{pid}")
+             and open(f"/proc/{pid}/stat").read().split()[2] != "Z"]
+    assert not alive, f"processes outlived their launcher: {alive}"
