@@ -143,7 +143,7 @@ def test_three_hosts_learn_together_and_a_worker_joins(lan, tmp_path):
     assert summary["action_sources"].get("command", 0) >= 0.9 * ITERATIONS  # decided on the brain host
     # Learned, with models evolved on the third host: in the second half it catches far more
     # often than a random controller does on the same seeded world.
-    learner = [e["iteration"] for e in summary["events"] if e["event"] == "catch"]
+    learner = summary["catch_iterations"]
     half = ITERATIONS // 2
     random = reference_catches("random", 0, ITERATIONS)
     assert iterations_per_catch(learner, half, ITERATIONS) < iterations_per_catch(random, 0, ITERATIONS) / 1.5
