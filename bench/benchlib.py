@@ -39,6 +39,27 @@ def start(args: list[str], ready: str | None = None, quiet: bool = False) -> sub
     return proc
 
 
+def isolated_deployment(tmp: Path, name: str = "paper", experiment_edits: dict[str, str] | None = None,
+                        extra: str = "") -> tuple[Path, int]:
+    """``deploy/<name>.toml`` and its experiment rewritten for a run of its own: free router
+    and robot ports, the run dir in ``tmp``, no Rerun, ``experiment_edits`` (old -> new text)
+    applied to the experiment and ``extra`` TOML inserted before the DMS process. Returns
+    (deployment file, router port)."""
+    zport, rport = free_port(), free_port()
+    exp = (REPO / f"deploy/experiments/{name}.toml").read_text().replace("port = 7600", f"port = {rport}")
+    for old, new in (experiment_edits or {}).items():
+        exp = exp.replace(old, new)
+    (tmp / "exp.toml").write_text(exp)
+    text = (REPO / f"deploy/{name}.toml").read_text().replace(f"deploy/experiments/{name}.toml", str(tmp / "exp.toml"))
+    text = text.replace('run_dir = "runs"', f'run_dir = "{tmp / "runs"}"').replace('rerun = "file"', 'rerun = "off"')
+    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}").replace(
+        '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
+    marker = '[[process]]\nname = "dms"'
+    text = text.replace(marker, extra + "\n" + marker)
+    (tmp / "deploy.toml").write_text(text)
+    return tmp / "deploy.toml", zport
+
+
 def percentiles(samples_s: list[float]) -> dict[str, float]:
     a = np.array(samples_s) * 1000
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),

@@ -27,7 +27,7 @@ import threading
 import time
 from pathlib import Path
 
-from benchlib import REPO, free_port, write_json
+from benchlib import REPO, isolated_deployment, write_json
 
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, BusOptions, BusError, open_session
@@ -48,25 +48,12 @@ def cpu_s(pid: int) -> float | None:
 
 def deployment(tmp: Path, iterations: int, islands: int, population: int, generations: int) -> tuple[Path, int]:
     """deploy/paper.toml with ``islands`` per model, the population and generations given."""
-    zport, rport = free_port(), free_port()
-    exp = (REPO / "deploy/experiments/paper.toml").read_text()
-    exp = exp.replace("iterations = 300", f"iterations = {iterations}").replace("port = 7600", f"port = {rport}")
-    exp = exp.replace("generations_per_version = 20", f"generations_per_version = {generations}")
-    exp = exp.replace("population = 20", f"population = {population}")
-    (tmp / "exp.toml").write_text(exp)
-    text = (REPO / "deploy/paper.toml").read_text().replace("deploy/experiments/paper.toml", str(tmp / "exp.toml"))
-    text = text.replace('run_dir = "runs"', f'run_dir = "{tmp / "runs"}"').replace('rerun = "file"', 'rerun = "off"')
-    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}").replace(
-        '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
-    extra = []
-    for model, short in MODELS.items():
-        for i in range(2, islands + 1):
-            extra.append(f'\n[[process]]\nname = "evolver-{short}-{i}"\ncommand = ["run", "evolver", "--config", '
-                         f'"{tmp / "exp.toml"}", "--model", "{model}"]\n')
-    marker = '[[process]]\nname = "dms"'
-    text = text.replace(marker, "".join(extra) + "\n" + marker)
-    (tmp / "deploy.toml").write_text(text)
-    return tmp / "deploy.toml", zport
+    extra = "".join(f'\n[[process]]\nname = "evolver-{short}-{i}"\ncommand = ["run", "evolver", "--config", '
+                    f'"{tmp / "exp.toml"}", "--model", "{model}"]\n'
+                    for model, short in MODELS.items() for i in range(2, islands + 1))
+    return isolated_deployment(tmp, "paper", {"iterations = 300": f"iterations = {iterations}",
+                                              "generations_per_version = 20": f"generations_per_version = {generations}",
+                                              "population = 20": f"population = {population}"}, extra)
 
 
 def run(iterations: int, islands: int = 1, population: int = 20, generations: int = 20,

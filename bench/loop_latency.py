@@ -24,7 +24,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import zenoh
-from benchlib import REPO, free_port, percentiles, start
+from benchlib import free_port, isolated_deployment, percentiles, start
 
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, MSGPACK, BusOptions, open_session
@@ -171,18 +171,10 @@ class Load:
         import tempfile
 
         self.tmp = Path(tempfile.mkdtemp(prefix="mdb-load-"))
-        zport, rport = free_port(), free_port()
-        exp = (REPO / "deploy/experiments/full.toml").read_text()
-        exp = exp.replace('pace = "per_version"', 'pace = "continuous"').replace("iterations = 600", "iterations = 0")
-        exp = exp.replace("port = 7600", f"port = {rport}")
-        (self.tmp / "exp.toml").write_text(exp)
-        text = (REPO / "deploy/full.toml").read_text().replace("deploy/experiments/full.toml", str(self.tmp / "exp.toml"))
-        text = text.replace('run_dir = "runs"', f'run_dir = "{self.tmp / "runs"}"').replace('rerun = "file"', 'rerun = "off"')
-        text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}").replace(
-            '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
-        (self.tmp / "deploy.toml").write_text(text)
+        path, zport = isolated_deployment(self.tmp, "full", {'pace = "per_version"': 'pace = "continuous"',
+                                                             "iterations = 600": "iterations = 0"})
         self.endpoint = f"tcp/127.0.0.1:{zport}"
-        self.proc = start(["up", str(self.tmp / "deploy.toml")], quiet=True)
+        self.proc = start(["up", str(path)], quiet=True)
 
     def wait_busy(self, timeout: float = 120.0) -> None:
         """Until every evolver of the load has published a best (they are evolving)."""

@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-from benchlib import REPO, free_port
+from benchlib import REPO, isolated_deployment
 
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, BusOptions, open_session
@@ -43,19 +43,6 @@ def proc_figures(pid: int) -> dict | None:
     return {"rss_mb": int(fields["VmRSS"].split()[0]) / 1024, "threads": int(fields["Threads"]), "fds": fds}
 
 
-def deployment(tmp: Path, zport: int) -> Path:
-    rport = free_port()
-    exp = (REPO / "deploy/experiments/paper.toml").read_text().replace("iterations = 300", "iterations = 0")
-    exp = exp.replace("port = 7600", f"port = {rport}")
-    (tmp / "paper.toml").write_text(exp)
-    text = (REPO / "deploy/paper.toml").read_text().replace("deploy/experiments/paper.toml", str(tmp / "paper.toml"))
-    text = text.replace('run_dir = "runs"', f'run_dir = "{tmp / "runs"}"').replace('rerun = "file"', 'rerun = "off"')
-    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{zport}").replace(
-        '"--robot-config", "deploy/robots/aibo.toml"]', f'"--robot-config", "deploy/robots/aibo.toml", "--port", "{rport}"]')
-    (tmp / "deploy.toml").write_text(text)
-    return tmp / "deploy.toml"
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="45 s instead of --minutes")
@@ -71,8 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(ns.seed)
     kills: list[dict] = []
     tmp = Path(tempfile.mkdtemp())
-    zport = free_port()
-    up = subprocess.Popen([sys.executable, "-m", "mdb", "up", str(deployment(tmp, zport))], cwd=REPO,
+    path, zport = isolated_deployment(tmp, "paper", {"iterations = 300": "iterations = 0"})
+    up = subprocess.Popen([sys.executable, "-m", "mdb", "up", str(path)], cwd=REPO,
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     samples: list[dict] = []
     iterations = [0]

@@ -111,27 +111,25 @@ class LocalBus:
 
     def run_until_idle(self, limit: int = 10_000_000) -> int:
         """Run posted work, and what it posts, until none is left; the number of items run."""
-        n = 0
-        while self._work:
-            if n >= limit:
-                raise BusStalled(f"still busy after {limit} work items: a loop of messages?")
-            self._work.popleft()()
-            n += 1
-        self.delivered += n
-        return n
+        return self._run(lambda: False, limit)[1]
 
     def run_until(self, done: Callable[[], bool], limit: int = 10_000_000) -> bool:
         """Run work until ``done()`` holds (True) or nothing is left to run (False)."""
+        return self._run(done, limit)[0]
+
+    def _run(self, done: Callable[[], bool], limit: int) -> tuple[bool, int]:
         n = 0
-        while not done():
-            if not self._work:
-                return False
-            if n >= limit:
-                raise BusStalled(f"still busy after {limit} work items: a loop of messages?")
-            self._work.popleft()()
-            n += 1
-        self.delivered += n
-        return True
+        try:
+            while not done():
+                if not self._work:
+                    return False, n
+                if n >= limit:
+                    raise BusStalled(f"still busy after {limit} work items: a loop of messages?")
+                self._work.popleft()()
+                n += 1
+            return True, n
+        finally:
+            self.delivered += n
 
     def advance(self, dt: float) -> None:
         """Move the clock by ``dt``, firing due timers in time order, each with what it causes."""
