@@ -414,4 +414,8 @@ def up(path: str, host_name: str | None, run_id: str | None = None, rerun: str |
         from mdb.dashboard import save_blueprint
 
         save_blueprint(run_dir, d.robot)
+    from mdb.evolution.kernels import warm
+
+    log.info("loading the compiled evolution kernels (compiled once per machine, ~10 s the first time)")
+    warm()
     return Launcher(d, host, run_id, run_dir, rerun).run()

@@ -24,6 +24,7 @@ import msgpack
 import numpy as np
 
 from mdb.config import Config, check_choice, check_range
+from mdb.evolution import kernels
 
 
 class AlgorithmConfig(Config):
@@ -74,44 +75,12 @@ class Algorithm(Protocol):
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State: ...
 
 
-def _others(u: np.ndarray, n: int) -> np.ndarray:
-    """Indices, distinct within each row and none equal to the row, from uniforms ``u``
-    of shape ``(n, k)`` (k <= 3).
-
-    Sequential sampling without replacement, vectorized: the j-th index is drawn from the
-    n - 1 - j values left and shifted past those already taken (ascending) and past the
-    row itself. Taking the uniforms from one draw shared with crossover saves a generator
-    call per pick; sorting an n x n matrix of random keys, the usual way, cost several
-    times more per generation.
-    """
-    k = u.shape[1]
-    v = (u * (n - 1 - np.arange(k))).astype(np.int64)   # column j in [0, n-1-j)
-    if k >= 2:
-        v[:, 1] += v[:, 1] >= v[:, 0]
-    if k == 3:
-        lo, hi = np.minimum(v[:, 0], v[:, 1]), np.maximum(v[:, 0], v[:, 1])
-        v[:, 2] += v[:, 2] >= lo
-        v[:, 2] += v[:, 2] >= hi
-    v += v >= np.arange(n)[:, None]
-    return v
-
-
-def _binomial(u: np.ndarray, target: np.ndarray, mutant: np.ndarray, cr: np.ndarray) -> np.ndarray:
-    """Binomial crossover from uniforms ``u`` of shape ``(n, d + 1)``; the last column
-    picks the gene that always comes from the mutant."""
-    n, d = target.shape
-    cross = u[:, :d] < cr.reshape(-1, 1)
-    cross[np.arange(n), (u[:, d] * d).astype(np.int64)] = True
-    return np.where(cross, mutant, target)
-
-
 def _select(state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> tuple[np.ndarray, State]:
-    better = trial_fitness <= state.fitness
-    new = copy.copy(state)  # a new value; the arrays below are new too (dataclasses.replace costs more)
-    new.population = np.where(better[:, None], trials, state.population).astype(np.float32, copy=False)
-    new.fitness = np.where(better, trial_fitness, state.fitness)
-    new.generation = state.generation + 1
-    return better, new
+    pop, fit, strictly = kernels.select(state.population, state.fitness, trials,
+                                        np.asarray(trial_fitness, np.float64))
+    new = copy.copy(state)  # a new value; its arrays are new too (dataclasses.replace costs more)
+    new.population, new.fitness, new.generation = pop, fit, state.generation + 1
+    return strictly, new
 
 
 class DE:
@@ -126,11 +95,8 @@ class DE:
     def ask(self, state: State, rng: np.random.Generator) -> tuple[np.ndarray, State]:
         c, x = self.config, state.population
         n, d = x.shape
-        u = rng.random((n, d + 4), dtype=np.float32)  # one draw: crossover, j_rand, 3 indices
-        r = _others(u[:, d + 1:], n)
-        mutant = x[r[:, 0]] + c.f * (x[r[:, 1]] - x[r[:, 2]])
-        trials = _binomial(u[:, :d + 1], x, mutant, np.full(n, c.cr, np.float32))
-        return np.clip(trials, -c.bound, c.bound, out=trials).astype(np.float32, copy=False), state
+        u = rng.random((n, d + 4), dtype=np.float32)  # one draw: crossover, j_rand, 3 donors
+        return kernels.de_trials(x, u, c.f, c.cr, c.bound), state
 
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
         return _select(state, trials, trial_fitness)[1]
@@ -150,45 +116,34 @@ class JADE:
     def ask(self, state: State, rng: np.random.Generator) -> tuple[np.ndarray, State]:
         c, x = self.config, state.population
         n, d = x.shape
-        f = state.mu_f + 0.1 * rng.standard_cauchy(n)
-        while (bad := f <= 0).any():                 # regenerate non-positive F
-            f[bad] = state.mu_f + 0.1 * rng.standard_cauchy(int(bad.sum()))
-        f = np.minimum(f, 1.0)
-        cr = np.clip(rng.normal(state.mu_cr, 0.1, n), 0.0, 1.0)
-        n_best = max(2, int(round(c.p_best * n)))
-        order = np.argsort(state.fitness, kind="stable")
-        pbest = x[order[rng.integers(0, n_best, n)]]
-        union = np.concatenate([x, state.archive]) if len(state.archive) else x
-        u = rng.random((n, d + 3), dtype=np.float32)  # crossover, j_rand, r1, r2
-        r1 = _others(u[:, d + 1:d + 2], n)[:, 0]
-        r2 = (u[:, d + 2] * len(union)).astype(np.int64)
-        clash = (r2 == r1) | (r2 == np.arange(n))
-        r2[clash] = (r2[clash] + 1 + rng.integers(0, max(len(union) - 2, 1), int(clash.sum()))) % len(union)
-        mutant = x + f[:, None] * (pbest - x) + f[:, None] * (x[r1] - union[r2])
-        trials = _binomial(u[:, :d + 1], x, mutant, cr)
-        # Out-of-bound genes go halfway back to the parent (the JADE paper's repair).
-        low, high = -c.bound, c.bound
-        trials = np.where(trials < low, (low + x) / 2, trials)
-        trials = np.where(trials > high, (high + x) / 2, trials)
-        keys = rng.random(len(state.archive) + n)  # drawn here: tell takes no generator
-        return trials.astype(np.float32), dataclasses.replace(state, trial_f=f, trial_cr=cr, archive_keys=keys)
+        # One draw for the whole generation (kernels.jade_trials names the columns); the
+        # last two columns are the keys tell uses to thin the archive (it takes no generator).
+        u = rng.random((n, d + 10), dtype=np.float32)
+        trials, f, cr = kernels.jade_trials(x, state.fitness, _archive(state), u, state.mu_f, state.mu_cr,
+                                            c.p_best, c.bound)
+        new = copy.copy(state)
+        new.trial_f, new.trial_cr, new.archive_keys = f, cr, u[:, d + 8:].ravel()
+        return trials, new
 
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
         c = self.config
-        strictly = trial_fitness < state.fitness
-        replaced = state.population[strictly]
-        _, new = _select(state, trials, trial_fitness)
-        archive = np.concatenate([state.archive, replaced]) if len(replaced) else state.archive
-        if len(archive) > len(state.population):  # drop random members down to P
-            keys = state.archive_keys[:len(archive)] if len(state.archive_keys) >= len(archive) \
-                else np.arange(len(archive), dtype=float)
-            archive = archive[np.sort(np.argsort(keys, kind="stable")[:len(state.population)])]
-        mu_f, mu_cr = state.mu_f, state.mu_cr
-        if strictly.any() and len(state.trial_f) == len(strictly):
-            sf, scr = state.trial_f[strictly], state.trial_cr[strictly]
-            mu_cr = (1 - c.c) * mu_cr + c.c * float(scr.mean())
-            mu_f = (1 - c.c) * mu_f + c.c * float((sf ** 2).sum() / sf.sum())
-        return dataclasses.replace(new, archive=archive.astype(np.float32), mu_f=mu_f, mu_cr=mu_cr)
+        n_trials = len(state.trial_f) if len(state.trial_f) == len(state.population) else 0
+        pop, fit, archive, mu_f, mu_cr = kernels.jade_tell(
+            state.population, state.fitness, trials, np.asarray(trial_fitness, np.float64),
+            _archive(state), np.asarray(state.archive_keys, np.float32), np.asarray(state.trial_f, np.float64)[:n_trials],
+            np.asarray(state.trial_cr, np.float64)[:n_trials], float(state.mu_f), float(state.mu_cr), c.c)
+        new = copy.copy(state)
+        new.population, new.fitness, new.generation = pop, fit, state.generation + 1
+        new.archive, new.mu_f, new.mu_cr = archive, mu_f, mu_cr
+        return new
+
+
+def _archive(state: State) -> np.ndarray:
+    """The archive as (k, D) float32 (a DE state's, or an old checkpoint's, may be empty)."""
+    a = state.archive
+    if a.ndim != 2 or a.shape[1] != state.population.shape[1]:
+        return np.zeros((0, state.population.shape[1]), np.float32)
+    return a if a.dtype == np.float32 else a.astype(np.float32)
 
 
 REGISTRY: dict[str, type] = {"de": DE, "jade": JADE}

@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from mdb.evolution import kernels
 from mdb.genome import n_weights
 
 ACTIVATIONS = ("tanh", "sigmoid", "relu", "linear")
@@ -47,6 +48,8 @@ class BatchedMLP:
         self._index_t = [(torch.as_tensor(w, device=self.device), torch.as_tensor(bi, device=self.device), a, b)
                          for w, bi, a, b in self._index]
         self._x = self._xt = self._yt = self._w = None
+        self._codes = np.array(self.layers, np.int64), ACTIVATIONS.index(activation), ACTIVATIONS.index(output_activation)
+        self._np_data: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._buffers: dict[int, list] = {}
         self._tensors: dict[int, list] = {}
 
@@ -62,9 +65,14 @@ class BatchedMLP:
         self._yt = torch.as_tensor(np.array(targets.T, np.float32, order="C"), device=self.device).unsqueeze(0)
         if weights is None:
             self._w = None
+            w = np.zeros(0, np.float32)
         else:
             w = np.asarray(weights, np.float32).reshape(-1)
-            self._w = torch.as_tensor(w / w.sum() if w.sum() > 0 else w, device=self.device)
+            w = w / w.sum() if w.sum() > 0 else w
+            self._w = torch.as_tensor(w, device=self.device)
+        # The compiled CPU kernel's copies: (n_in, N), (n_out, N), (N,) or empty.
+        self._np_data = (np.ascontiguousarray(inputs.T, np.float32), np.ascontiguousarray(targets.T, np.float32),
+                         np.ascontiguousarray(w, np.float32))
 
     @property
     def n_samples(self) -> int:
@@ -135,9 +143,18 @@ class BatchedMLP:
             h.relu_()
 
     def fitness(self, population: np.ndarray | torch.Tensor) -> np.ndarray:
-        """MSE of every individual (``inf`` where an output is not finite)."""
+        """MSE of every individual (``inf`` where an output is not finite).
+
+        On the CPU a numpy population is scored by one compiled kernel
+        (:func:`mdb.evolution.kernels.mlp_mse`); torch serves other devices."""
         if self.n_samples == 0:
             return np.full(len(population), np.inf)
+        if self.device.type == "cpu" and not isinstance(population, torch.Tensor):
+            p = np.asarray(population, dtype=np.float32)
+            if p.ndim != 2 or p.shape[1] != self.n_weights:
+                raise ValueError(f"population: shape {p.shape}, expected (P, {self.n_weights})")
+            layers, hidden, output = self._codes
+            return kernels.mlp_mse(np.ascontiguousarray(p), *self._np_data, layers, hidden, output)
         err = self._hidden_out(population).sub_(self._yt).square_()  # (P, n_out, N)
         sq = err.mean(dim=1) if err.shape[1] > 1 else err.squeeze(1)             # (P, N)
         mse = (sq @ self._w) if self._w is not None else sq.mean(dim=1)
