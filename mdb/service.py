@@ -44,6 +44,10 @@ class ServiceSpec:
     setup: Callable[[Runtime, Any], Any]
     # Deliberative services run at lower CPU priority than the reactive path.
     nice: int = 0
+    # "idle": Linux's SCHED_IDLE, for work that may use every spare cycle but must never
+    # delay the reactive path (a waking reactive thread preempts it at once; nice alone
+    # still let evolvers delay the loop's wake-ups by milliseconds under load, measured).
+    sched: str = "normal"
     # What it publishes, subscribes to, answers, asks and announces (mdb/contract.py).
     ports: tuple[Port, ...] = ()
     # Top-level tables of an experiment file this service shares with others ([division]).
@@ -76,6 +80,9 @@ def build_parser(spec: ServiceSpec, prog: str | None = None) -> argparse.Argumen
     parser.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (env MDB_LOG_LEVEL)")
     parser.add_argument("--nice", type=int, default=None,
                         help=f"CPU niceness increment (default {spec.nice})")
+    parser.add_argument("--sched", choices=SCHED_POLICIES, default=None,
+                        help=f"CPU scheduling class (default {spec.sched}; idle = SCHED_IDLE, runs only on "
+                             "otherwise idle cores)")
     add_bus_arguments(parser)
     add_run_arguments(parser)
     cfg.add_arguments(parser.add_argument_group(f"{spec.name} settings"), spec.config, skip=("seed",))
@@ -97,6 +104,7 @@ class Invocation:
     instance: str | None
     log_level: str | None
     nice: int
+    sched: str = "normal"
 
 
 def parse(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = None,
@@ -111,7 +119,21 @@ def parse(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = N
     return Invocation(conf=conf, bus=BusOptions.from_env(env=env).with_args(ns),
                       run=RunContext.from_env(env).with_args(ns),
                       instance=ns.instance or env.get("MDB_INSTANCE"), log_level=ns.log_level,
-                      nice=spec.nice if ns.nice is None else ns.nice)
+                      nice=spec.nice if ns.nice is None else ns.nice, sched=ns.sched or spec.sched)
+
+
+SCHED_POLICIES = ("normal", "idle")
+
+
+def apply_priority(nice: int, sched: str) -> None:
+    """Lower this process's CPU priority before any thread starts (threads inherit it)."""
+    if nice:
+        os.nice(nice)
+    if sched == "idle" and hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except OSError as exc:  # not fatal: the service still runs, at its nice level
+            logging.getLogger("mdb.service").warning("cannot set SCHED_IDLE: %s", exc)
 
 
 def run(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = None) -> int:
@@ -122,8 +144,9 @@ def run(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = Non
         print(f"error: {exc}", file=sys.stderr)
         return 2
     setup_logging(f"{spec.name}/{inv.instance or os.getpid()}", inv.log_level)
-    if inv.nice:
-        os.nice(inv.nice)
+    # In lockstep nothing has a deadline and the robot waits for the evolvers: SCHED_IDLE
+    # would only let any other load on the machine starve the run.
+    apply_priority(inv.nice, "normal" if inv.run.lockstep else inv.sched)
     conf = inv.conf
     try:
         with Runtime(spec.name, inv.bus, inv.instance, run=inv.run) as rt:

@@ -176,6 +176,7 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
     try:
         watch.wait_join("evolver")
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 10  # deliberative: nice 10
+        assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE  # and only on otherwise idle cores
         wait_status(session, "aibo", "evolver", lambda st: st.counters.get("bests", 0) > 0)
         pub = lambda k: publisher(session, k)  # noqa: E731
         versions = pub(keys.stm_version("aibo", "w_x"))

@@ -303,4 +303,4 @@ PORTS = (
 )
 
 SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="one island evolving one model from its STM", config=EvolverConfig,
-                   setup=setup, nice=10)
+                   setup=setup, nice=10, sched="idle")
