@@ -79,7 +79,8 @@ def test_the_collateral_term_changes_the_learned_choice():
 
 
 def test_boltzmann_prefers_higher_values_and_alpha_decays_to_its_minimum():
-    ql = ObjectQLearning(QConfig(temperature=0.1, alpha_start=0.9, alpha_min=0.2, alpha_decay=0.5),
+    ql = ObjectQLearning(QConfig(temperature=0.1, alpha_start=0.9, alpha_min=0.2, alpha_decay=0.5,
+                                 alpha_hold_updates=0),
                          {"ball": 1, "dock": 1}, {"ball": 2, "dock": 1})
     ql.q["ball"][0] = [2.0, 1.0]
     picks = [ql.choose({"ball": 0, "dock": 0}, np.random.default_rng(i)) for i in range(200)]
@@ -89,3 +90,31 @@ def test_boltzmann_prefers_higher_values_and_alpha_decays_to_its_minimum():
     assert ql.alpha == 0.2
     with pytest.raises(ValueError, match="reward: must be finite"):
         ql.update("dock", 0, {"ball": 0, "dock": 0}, {"ball": 0, "dock": 0}, float("nan"))
+
+
+def test_alpha_holds_high_then_decays_to_the_minimum_where_q_values_stop_changing():
+    """Seed 001: an exploration phase at the highest learning rate, a decay, then the
+    exploitation phase in which the learned values are final."""
+    ql = ObjectQLearning(QConfig(alpha_start=0.8, alpha_min=0.1, alpha_decay=0.5, alpha_hold_updates=5),
+                         {"ball": 1}, {"ball": 1})
+    s = {"ball": 0}
+    alphas = []
+    for _ in range(5):
+        ql.update("ball", 0, s, s, 1.0)
+        alphas.append(ql.alpha)
+    assert alphas == [0.8] * 5 and not ql.exploiting
+    while not ql.exploiting:
+        before = ql.alpha
+        ql.update("ball", 0, s, s, 1.0)
+        assert ql.alpha <= before
+    assert ql.alpha == 0.1 and ql.updates == 5 + 3   # 0.8 -> 0.4 -> 0.2 -> 0.1
+    frozen = ql.q["ball"].copy()
+    for reward in (5.0, -5.0):
+        assert ql.update("ball", 0, s, s, reward) == frozen[0, 0]
+    assert (ql.q["ball"] == frozen).all()
+    lifelong = ObjectQLearning(QConfig(alpha_min=0.1, alpha_decay=0.5, alpha_hold_updates=0, exploit_at_min=False),
+                               {"ball": 1}, {"ball": 1})
+    for _ in range(10):
+        lifelong.update("ball", 0, s, s, 1.0)
+    before = float(lifelong.q["ball"][0, 0])
+    assert not lifelong.exploiting and lifelong.update("ball", 0, s, s, 9.0) > before  # still learning at alpha_min

@@ -9,8 +9,10 @@ and the robot reached ``s'`` with reward ``r``::
     Q_i(s_i, a) <- (1 - alpha) Q_i(s_i, a) + alpha (r + gamma V)
 
 ``s_j`` is the robot's state with respect to target j. Actions are chosen by Boltzmann
-exploration with a temperature over every (target, action) pair; the learning rate starts
-high and decays towards its minimum, after which learned values barely change.
+exploration with a temperature over every (target, action) pair. The learning rate follows
+seed 001: it stays at its highest for an exploration phase (``alpha_hold_updates``), then
+decays to its minimum, where the exploitation phase starts and (``exploit_at_min``) the Q
+values do not change anymore.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ class QConfig(Config):
     gamma: float = 0.9            # the seed's discount factor (delta)
     alpha_start: float = 0.9
     alpha_min: float = 0.05
-    alpha_decay: float = 0.995    # alpha <- max(alpha_min, alpha * decay) per update
+    alpha_hold_updates: int = 100  # updates at alpha_start before the decay begins
+    alpha_decay: float = 0.99     # then alpha <- max(alpha_min, alpha * decay) per update
+    exploit_at_min: bool = True   # at alpha_min the Q values stop changing (seed 001)
     temperature: float = 0.2      # Boltzmann temperature
     temperature_min: float = 0.02
     temperature_decay: float = 0.999
@@ -37,6 +41,8 @@ class QConfig(Config):
         check_range("gamma", self.gamma, 0.0, 1.0)
         check_range("alpha_start", self.alpha_start, 0.0, 1.0)
         check_range("alpha_min", self.alpha_min, 0.0, 1.0)
+        check_range("alpha_hold_updates", self.alpha_hold_updates, 0)
+        check_range("alpha_decay", self.alpha_decay, 0.0, 1.0)
         check_range("temperature", self.temperature, 1e-6)
 
 
@@ -71,12 +77,23 @@ class ObjectQLearning:
             collateral += table[next_state[other]].max() - table[state[other]].max()
         value = self.q[target][next_state[target]].max() + collateral
         q = self.q[target][state[target], action]
-        new_q = (1 - self.alpha) * q + self.alpha * (reward + self.config.gamma * value)
-        self.q[target][state[target], action] = new_q
+        c = self.config
+        if self.exploiting:
+            new_q = q
+        else:
+            new_q = (1 - self.alpha) * q + self.alpha * (reward + c.gamma * value)
+            self.q[target][state[target], action] = new_q
         self.updates += 1
-        self.alpha = max(self.config.alpha_min, self.alpha * self.config.alpha_decay)
+        if self.updates > c.alpha_hold_updates:
+            self.alpha = max(c.alpha_min, self.alpha * c.alpha_decay)
         self.temperature = max(self.config.temperature_min, self.temperature * self.config.temperature_decay)
         return float(new_q)
+
+    @property
+    def exploiting(self) -> bool:
+        """The exploitation phase: alpha has reached its minimum and Q values are final."""
+        c = self.config
+        return c.exploit_at_min and self.updates > c.alpha_hold_updates and self.alpha <= c.alpha_min
 
     def choose(self, state: dict[str, int], rng: np.random.Generator,
                allowed: dict[str, list[int]] | None = None) -> tuple[str, int]:
