@@ -135,6 +135,8 @@ def test_parts_on_the_bus_become_stm_snapshots_with_the_right_content(session, m
     ("stm/w_ball_angle?max=0", "expected 1.."),
     ("stm/w_ball_angle?since=3", "unknown parameter 'since'"),
     ("ltm/w_sonar", "unknown model 'w_sonar'"),
+    ("ltm/w_ball_angle?k=2;motivation=pl@y", "parameter motivation='pl@y': expected a name"),
+    ("ltm/w_ball_angle?motive=play", "unknown parameter 'motive'; allowed: ['k', 'motivation']"),
 ])
 def test_bad_queries_get_clear_error_replies(session, memory, selector, fragment):
     reply = query(session, f"mdb/aibo/{selector}")

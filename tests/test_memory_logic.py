@@ -92,6 +92,26 @@ def test_ltm_retrieval_rescored_on_the_current_stm(tmp_path):
     ltm.close()
 
 
+def test_ltm_retrieval_puts_the_asked_motivation_first(tmp_path):
+    """At a change of motivation the STM still holds the old motivation's data: the models
+    stored under the new one must come first even when the old ones fit that data better."""
+    ltm = Ltm(tmp_path / "m.sqlite", max_per_model=10)
+    x = np.random.default_rng(1).uniform(-1, 1, (30, 3)).astype(np.float32)
+    from mdb.genome import forward
+    energy = [_genome(i) for i in range(3)]
+    play = [_genome(10 + i) for i in range(2)]
+    y = forward(energy[0], x)  # the STM's data: the energy era's
+    for g in energy:
+        ltm.store(Entry(model="w", genome=g, fitness=0.1, motivation="energy"))
+    for g in play:
+        ltm.store(Entry(model="w", genome=g, fitness=0.1, motivation="play"))
+    assert ltm.best("w", 1, x, y)[0].genome == energy[0]           # no context: by error alone
+    best = ltm.best("w", 3, x, y, motivation="play")
+    assert [e.motivation for e in best] == ["play", "play", "energy"]
+    assert best[0].score <= best[1].score and best[2].genome == energy[0]
+    ltm.close()
+
+
 def test_ltm_size_bound_replaces_the_worst(tmp_path):
     ltm = Ltm(tmp_path / "m.sqlite", max_per_model=3)
     for i, f in enumerate([0.5, 0.3, 0.4]):

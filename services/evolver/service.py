@@ -244,7 +244,9 @@ class Evolver:
         self.rt.count("migrants_in", self.island.replace_worst(fits))
 
     def _seed_from_ltm(self, why: str) -> None:
-        selector = f"{keys.ltm(self.rt.robot, self.conf.model)}?k={self.conf.ltm_seeds}"
+        # The STM's context asks for the models learned under the same motivation first.
+        context = f";motivation={self.context}" if self.context else ""
+        selector = f"{keys.ltm(self.rt.robot, self.conf.model)}?k={self.conf.ltm_seeds}{context}"
         genomes = []
         for ltm in self.rt.query(selector, LtmReply, self.conf.query_timeout_s):
             for entry in ltm.entries:

@@ -228,11 +228,13 @@ class Memory:
                                 stm_summary=msg.stm_summary or self.stm_summary(msg.model),
                                 created=msg.stamp or time.time()))
 
-    def ltm_best(self, model: str, k: int) -> LtmReply:
+    def ltm_best(self, model: str, k: int, motivation: str = "") -> LtmReply:
+        """The ``k`` stored models to seed ``model`` with: those stored under ``motivation``
+        first (when given), each group by its error on the current STM."""
         self._spec(model)
         snap = self.stms[model].snapshot()
-        entries = self.ltm.best(model, k, snap.inputs, snap.targets) if len(snap.inputs) else \
-            self.ltm.entries(model)[:k]
+        entries = self.ltm.best(model, k, snap.inputs, snap.targets, motivation) if len(snap.inputs) else \
+            self.ltm.by_context(self.ltm.entries(model), motivation)[:k]
         return LtmReply(model=model, entries=[
             LtmEntry(model=e.model, genome=e.genome, fitness=e.score if e.score is not None and np.isfinite(e.score)
                      else e.fitness, motivation=e.motivation, fitness_history=list(e.fitness_history),

@@ -111,8 +111,15 @@ class Ltm:
                              created=r[10], entry_id=r[0]))
         return out
 
-    def best(self, model: str, k: int, inputs: np.ndarray, targets: np.ndarray) -> list[Entry]:
-        """The ``k`` entries of ``model`` with the lowest MSE on the given STM."""
+    def best(self, model: str, k: int, inputs: np.ndarray, targets: np.ndarray,
+             motivation: str = "") -> list[Entry]:
+        """The ``k`` entries of ``model`` to seed it with: those stored under ``motivation``
+        first (when given), each group by its MSE on the given STM.
+
+        The context comes first because seeding happens as the motivation changes, while
+        the STM still holds the old motivation's samples: ranked by that error alone, the
+        models of the motivation being left won (measured: returning to play brought back
+        three energy models and ranked the play one last)."""
         scored = []
         for e in self.entries(model):
             if e.genome.n_inputs != inputs.shape[1] or e.genome.n_outputs != targets.shape[1]:
@@ -120,7 +127,14 @@ class Ltm:
             e.score = mse(e.genome, inputs, targets)
             scored.append(e)
         scored.sort(key=lambda e: e.score)
-        return scored[:k]
+        return self.by_context(scored, motivation)[:k]
+
+    @staticmethod
+    def by_context(entries: list[Entry], motivation: str) -> list[Entry]:
+        """``entries`` with those stored under ``motivation`` first, the order kept within."""
+        if not motivation:
+            return entries
+        return sorted(entries, key=lambda e: e.motivation != motivation)
 
     def count(self, model: str | None = None) -> int:
         if model is None:

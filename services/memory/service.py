@@ -20,12 +20,19 @@ from services.memory.ltm import Ltm
 NAME = "memory"
 
 
-def parameters(request: Request, allowed: dict[str, tuple[int, int]]) -> dict[str, int]:
-    """Integer selector parameters, each within its (low, high); anything else is an error."""
-    out = {}
+def parameters(request: Request, allowed: dict[str, tuple[int, int]],
+               names: tuple[str, ...] = ()) -> dict[str, int | str]:
+    """Selector parameters: integers, each within its (low, high), and the ``names`` (text
+    of letters, digits, ``_`` and ``-``); anything else is an error."""
+    out: dict[str, int | str] = {}
     for name, value in request.parameters.items():
+        if name in names:
+            if not 0 < len(value) <= 64 or not value.replace("_", "").replace("-", "").isalnum():
+                raise QueryError(f"parameter {name}={value!r}: expected a name (letters, digits, _ or -)")
+            out[name] = value
+            continue
         if name not in allowed:
-            raise QueryError(f"unknown parameter {name!r}; allowed: {sorted(allowed)}")
+            raise QueryError(f"unknown parameter {name!r}; allowed: {sorted([*allowed, *names])}")
         try:
             number = int(value)
         except ValueError:
@@ -110,9 +117,10 @@ class MemoryService:
             raise QueryError(str(exc)) from None
 
     def _on_ltm_query(self, request: Request):
-        params = parameters(request, {"k": (1, 1000)})
+        params = parameters(request, {"k": (1, 1000)}, names=("motivation",))
         try:
-            return self.memory.ltm_best(keys.parse_ltm(request.key), params.get("k", 5))
+            return self.memory.ltm_best(keys.parse_ltm(request.key), int(params.get("k", 5)),
+                                        str(params.get("motivation", "")))
         except (MemoryInputError, keys.KeySegmentError) as exc:
             raise QueryError(str(exc)) from None
 
@@ -158,7 +166,8 @@ PORTS = (
     Port("publishes", keys.stm_version, "StmVersion", note="new STM content"),
     Port("publishes", keys.stm_ingested, "StmIngested", note="the STM versions that include an iteration"),
     Port("answers", keys.stm, "StmSnapshot", parameters="max=N", note="version, inputs, targets, motivation"),
-    Port("answers", keys.ltm, "LtmReply", parameters="k=K", note="the best K stored models, re-scored on the current STM"),
+    Port("answers", keys.ltm, "LtmReply", parameters="k=K;motivation=M",
+         note="the best K stored models: those stored under motivation M first, each group by its error on the current STM"),
 )
 
 SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite", ports=PORTS,
