@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-loaded", dest="loaded", action="store_false",
                     help="skip the loaded scenario (the full experiment's evolvers running free beside the loop)")
     ns = ap.parse_args(argv)
-    n = ns.iterations or (1000 if ns.quick else 5000)
+    n = ns.iterations or (500 if ns.quick else 5000)
     idle = measure(n, ns.mode)
     loaded = None
     if ns.loaded:
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             loaded = measure(n, ns.mode)
         finally:
             load.close()
-    sim_its = sim_rate(50 if ns.quick else 200)
+    sim_its = sim_rate(20 if ns.quick else 200)
 
     print(f"\nReactive loop on loopback, {n} iterations, 160x120 camera frames, zenoh {ns.mode} mode")
     print(f"{'path':<58} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}")
