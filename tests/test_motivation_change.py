@@ -23,6 +23,10 @@ def schedule(name, conf):
 def test_satisfaction_error_jumps_and_recovers_while_world_models_stay_low():
     with InProcessRun("deploy/full.toml", seed=2, edit=schedule) as run:
         records = run.run(160)
+        satisfaction_island = next(rt for name, rt in run.runtimes.items() if name.endswith("satisfaction"))
+        # Seeded from the LTM at the change, and again once half its STM is the new context's.
+        assert satisfaction_island.counter("ltm_seedings.motivation") == 1
+        assert satisfaction_island.counter("ltm_seedings.turnover") == 1
     before = [r for r in records if r.seq < CHANGE_AT]
     after = [r for r in records if r.seq >= CHANGE_AT]
     assert {r.motivation for r in before[5:]} == {"play"} and {r.motivation for r in after[2:]} == {"energy"}

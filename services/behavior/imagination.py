@@ -34,8 +34,10 @@ class Imagined:
 
 
 class Imagination:
-    def __init__(self, division: Division, models: CurrentModels, actuator: str) -> None:
+    def __init__(self, division: Division, models: CurrentModels, actuator: str,
+                 within_support: bool = True) -> None:
         self.division, self.models, self.actuator = division, models, actuator
+        self.within_support = within_support
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
         self.satisfaction = next((s for s in specs if s.kind == "satisfaction"), None)
@@ -77,7 +79,7 @@ class Imagination:
         # samples that vary little, extrapolate steeply, and the best imagined action was
         # then the one that turned away furthest (measured: early competence equalled the
         # wrong-sign controller's). Ties go to the gentlest action.
-        seen = self.models.support(s.id)
+        seen = self.models.support(s.id) if self.within_support else None
         if seen is not None:
             x = np.clip(x, seen[0], seen[1])
         sat = forward(self.models.get(s.id), x.astype(np.float32))[:, 0]

@@ -50,6 +50,10 @@ class EvolverConfig(Config):
     ltm_seeds: int = 3
     seed_on_collapse: bool = True
     seed_on_motivation: bool = True
+    # Seed again once this fraction of the STM has arrived since the change of motivation:
+    # at the change the STM still holds the old motivation's samples, on which the new
+    # motivation's models score badly and are soon replaced. 0: only at the change.
+    reseed_at_turnover: float = 0.5
     query_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
@@ -60,6 +64,7 @@ class EvolverConfig(Config):
         check_range("generations_per_version", self.generations_per_version, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
         check_range("threads", self.threads, 1, 256)
+        check_range("reseed_at_turnover", self.reseed_at_turnover, 0.0, 1.0)
 
 
 class Evolver:
@@ -79,6 +84,8 @@ class Evolver:
         self.budget = 0
         self.siblings: set[str] = set()
         self.context: str | None = None
+        self.versions_in_context = 0      # STM versions since the motivation changed
+        self.reseed_due = False
         self.last_checkpoint = 0
         self.resumed_budget = 0
         self.last_published = (-1, -1)
@@ -141,9 +148,17 @@ class Evolver:
         self.rt.count("stm_versions")
         changed_context = self.context is not None and snap.motivation != self.context
         self.context = snap.motivation
+        self.versions_in_context = 0 if changed_context else self.versions_in_context + 1
         if changed_context and self.conf.seed_on_motivation and self.island.state is not None:
             self.rt.log.info("the STM's motivation changed to %r: seeding from the LTM", snap.motivation)
             self._seed_from_ltm("motivation")
+            self.reseed_due = self.conf.reseed_at_turnover > 0
+        elif self.reseed_due and self.versions_in_context >= self.conf.reseed_at_turnover * snap.inputs.rows:
+            # About one sample per version: this share of the STM is now the new context's.
+            self.reseed_due = False
+            self.rt.log.info("the STM holds %d versions of motivation %r: seeding from the LTM again",
+                             self.versions_in_context, snap.motivation)
+            self._seed_from_ltm("turnover")
         # A checkpoint of this very version resumes the generations it had left.
         self.budget = self.resumed_budget if resumed else self.conf.generations_per_version
         if self.budget <= 0 and not self.continuous:
@@ -256,6 +271,7 @@ class Evolver:
                 else:
                     genomes.append(entry.genome)
         n = self.island.seed(genomes)
+        self.rt.count(f"ltm_seedings.{why}")
         self.rt.count(f"ltm_seeded.{why}", len(genomes))
         self.rt.log.info("seeded %d LTM models and %d random immigrants", len(genomes), n - len(genomes))
 
