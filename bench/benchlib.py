@@ -95,3 +95,46 @@ def write_json(path: str | Path, result: dict) -> None:
     """The result as JSON (non-finite numbers as null, keys as strings)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(_finite(result), indent=2, default=str))
+
+
+def config_overrides(settings: list[str] | None):
+    """``--set PROCESS.FIELD[.FIELD...]=VALUE`` (VALUE in TOML) as an ``InProcessRun`` edit:
+    applied to every process of the deployment whose name starts with PROCESS, e.g.
+    ``memory.stm.strategy="saliency"`` or ``evolver.generations_per_version=40``. The
+    result is validated as the configuration it changes."""
+    import tomllib
+
+    import msgspec
+
+    parsed = []
+    for item in settings or []:
+        path, sep, text = item.partition("=")
+        parts = path.strip().split(".")
+        if not sep or len(parts) < 2:
+            raise SystemExit(f"--set {item!r}: expected PROCESS.FIELD=VALUE")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text  # a bare word: a string
+        parsed.append((parts[0], parts[1:], value))
+
+    def edit(name: str, conf):
+        matched = [(fields, value) for process, fields, value in parsed if name.startswith(process)]
+        if not matched or not isinstance(conf, msgspec.Struct):
+            return conf
+        data = msgspec.to_builtins(conf)
+        for fields, value in matched:
+            node = data
+            for f in fields[:-1]:
+                if not isinstance(node.get(f), dict):
+                    raise SystemExit(f"--set: process {name!r} has no table {f!r}")
+                node = node[f]
+            if fields[-1] not in node:
+                raise SystemExit(f"--set: process {name!r} has no setting {'.'.join(fields)!r}")
+            node[fields[-1]] = value
+        try:
+            return msgspec.convert(data, type(conf))
+        except (msgspec.ValidationError, ValueError) as exc:
+            raise SystemExit(f"--set for process {name!r}: {exc}") from None
+
+    return edit

@@ -10,7 +10,7 @@ iterations per catch of the learner, the oracle and a random controller over the
 the world models' MSE on fresh data (the evaluation episodes' pairs).
 
     python bench/learning.py [--quick] [--seeds A-B] [--placement-seed N] [--iterations N]
-                             [--config FILE] [--json PATH] [--jobs N]
+                             [--config FILE] [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from multiprocessing import get_context
 
 import numpy as np
 
-from benchlib import parse_seeds, write_json
+from benchlib import config_overrides, parse_seeds, write_json
 
 CHECKPOINTS = (3, 5, 8, 10, 15, 20, 30, 40, 60, 80, 120)
 QUICK_CHECKPOINTS = (5, 10, 20, 40)
@@ -49,7 +49,7 @@ def reference(config: str, placement_seed: int, n: int) -> dict:
         episodes.close()
 
 
-def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref) -> dict:
+def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, settings=None) -> dict:
     """One seed: learn for ``iterations``, measuring competence at each checkpoint."""
     from mdb.lab.evaluation import FreshData, frozen_controller, held_from
     from mdb.lab.inprocess import InProcessRun
@@ -57,7 +57,7 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref) 
 
     t0 = time.perf_counter()
     curve, mse = {}, {}
-    with InProcessRun(config, seed=seed) as run:
+    with InProcessRun(config, seed=seed, edit=config_overrides(settings)) as run:
         episodes, world = _episodes(config)
         b = run.behavior
         try:
@@ -101,9 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--placements", type=int, default=None, help="evaluation placements (default 22; --quick 6)")
     ap.add_argument("--iterations", type=int, default=None, help="iterations per seed (default 120; --quick 40)")
     ap.add_argument("--config", default="deploy/paper.toml", help="deployment file (default deploy/paper.toml)")
+    ap.add_argument("--set", action="append", metavar="PROCESS.FIELD=VALUE", dest="settings",
+                    help="change one setting of the deployment's processes whose name starts with PROCESS "
+                         "(TOML value; repeatable), e.g. memory.stm.strategy=\"saliency\"")
     ap.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
+    config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-11"))
     iterations = ns.iterations or (40 if ns.quick else 120)
     n_placements = ns.placements or (6 if ns.quick else 22)
@@ -114,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = ns.jobs or min(len(seeds) + 1, max(1, len(__import__("os").sched_getaffinity(0))))
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
         ref = pool.submit(reference, ns.config, ns.placement_seed, n_placements).result()
-        futures = [pool.submit(learn, ns.config, s, iterations, checkpoints, ref["reference"]) for s in seeds]
+        futures = [pool.submit(learn, ns.config, s, iterations, checkpoints, ref["reference"], ns.settings)
+                   for s in seeds]
         per_seed = []
         for f in futures:
             r = f.result()
@@ -128,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     baselines = ref["baselines"]
     held = [r["held_from"] if r["held_from"] is not None else math.inf for r in per_seed]
     result = {
-        "config": ns.config, "seeds": seeds, "iterations": iterations, "checkpoints": checkpoints,
+        "config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations, "checkpoints": checkpoints,
         "placement_seed": ns.placement_seed, "placements": n_placements,
         "median_iterations_to_competence": _median(held),
         "median_first_reached": _median([r["first_reached"] for r in per_seed if r["first_reached"] is not None]),
@@ -143,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "baselines_valid": all(v["valid"] for v in baselines.values()),
         "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed,
     }
-    print(f"\nLearning, {ns.config}, lockstep on the services' code: {len(seeds)} seed(s) x {iterations} "
+    print(f"\nLearning, {ns.config}{''.join(' --set ' + x for x in ns.settings or [])}, lockstep on the services' code: {len(seeds)} seed(s) x {iterations} "
           f"iterations, {n_placements} placements (seed {ns.placement_seed})")
     print("baselines: " + ", ".join(f"{k} {v['competence']:+.2f} ({'valid' if v['valid'] else 'INVALID'}: "
                                     f"{v['condition']})" for k, v in baselines.items()))

@@ -232,3 +232,24 @@ def test_stm_versions_are_never_reused_after_a_crash(tmp_path):
     assert again.stms["w_ball_angle"].size == 2                     # what the journal held
     again.add_perception(_perception(6, d=1.5))
     assert again.stms["w_ball_angle"].version > announced
+
+
+def test_initial_relevance_marks_samples_after_a_change_of_motivation_and_near_a_success(tmp_path):
+    from services.memory.core import RelevanceConfig
+    from services.memory.stm import StmConfig
+
+    m = _memory(tmp_path, stm=StmConfig(capacity=50, strategy="saliency"),
+                relevance=RelevanceConfig(base=0.25, change_window=2, satisfied_above=0.9))
+
+    def iteration(seq, value, motivation):
+        m.add_perception(_perception(seq, d=1.0 + seq / 50))
+        m.add_satisfaction(Satisfaction(seq=seq, value=value, motivation=motivation))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+
+    for seq, value, motivation in [(0, 0.5, "play"), (1, 0.5, "play"), (2, 0.95, "play"), (3, 0.5, "play"),
+                                   (4, 0.5, "energy"), (5, 0.5, "energy"), (6, 0.5, "energy"), (7, 0.5, "energy")]:
+        iteration(seq, value, motivation)
+    stm = m.stms["s_satisfaction"]
+    by_time = dict(zip(stm.times().tolist(), stm._relevance[:stm.size].tolist()))
+    # the pair ending at seq 2 (satisfied), and those ending within 2 of the change at 4
+    assert by_time == {0: 0.25, 1: 1.0, 2: 0.25, 3: 1.0, 4: 1.0, 5: 1.0, 6: 0.25}

@@ -25,11 +25,30 @@ log = logging.getLogger("mdb.memory")
 VERSION_BLOCK = 1000   # STM versions reserved per database write (unique across restarts)
 
 
+class RelevanceConfig(Config):
+    """A sample's initial relevance, the saliency STM's relevance term (in [0, 1]): samples
+    just after a change of motivation and samples near a success (a high satisfaction at
+    t+1, e.g. the ball caught) are rare and informative, so a saliency STM keeps them
+    longer. FIFO STMs ignore it."""
+
+    base: float = 0.5
+    after_change: float = 1.0          # within change_window iterations after a change of motivation
+    change_window: int = 10
+    satisfied: float = 1.0             # satisfaction at t+1 at least satisfied_above
+    satisfied_above: float = 0.8
+
+    def __post_init__(self) -> None:
+        for name in ("base", "after_change", "satisfied"):
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        check_range("change_window", self.change_window, 0)
+
+
 class MemoryConfig(Config):
     robot_config: str = "deploy/robots/aibo.toml"
     division: DivisionConfig = DivisionConfig()
     stm: StmConfig = StmConfig()
     stm_models: dict[str, StmConfig] = {}   # per model id: its own STM and strategy
+    relevance: RelevanceConfig = RelevanceConfig()
     ltm_path: str = ""                      # "": memory.sqlite in the run directory
     ltm_max_per_model: int = 20
     store: StoreCriterion = StoreCriterion()
@@ -86,6 +105,7 @@ class Memory:
     joiner: Joiner = field(init=False)
     counters: Counter = field(default_factory=Counter)
     motivation: str = ""
+    motivation_changed_at: int | None = None   # seq of the last change of motivation
     changed: set[str] = field(default_factory=set)
     dirty: bool = False
     # Lockstep: slots are never dropped for age, since every part is known to come.
@@ -123,6 +143,8 @@ class Memory:
         lo, hi = self.division.ranges["satisfaction"]
         if not lo <= s.value <= hi:
             raise MemoryInputError(f"Satisfaction: value {s.value} outside the configured range [{lo}, {hi}]")
+        if s.motivation and self.motivation and s.motivation != self.motivation:
+            self.motivation_changed_at = s.seq
         self.motivation = s.motivation or self.motivation
         self.joiner.add_satisfaction(s)
         return self._ingest(s.seq)
@@ -158,12 +180,23 @@ class Memory:
             if sample is None:
                 continue
             x, y = sample
-            if self.stms[model_id].add(x, y, pair.seq, context=self.motivation):
+            if self.stms[model_id].add(x, y, pair.seq, relevance=self.relevance(pair), context=self.motivation):
                 self.changed.add(model_id)
                 self.dirty = True
                 self.counters[f"stored.{model_id}"] += 1
                 if self.stms[model_id].version >= self._reserved[model_id]:
                     self._reserve(model_id, self.stms[model_id].version)
+
+    def relevance(self, pair: Pair) -> float:
+        """The initial relevance of ``pair``'s samples (RelevanceConfig)."""
+        c = self.config.relevance
+        value = c.base
+        changed = self.motivation_changed_at
+        if changed is not None and 0 <= pair.seq + 1 - changed <= c.change_window:
+            value = max(value, c.after_change)
+        if pair.satisfaction is not None and pair.satisfaction.value >= c.satisfied_above:
+            value = max(value, c.satisfied)
+        return value
 
     def _sample(self, spec: ModelSpec, pair: Pair) -> tuple[np.ndarray, float] | None:
         try:
