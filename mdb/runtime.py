@@ -214,9 +214,10 @@ class Runtime:
         """Call ``fn`` on the work loop every ``period_s`` seconds (of the transport's clock)."""
         self._loop.every(period_s, lambda: self._guard(fn), first_in)
 
-    def _guard(self, fn: Callable[..., None], *args: Any) -> None:
+    def _guard(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)``'s value; None when it raised (counted, logged, the service goes on)."""
         try:
-            fn(*args)
+            return fn(*args)
         except Exception as exc:  # a handler bug must not stop the service
             self.count("handler_errors")
             self._set_error(f"{getattr(fn, '__qualname__', fn)}: {type(exc).__name__}: {exc}")
@@ -279,12 +280,18 @@ class Runtime:
         self._declared.append(pub)
         return Publisher(pub, key)
 
-    def queryable(self, key: str, handler: Callable[[Request], Message]) -> None:
+    def queryable(self, key: str, handler: Callable[[Request], Message],
+                  ready: Callable[[Request], bytes | None] | None = None) -> None:
         """Answer queries on ``key`` with ``handler(request)``'s message, on the work loop.
 
         ``request.key`` is the key asked for, ``request.parameters`` the selector's
         parameters. A :class:`QueryError` becomes an error reply (``ErrorReply``), counted
         as rejected.
+
+        ``ready(request)``, when given, runs in the bus's own thread first and may return an
+        answer already encoded (None: not ready, the work loop answers). It saves the
+        hand-off to the work loop (about 0.6 ms measured), so it must only read values the
+        work loop replaces whole, never ones it changes in place.
         """
 
         def answer(query: Query) -> None:
@@ -303,10 +310,23 @@ class Runtime:
             finally:
                 query.finish()
 
+        def answer_ready(query: Query) -> bool:
+            payload = ready(query.request)   # raising: the work loop answers instead
+            if payload is None:
+                return False
+            try:
+                query.reply(query.request.key, payload)
+                self.count("queries")
+            except Exception as exc:  # answered or not, this query is done
+                self._set_error(f"reply on {key}: {type(exc).__name__}: {exc}")
+            finally:
+                query.finish()
+            return True
+
         def on_query(query: Query) -> None:
             if self._transport.answers_inline:
                 self._guard(answer, query)
-            else:
+            elif ready is None or not self._guard(answer_ready, query):
                 self.call_soon(answer, query)
 
         self._declared.append(self._transport.queryable(key, on_query))

@@ -7,7 +7,7 @@ import math
 
 from mdb import keys
 from mdb.config import resolve_path
-from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion
+from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion, encode
 from mdb.robot_config import load_robot
 from mdb.runtime import QueryError, Runtime, run_path
 from mdb.contract import Port
@@ -65,7 +65,11 @@ class MemoryService:
         rt.subscribe(keys.satisfaction(r), Satisfaction, self._part(self.memory.add_satisfaction))
         rt.subscribe(keys.model_best(r, "*", "*"), ModelBest, self._on_best)
         rt.subscribe(keys.ltm_store(r, "*"), LtmEntry, self._on_store)
-        rt.queryable(keys.stm(r, "*"), self._on_stm_query)
+        # Each model's latest snapshot, encoded once per STM version: the bus thread answers
+        # a plain snapshot query with it at once. Entries are replaced whole (never changed
+        # in place), so reading them from that thread is safe.
+        self.encoded: dict[str, bytes] = {}
+        rt.queryable(keys.stm(r, "*"), self._on_stm_query, ready=self._ready_snapshot)
         rt.queryable(keys.ltm(r, "*"), self._on_ltm_query)
         rt.every(1.0, self._tick)
         rt.every(conf.stm_flush_s, self.memory.flush)
@@ -82,6 +86,7 @@ class MemoryService:
                 return
             for model in sorted(ingest.changed):
                 stm = self.memory.stms[model]
+                self.encoded[model] = encode(self.memory.snapshot(model))  # before anyone hears of it
                 self.version_pubs[model].put(StmVersion(model=model, version=stm.version, size=stm.size,
                                                         motivation=stm.context))
             for seq in ingest.completed:
@@ -115,6 +120,15 @@ class MemoryService:
             return self.memory.snapshot(keys.parse_stm(request.key), params.get("max"))
         except (MemoryInputError, keys.KeySegmentError) as exc:
             raise QueryError(str(exc)) from None
+
+    def _ready_snapshot(self, request: Request) -> bytes | None:
+        """The latest snapshot, already encoded, for a query without parameters."""
+        if request.parameters:
+            return None
+        try:
+            return self.encoded.get(keys.parse_stm(request.key))
+        except keys.KeySegmentError:
+            return None   # the work loop gives the error reply
 
     def _on_ltm_query(self, request: Request):
         params = parameters(request, {"k": (1, 1000)}, names=("motivation",))
