@@ -133,6 +133,9 @@ class BehaviorCurrent(Message):
     version: int = 0
     # model id -> STM version the controller was evaluated on (coherence).
     models: dict[str, int] = {}
+    # True: the controller drives the robot (the behaviour's `selection = "evolved"`): the
+    # gateway acts with it at once instead of waiting for a command first.
+    drives: bool = False
 
     def __post_init__(self) -> None:
         _finite("fitness", self.fitness)

@@ -72,3 +72,37 @@ def test_mailbox_hands_over_the_right_seq_and_drops_stale_ones():
     t = threading.Timer(0.05, box.put, args=(Command(seq=6, actuators={}),))
     t.start()
     assert box.take(6, 5.0).seq == 6          # woken by the put, not by the timeout
+
+
+def test_a_driving_controller_acts_at_once_without_waiting_for_a_command():
+    """selection = "evolved": the shipped controller drives, so an iteration does not first
+    wait the command timeout. The link is in lockstep (it would wait for a command
+    forever): that act() returns at all shows that it did not wait."""
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+    from services.robot_gateway.link import RobotLink
+    from sim.world import World, WorldConfig
+
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    link = RobotLink("aibo", robot, lambda p: None, lambda a: None, lockstep=True)
+    g = Genome.from_vector([1, 1], np.array([1.0, 0.0]), activation="tanh", output_activation="linear")
+    link.set_behavior(BehaviorCurrent(genome=g, inputs=["ball_angle"], outputs=["angular_speed"], fitness=0.0,
+                                      drives=True))
+    with World(WorldConfig()) as world:
+        frames = [world.reset(0)]
+        frames.append(world.step({"angular_speed": 0.0}))
+    result = {}
+
+    def iterations() -> None:
+        f = frames[0]
+        result["first"] = link.iteration(f.seq, f.time, f.image, f.sensors)
+        link.mailbox.put(Command(seq=frames[1].seq, actuators={"angular_speed": 0.1}))  # one already here
+        f = frames[1]
+        result["second"] = link.iteration(f.seq, f.time, f.image, f.sensors)
+
+    worker = threading.Thread(target=iterations, daemon=True)
+    worker.start()
+    worker.join(30)
+    assert result["first"][1] == "behavior"
+    actuators, source = result["second"]
+    assert source == "command" and actuators["angular_speed"] == 0.1  # a command already here still wins

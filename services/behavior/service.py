@@ -278,7 +278,7 @@ class Behavior:
             self.version += 1
             self.behavior_pub.put(BehaviorCurrent(
                 genome=self.evolver.export(genome), inputs=self.controller_inputs, outputs=[self.conf.actuator],
-                fitness=fitness, version=self.version,
+                fitness=fitness, version=self.version, drives=True,
                 models={m: s.version for m, s in self.models.slots.items()}))
             self.rt.count("behaviors_shipped")
             self.rt.set_status(behavior_version=self.version, behavior_fitness=fitness)

@@ -39,6 +39,11 @@ class ReactiveExecutor:
             raise ValueError(f"BehaviorCurrent: unknown inputs {unknown_in} / outputs {unknown_out}")
         self.behavior = behavior
 
+    @property
+    def driven(self) -> bool:
+        """A shipped controller drives the robot: no command is waited for."""
+        return self.behavior is not None and self.behavior.drives
+
     def decide(self, perception: Perception, command: Command | None) -> tuple[dict[str, float], str]:
         """The actuator values to apply and where they came from."""
         if command is not None:
@@ -46,7 +51,7 @@ class ReactiveExecutor:
         elif self.fallback == "stop":
             action = {n: min(max(0.0, lo), hi) for n, (lo, hi) in self.ranges.items()}
             source = "stop"
-        elif self.fallback == "behavior" and self.behavior is not None:
+        elif self.behavior is not None and (self.fallback == "behavior" or self.behavior.drives):
             action, source = self._run_behavior(perception), "behavior"
         else:
             action, source = dict(self.last), "hold"

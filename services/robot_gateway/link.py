@@ -110,7 +110,10 @@ class RobotLink:
             raise RuntimeError(f"act({seq}): sense that iteration first")
         perception, rgb, readings = self._sensed
         on_wait = None if self._on_wait is None else (lambda waited: self._on_wait(seq, waited))
-        command = self.mailbox.take(seq, self.timeout_s, abort=self._abort, on_wait=on_wait)
+        with self._lock:
+            driven = self.executor.driven
+        # Driven by a shipped controller, take a command only if one is already here.
+        command = self.mailbox.take(seq, 0.0 if driven else self.timeout_s, abort=self._abort, on_wait=on_wait)
         with self._lock:
             actuators, source = self.executor.decide(perception, command)
             s = self.stats
