@@ -66,8 +66,7 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, 
                 if k in checkpoints:
                     models = {m: s.current for m, s in b.models.slots.items()}
                     control = frozen_controller(models, b.division, b.selection.actions, b.selection.other_actions,
-                                                b.conf.actuator, seed, {m: s.x for m, s in b.models.slots.items()},
-                                                b.conf.imagine_within_support)
+                                                b.conf.actuator, seed)
                     fresh = FreshData(b.division)
                     curve[k] = ref.competence(episodes, control, fresh)
                     mse[k] = fresh.mse(models)

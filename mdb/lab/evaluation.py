@@ -100,17 +100,13 @@ def random_controller(seed: int) -> Controller:
 
 def frozen_controller(models: dict[str, object], division: Division, actions: np.ndarray,
                       other_actions: dict[str, float], actuator: str = "angular_speed",
-                      seed: int = 0, stm_inputs: dict[str, np.ndarray] | None = None,
-                      within_support: bool = True) -> Controller:
-    """The behaviour's own decision code on frozen models, exploration off. ``stm_inputs``:
-    each model's STM inputs as the behaviour held them (what imagination may judge within)."""
+                      seed: int = 0) -> Controller:
+    """The behaviour's own decision code on frozen models, exploration off."""
     frozen = CurrentModels({m: s.n_inputs for m, s in division.models.items()})
     for model, genome in models.items():
         if genome is not None:
             frozen.slots[model].current = genome
-    for model, x in (stm_inputs or {}).items():
-        frozen.slots[model].x = np.array(x, copy=True)
-    selection = ActionSelection(Imagination(division, frozen, actuator, within_support), actions, other_actions,
+    selection = ActionSelection(Imagination(division, frozen, actuator), actions, other_actions,
                                 NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value
 

@@ -34,10 +34,8 @@ class Imagined:
 
 
 class Imagination:
-    def __init__(self, division: Division, models: CurrentModels, actuator: str,
-                 within_support: bool = True) -> None:
+    def __init__(self, division: Division, models: CurrentModels, actuator: str) -> None:
         self.division, self.models, self.actuator = division, models, actuator
-        self.within_support = within_support
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
         self.satisfaction = next((s for s in specs if s.kind == "satisfaction"), None)
@@ -74,13 +72,5 @@ class Imagination:
         if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
             return None
         x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in s.inputs], axis=1)
-        # Judge only within what the satisfaction model has seen: a prediction beyond its
-        # STM's inputs is scored as the nearest seen value. Young models, fitted on a few
-        # samples that vary little, extrapolate steeply, and the best imagined action was
-        # then the one that turned away furthest (measured: early competence equalled the
-        # wrong-sign controller's). Ties go to the gentlest action.
-        seen = self.models.support(s.id) if self.within_support else None
-        if seen is not None:
-            x = np.clip(x, seen[0], seen[1])
         sat = forward(self.models.get(s.id), x.astype(np.float32))[:, 0]
         return Imagined(actions, self.division.denormalize(s.target, np.clip(sat, -1, 1)), predicted)

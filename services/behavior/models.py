@@ -73,12 +73,3 @@ class CurrentModels:
 
     def get(self, model: str) -> Genome | None:
         return self.slots[model].current
-
-    def support(self, model: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """Per input, the lowest and highest value in the model's newest STM snapshot (None
-        before the first)."""
-        x = self.slots[model].x
-        if x.ndim != 2 or len(x) == 0:
-            return None
-        return x.min(axis=0), x.max(axis=0)
-

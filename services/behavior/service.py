@@ -44,9 +44,6 @@ class BehaviorConfig(Config):
     actuator: str = "angular_speed"
     candidates: int = 11                          # actions imagined per decision
     selection: str = "direct"                     # direct: command each iteration; evolved: ship controllers
-    # Score an imagined perception beyond the satisfaction STM's inputs as the nearest seen
-    # value (young models extrapolate steeply; see Imagination.imagine).
-    imagine_within_support: bool = True
     explore_iterations: int = 30                  # epsilon decays from epsilon_start to epsilon_end over these
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
@@ -78,8 +75,7 @@ class Behavior:
         self.required = set(robot.perception_ranges())
         self.models = CurrentModels({m: s.n_inputs for m, s in self.division.models.items()})
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
-        self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator,
-                                                     conf.imagine_within_support),
+        self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
                                          np.random.default_rng(rt.context.seed_for(NAME, rt.instance)))
         self.lockstep = rt.context.lockstep
