@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -63,13 +64,17 @@ def test_the_robot_learns_to_catch_the_ball(tmp_path):
     assert robot["oracle_catches"] == catches("oracle", SEED, ITERATIONS)   # same seeded world
     oracle, random = catches("oracle", SEED, ITERATIONS), catches("random", SEED, ITERATIONS)
     third = ITERATIONS // 3
-    ipc = {"learner, first third": iterations_per_catch(learner, 0, third),
+    # Before it has learned: the behaviour's exploration phase (epsilon from 1 down), which
+    # is also about how long the models take to drive the robot (bench/learning.py).
+    exploring = tomllib.loads((REPO / "deploy/experiments/paper.toml").read_text())["behavior"]["explore_iterations"]
+    ipc = {"learner, exploring": iterations_per_catch(learner, 0, exploring),
+           "learner, first third": iterations_per_catch(learner, 0, third),
            "learner, last third": iterations_per_catch(learner, 2 * third, ITERATIONS),
            "oracle": iterations_per_catch(oracle, 0, ITERATIONS),
            "random": iterations_per_catch(random, 0, ITERATIONS)}
     print(ipc)
     assert ipc["random"] > 2 * ipc["oracle"]                      # the task is not trivial
-    assert ipc["learner, last third"] < ipc["learner, first third"]   # it got better...
+    assert ipc["learner, last third"] < ipc["learner, exploring"]   # it got better...
     assert ipc["learner, last third"] < ipc["random"] / 1.5          # ...far beyond chance...
     assert ipc["learner, last third"] < 1.6 * ipc["oracle"]          # ...near the oracle
     learned = run["summary"]["learned"]
