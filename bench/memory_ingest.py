@@ -121,14 +121,18 @@ def bus_figures(n: int, queries: int) -> dict:
                     lat.append(time.perf_counter() - t0)
             assert snap.inputs.rows == 200
             payload = reply.ok.payload.to_bytes()
-            q = s.declare_queryable("bench/constant", lambda query: (query.reply("bench/constant", payload), query.drop()))
-            bare = []
-            for i in range(queries + 20):
-                t0 = time.perf_counter()
-                list(s.get("bench/constant", timeout=5))
-                if i >= 20:
-                    bare.append(time.perf_counter() - t0)
-            q.undeclare()
+            # The constant's queryable in a session of its own, so that its queries cross the
+            # router as the memory's do (in the asking session they never leave the process).
+            with open_session(BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[endpoint])) as other:
+                q = other.declare_queryable("bench/constant",
+                                            lambda query: (query.reply("bench/constant", payload), query.drop()))
+                bare = []
+                for i in range(queries + 20):
+                    t0 = time.perf_counter()
+                    replies = list(s.get("bench/constant", timeout=5))
+                    if i >= 20 and replies:
+                        bare.append(time.perf_counter() - t0)
+                q.undeclare()
     finally:
         for p in (memory, router):
             p.terminate()
