@@ -15,7 +15,6 @@ import argparse
 import json
 import socket
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -171,8 +170,10 @@ class Load:
         import tempfile
 
         self.tmp = Path(tempfile.mkdtemp(prefix="mdb-load-"))
+        # No oracle reference run after the load's robot stops: it only slows the close.
         path, zport = isolated_deployment(self.tmp, "full", {'pace = "per_version"': 'pace = "continuous"',
-                                                             "iterations = 600": "iterations = 0"})
+                                                             "iterations = 600": "iterations = 0",
+                                                             "oracle_reference = true": "oracle_reference = false"})
         self.endpoint = f"tcp/127.0.0.1:{zport}"
         self.proc = start(["up", str(path)], quiet=True)
 
@@ -197,13 +198,11 @@ class Load:
         raise SystemExit("the load's evolvers did not start evolving")
 
     def close(self) -> None:
-        import signal
-
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(60)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        # The load has nothing to keep: kill its launcher, and its processes (supervised:
+        # they get SIGTERM when it dies) stop together instead of one after the other
+        # (20 s), which kept --quick over a minute.
+        self.proc.kill()
+        self.proc.wait(60)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -217,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="skip the loaded scenario (the full experiment's evolvers running free beside the loop)")
     ns = ap.parse_args(argv)
     n = ns.iterations or (500 if ns.quick else 5000)
+    sim_its = sim_rate(20 if ns.quick else 200)   # first: nothing else runs yet
     idle = measure(n, ns.mode)
     loaded = None
     if ns.loaded:
@@ -226,7 +226,6 @@ def main(argv: list[str] | None = None) -> int:
             loaded = measure(n, ns.mode)
         finally:
             load.close()
-    sim_its = sim_rate(20 if ns.quick else 200)
 
     print(f"\nReactive loop on loopback, {n} iterations, 160x120 camera frames, zenoh {ns.mode} mode")
     print(f"{'path':<58} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}")
