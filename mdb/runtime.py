@@ -280,6 +280,12 @@ class Runtime:
         self._declared.append(pub)
         return Publisher(pub, key)
 
+    @property
+    def answers_inline(self) -> bool:
+        """Queries are answered where they arrive (the in-process bus): a ``ready`` answer
+        of :meth:`queryable` is never asked for."""
+        return self._transport.answers_inline
+
     def queryable(self, key: str, handler: Callable[[Request], Message],
                   ready: Callable[[Request], bytes | None] | None = None) -> None:
         """Answer queries on ``key`` with ``handler(request)``'s message, on the work loop.
@@ -324,7 +330,7 @@ class Runtime:
             return True
 
         def on_query(query: Query) -> None:
-            if self._transport.answers_inline:
+            if self.answers_inline:
                 self._guard(answer, query)
             elif ready is None or not self._guard(answer_ready, query):
                 self.call_soon(answer, query)

@@ -75,12 +75,16 @@ class Algorithm(Protocol):
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State: ...
 
 
-def _select(state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> tuple[np.ndarray, State]:
-    pop, fit, strictly = kernels.select(state.population, state.fitness, trials,
-                                        np.asarray(trial_fitness, np.float64))
-    new = copy.copy(state)  # a new value; its arrays are new too (dataclasses.replace costs more)
-    new.population, new.fitness, new.generation = pop, fit, state.generation + 1
-    return strictly, new
+def _next(state: State, population: np.ndarray, fitness: np.ndarray) -> State:
+    """The next generation's state, a new value (dataclasses.replace costs more)."""
+    new = copy.copy(state)
+    new.population, new.fitness, new.generation = population, fitness, state.generation + 1
+    return new
+
+
+def _select(state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
+    pop, fit, _ = kernels.select(state.population, state.fitness, trials, np.asarray(trial_fitness, np.float64))
+    return _next(state, pop, fit)
 
 
 class DE:
@@ -99,7 +103,7 @@ class DE:
         return kernels.de_trials(x, u, c.f, c.cr, c.bound), state
 
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
-        return _select(state, trials, trial_fitness)[1]
+        return _select(state, trials, trial_fitness)
 
 
 class JADE:
@@ -126,14 +130,12 @@ class JADE:
         return trials, new
 
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
-        c = self.config
-        n_trials = len(state.trial_f) if len(state.trial_f) == len(state.population) else 0
+        # Trial F/CR of another length (an old checkpoint's): the kernel does not adapt.
         pop, fit, archive, mu_f, mu_cr = kernels.jade_tell(
             state.population, state.fitness, trials, np.asarray(trial_fitness, np.float64),
-            _archive(state), np.asarray(state.archive_keys, np.float32), np.asarray(state.trial_f, np.float64)[:n_trials],
-            np.asarray(state.trial_cr, np.float64)[:n_trials], float(state.mu_f), float(state.mu_cr), c.c)
-        new = copy.copy(state)
-        new.population, new.fitness, new.generation = pop, fit, state.generation + 1
+            _archive(state), np.asarray(state.archive_keys, np.float32), np.asarray(state.trial_f, np.float64),
+            np.asarray(state.trial_cr, np.float64), float(state.mu_f), float(state.mu_cr), self.config.c)
+        new = _next(state, pop, fit)
         new.archive, new.mu_f, new.mu_cr = archive, mu_f, mu_cr
         return new
 

@@ -86,7 +86,8 @@ class MemoryService:
                 return
             for model in sorted(ingest.changed):
                 stm = self.memory.stms[model]
-                self.encoded[model] = encode(self.memory.snapshot(model))  # before anyone hears of it
+                if not self.rt.answers_inline:  # before anyone hears of it; unused in the lab
+                    self.encoded[model] = encode(self.memory.snapshot(model))
                 self.version_pubs[model].put(StmVersion(model=model, version=stm.version, size=stm.size,
                                                         motivation=stm.context))
             for seq in ingest.completed:
