@@ -81,8 +81,8 @@ def build_parser(spec: ServiceSpec, prog: str | None = None) -> argparse.Argumen
     parser.add_argument("--nice", type=int, default=None,
                         help=f"CPU niceness increment (default {spec.nice})")
     parser.add_argument("--sched", choices=SCHED_POLICIES, default=None,
-                        help=f"CPU scheduling class (default {spec.sched}; idle = SCHED_IDLE, runs only on "
-                             "otherwise idle cores)")
+                        help=f"CPU scheduling class (env MDB_SCHED; default {spec.sched}; idle = SCHED_IDLE, "
+                             "runs only on otherwise idle cores)")
     add_bus_arguments(parser)
     add_run_arguments(parser)
     cfg.add_arguments(parser.add_argument_group(f"{spec.name} settings"), spec.config, skip=("seed",))
@@ -119,7 +119,16 @@ def parse(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = N
     return Invocation(conf=conf, bus=BusOptions.from_env(env=env).with_args(ns),
                       run=RunContext.from_env(env).with_args(ns),
                       instance=ns.instance or env.get("MDB_INSTANCE"), log_level=ns.log_level,
-                      nice=spec.nice if ns.nice is None else ns.nice, sched=ns.sched or spec.sched)
+                      nice=spec.nice if ns.nice is None else ns.nice, sched=_sched(ns.sched, env, spec))
+
+
+def _sched(flag: str | None, env, spec: ServiceSpec) -> str:
+    """--sched, else MDB_SCHED (e.g. "normal" on a machine busy with other work, where an
+    idle-class evolver would get no CPU at all), else the service's own default."""
+    value = flag or env.get("MDB_SCHED") or spec.sched
+    if value not in SCHED_POLICIES:
+        raise cfg.ConfigError(f"MDB_SCHED: expected one of {list(SCHED_POLICIES)}, got {value!r}")
+    return value
 
 
 SCHED_POLICIES = ("normal", "idle")

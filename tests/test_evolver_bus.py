@@ -4,6 +4,8 @@ resumes from its checkpoint."""
 
 from __future__ import annotations
 
+from mdb.service import load_spec
+
 import signal
 import threading
 
@@ -172,11 +174,19 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
     conf = tmp_path / "e.toml"
     conf.write_text(f'[evolver]\nmodel = "w_x"\npace = "continuous"\ncheckpoint_dir = "{tmp_path}"\n')
     watch = AliveWatch(session, keys.alive("aibo"))
+    # The scheduling class on a process of its own: an idle-class evolver gets no CPU while
+    # anything else runs, and the checks below need it to evolve on a busy machine.
+    idle = spawn(["run", "evolver", "--config", str(conf), "--instance", "idle", "--sched", "idle"], router)
+    try:
+        watch.wait_join("evolver")
+        assert os.getpriority(os.PRIO_PROCESS, idle.pid) == 10   # deliberative: nice 10
+        assert os.sched_getscheduler(idle.pid) == os.SCHED_IDLE  # and only on otherwise idle cores
+    finally:
+        terminate(idle)
+    assert load_spec("evolver").sched == "idle"                  # by default (tests run with MDB_SCHED=normal)
     proc = spawn(["run", "evolver", "--config", str(conf), "--instance", "e"], router)
     try:
         watch.wait_join("evolver")
-        assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 10  # deliberative: nice 10
-        assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE  # and only on otherwise idle cores
         wait_status(session, "aibo", "evolver", lambda st: st.counters.get("bests", 0) > 0)
         pub = lambda k: publisher(session, k)  # noqa: E731
         versions = pub(keys.stm_version("aibo", "w_x"))

@@ -32,6 +32,9 @@ def free_port() -> int:
 
 def child_env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
+    # CI's machine is busy with other work: an evolver in the idle scheduling class would
+    # get no CPU there at all. Tests that check the class ask for it.
+    env["MDB_SCHED"] = "normal"
     env.update(extra)
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
