@@ -249,3 +249,35 @@ def test_a_hello_without_token_is_welcomed_when_the_robot_has_none_and_bye_ends_
     assert robot.receive()["type"] == "heartbeat"
     robot.send({"type": "bye"})
     assert robot.receive() is None and errors == []
+
+
+class _SlowLink(_Link):
+    """A brain that takes longer than the robot's silence bound to answer (a lockstep
+    iteration on a busy machine)."""
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+
+    def iteration(self, seq, stamp, image, sensors):
+        threading.Event().wait(self.delay_s)
+        return super().iteration(seq, stamp, image, sensors)
+
+
+def test_a_robot_waiting_for_a_slow_action_is_not_dropped_as_silent():
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    robot = msgspec.structs.replace(robot, gateway=msgspec.structs.replace(robot.gateway, heartbeat_s=0.5))
+    errors: list = []
+    server = srv.GatewayServer(robot, lambda r: _SlowLink(2.0), lambda who, e: errors.append(e), port=0).start()
+    try:
+        client = RawRobot(server.address[1])
+        assert client.hello()["type"] == "welcome"
+        for seq in (0, 1):   # each answer takes 4 heartbeats, more than the silence bound of 3
+            client.send(_frame(seq))
+            assert client.receive()["seq"] == seq
+            threading.Event().wait(0.2)   # the robot steps its world: a few of the server's polls
+        assert errors == []
+        # Silence after an answer is still the robot's: it is dropped 3 heartbeats after it.
+        reply = client.receive()
+        assert reply["type"] == "error" and reply["code"] == proto.TIMEOUT and "silent" in reply["message"]
+    finally:
+        server.close()

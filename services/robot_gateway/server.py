@@ -196,6 +196,7 @@ class GatewayServer:
                             # The frame it was waiting on when the connection broke: the same answer.
                             conn.sendall(proto.encode_frame(
                                 {"type": "action", "seq": seq, "actuators": last_actuators, "source": last_source}))
+                            reader.answered()
                             continue
                         # Sensed but never answered (the break came inside the iteration): again.
                     elif seq <= last_seq:
@@ -209,6 +210,9 @@ class GatewayServer:
                     self._last[robot] = (seq, dict(actuators), source)
                     conn.sendall(proto.encode_frame(
                         {"type": "action", "seq": seq, "actuators": actuators, "source": source}))
+                    # The robot owed nothing while it waited for this action (in lockstep that
+                    # wait has no bound): its silence counts from the answer, not its frame.
+                    reader.answered()
                 elif kind == "heartbeat":
                     conn.sendall(proto.encode_frame({"type": "heartbeat", "time": time.time()}))
                 elif kind == "bye":
@@ -281,6 +285,10 @@ class _Reader:
                 self.frame_started = now   # one frame ended and the next began in this read
             self._check_timeouts(deadline)
         return self.frames.pop(0)
+
+    def answered(self) -> None:
+        """The gateway has just replied: the robot's silence is measured from now."""
+        self.last_bytes = max(self.last_bytes, time.monotonic())
 
     def _check_timeouts(self, deadline: float | None) -> None:
         now = time.monotonic()
