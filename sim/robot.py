@@ -113,6 +113,11 @@ class SimRobot:
         self.rec = open_recording(f"sim-{config.robot}", self.run_context)
         self.conn: Connection | None = None
         self.reconnects = 0
+        # Added to the world's iteration to make the frame's seq: a simulator restarted while
+        # the gateway runs goes on from the welcome's next_seq, as the protocol asks of a
+        # robot that lost count. Fixed once this process has sent its first frame.
+        self.seq_offset = 0
+        self._sent_any = False
         self.sources: dict[str, int] = {}
         self.actions = Digest()
 
@@ -128,6 +133,10 @@ class SimRobot:
                 if welcome.get("type") != "welcome":
                     raise ConnectionError(f"expected welcome, got {welcome.get('type')!r}")
                 log.info("connected to the gateway at %s:%d", c.host, c.port)
+                if not self._sent_any:
+                    self.seq_offset = max(0, int(welcome.get("next_seq", 0)))
+                    if self.seq_offset:
+                        log.info("the gateway has seen this robot before: seq goes on from %d", self.seq_offset)
                 return conn
             except (ConnectionError, OSError) as exc:
                 if time.monotonic() > deadline:
@@ -141,11 +150,14 @@ class SimRobot:
         while True:
             if self.conn is None:
                 self.conn = self._connect()
+            message = frame.message()
+            message["seq"] = seq = frame.seq + self.seq_offset
             try:
-                self.conn.send(frame.message())
+                self.conn.send(message)
+                self._sent_any = True
                 while True:
                     reply = self.conn.receive()
-                    if reply.get("type") == "action" and reply.get("seq") == frame.seq:
+                    if reply.get("type") == "action" and reply.get("seq") == seq:
                         return reply
             except (ConnectionError, OSError) as exc:
                 log.warning("lost the gateway (%s); reconnecting", exc)

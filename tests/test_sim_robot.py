@@ -1,0 +1,37 @@
+"""The simulated robot's processor against the real TCP server (no bus): how it numbers
+its frames when it is started again while the gateway runs."""
+
+from __future__ import annotations
+
+from mdb.config import resolve_path
+from mdb.robot_config import load_robot
+from services.robot_gateway import server as srv
+from sim.robot import SimConfig, SimRobot
+
+
+class _RecordingLink:
+    def __init__(self) -> None:
+        self.seqs: list[int] = []
+
+    def iteration(self, seq, stamp, image, sensors):
+        self.seqs.append(seq)
+        return {"angular_speed": 0.1, "linear_speed": 0.1}, "command"
+
+    def detach(self) -> None:
+        pass
+
+
+def test_a_restarted_simulator_goes_on_from_the_gateways_next_seq():
+    link, errors = _RecordingLink(), []
+    server = srv.GatewayServer(load_robot(resolve_path("deploy/robots/aibo.toml")), lambda r: link,
+                               lambda who, e: errors.append(e), port=0).start()
+    try:
+        config = SimConfig(port=server.address[1], iterations=3, seed=0)
+        first = SimRobot(config).run()
+        second = SimRobot(config).run()     # a supervisor's restart: a new world, from iteration 0
+    finally:
+        server.close()
+    assert errors == []
+    assert link.seqs == [0, 1, 2, 3, 4, 5]
+    assert first["iterations"] == second["iterations"] == 3
+    assert second["action_sources"] == {"command": 3}
