@@ -14,6 +14,7 @@ from mdb.robot_config import load_robot
 from services.behavior.controllers import ControllerConfig, ControllerEvolver
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
+from services.behavior.selection import ActionSelection, ExplorationConfig
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
 DIVISION = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False))
@@ -68,6 +69,68 @@ def test_a_candidate_scored_on_stale_data_never_displaces_a_better_model():
     assert m.get("w") is stale
     with pytest.raises(ValueError, match=r"does not fit model w"):
         m.offer("w", linear([1.0, 2.0], 0.0))
+
+
+def _fifo_snapshots(x: np.ndarray, y: np.ndarray, size: int):
+    """The STM snapshots a FIFO of ``size`` makes as the samples come one by one."""
+    for n in range(size, len(x) + 1):
+        yield n, x[n - size:n], y[n - size:n]
+
+
+def test_a_window_keeps_a_model_that_also_fits_the_samples_before_the_newest_stm():
+    x = np.linspace(-1, 1, 40, dtype=np.float32)[:, None]
+    y = np.abs(x)                              # the robot has seen both sides...
+    everywhere, newest_side = linear([0.0], 0.5), linear([1.0], 0.0)   # ...the STM only the right one at the end
+    plain, windowed = CurrentModels({"w": 1}), CurrentModels({"w": 1}, window=40)
+    for m in (plain, windowed):
+        for version, sx, sy in _fifo_snapshots(x, y, 10):
+            m.new_snapshot("w", version, sx, sy)
+            if version == 10:
+                m.offer("w", everywhere)
+        m.offer("w", newest_side)
+    assert plain.get("w") is newest_side       # exact on the newest 10 samples
+    assert windowed.get("w") is everywhere     # better on the 40 the window holds
+    assert len(windowed.slots["w"].judge_x) == 40
+
+
+def test_the_window_holds_each_sample_once_and_at_most_window_samples():
+    m = CurrentModels({"w": 1}, window=25)
+    x = np.arange(60, dtype=np.float32)[:, None]
+    for version, sx, sy in _fifo_snapshots(x, x, 10):
+        m.new_snapshot("w", version, sx, sy)
+    kept = m.slots["w"].judge_x[:, 0]
+    assert sorted(kept) == list(range(35, 60))             # the newest 25, each once
+
+
+def test_a_contextual_models_window_starts_over_at_a_change_of_motivation():
+    m = CurrentModels({"s": 1}, window=40, contextual=frozenset({"s"}))
+    x = np.arange(30, dtype=np.float32)[:, None]
+    for version, sx, sy in _fifo_snapshots(x[:20], x[:20], 10):
+        m.new_snapshot("s", version, sx, sy, "play")
+    assert len(m.slots["s"].judge_x) == 20
+    m.new_snapshot("s", 21, x[11:21], x[11:21], "energy")
+    assert len(m.slots["s"].judge_x) == 10                 # the play samples judge no energy model
+    m.new_snapshot("s", 22, x[12:22], x[12:22], "energy")
+    assert len(m.slots["s"].judge_x) == 11
+
+
+def test_novelty_exploration_goes_where_the_satisfaction_model_has_no_samples():
+    models = perfect_models()
+    d = DIVISION.normalize("ball_distance", 1.0) - 0.01          # where the distance model sends the robot
+    seen = np.array([[d, a] for a in np.linspace(0.1, 0.3, 8)], np.float32)   # one side of the ball only
+    models.new_snapshot("s_satisfaction", 1, seen, np.zeros((8, 1), np.float32))
+    imagination = Imagination(DIVISION, models, "angular_speed")
+    always = dict(explore_iterations=10, epsilon_start=1.0, epsilon_end=1.0)
+    novelty = ActionSelection(imagination, ACTIONS, {}, ExplorationConfig(**always, mode="novelty"),
+                              np.random.default_rng(0))
+    picks = {novelty.decide(perception(0.2)).value for _ in range(5)}
+    assert picks == {0.25}        # turning left takes the ball farthest from the sampled side
+    random = ActionSelection(imagination, ACTIONS, {}, ExplorationConfig(**always), np.random.default_rng(0))
+    assert len({random.decide(perception(0.2)).value for _ in range(20)}) > 3
+    young = Imagination(DIVISION, perfect_models(), "angular_speed")   # models, but no STM yet
+    assert young.novelty(young.imagine(perception(0.2), ACTIONS, {})) is None   # falls back to random
+    with pytest.raises(ValueError, match="mode"):
+        ExplorationConfig(mode="curious")
 
 
 def test_evolved_controller_turns_toward_the_ball_and_exports_to_raw_units():

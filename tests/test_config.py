@@ -116,6 +116,18 @@ def test_the_gateways_recording_settings_are_checked():
     assert GatewayConfig(trace_image_every=5, trace_image_scale=2).trace_image_scale == 2
 
 
+def test_the_behaviours_exploration_and_model_window_are_checked(tmp_path):
+    from services.behavior.service import BehaviorConfig
+
+    path = _write(tmp_path, '[behavior]\nexploration_mode = "curious"\n')
+    with pytest.raises(cfg.ConfigError, match="key 'exploration_mode': expected one of 'random', 'novelty'"):
+        cfg.load(path, BehaviorConfig, "behavior")
+    with pytest.raises(ValueError, match="model_window"):
+        BehaviorConfig(model_window=-1)
+    conf = BehaviorConfig(exploration_mode="novelty", model_window=60)
+    assert conf.exploration.mode == "novelty"
+
+
 def test_the_division_is_one_table_shared_by_the_memory_and_the_behaviour(tmp_path):
     from mdb import service as svc
 

@@ -71,6 +71,20 @@ class Imagination:
         s = self.satisfaction
         if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
             return None
-        x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in s.inputs], axis=1)
-        sat = forward(self.models.get(s.id), x.astype(np.float32))[:, 0]
+        x = self._satisfaction_inputs(predicted)
+        sat = forward(self.models.get(s.id), x)[:, 0]
         return Imagined(actions, self.division.denormalize(s.target, np.clip(sat, -1, 1)), predicted)
+
+    def _satisfaction_inputs(self, predicted: dict[str, np.ndarray]) -> np.ndarray:
+        names = self.satisfaction.inputs
+        return np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in names],
+                        axis=1).astype(np.float32)
+
+    def novelty(self, imagined: Imagined) -> np.ndarray | None:
+        """Per candidate: the distance (normalized units) from its imagined satisfaction-model
+        input to the nearest sample of the satisfaction model's STM; None without samples."""
+        stm = self.models.slots[self.satisfaction.id].x
+        if not len(stm) or stm.shape[1] != len(self.satisfaction.inputs):
+            return None
+        x = self._satisfaction_inputs(imagined.predicted)
+        return np.sqrt(((x[:, None, :] - stm[None, :, :]) ** 2).sum(-1)).min(1)

@@ -12,20 +12,32 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mdb.config import Config, check_range
+from mdb.config import Config, check_choice, check_range
 from mdb.messages import Perception
 from services.behavior.imagination import Imagination, Imagined
 
 
+EXPLORATION_MODES = ("random", "novelty")
+
+
 class ExplorationConfig(Config):
     """Epsilon decays linearly from ``epsilon_start`` to ``epsilon_end`` over the first
-    ``explore_iterations`` decisions, and stays at ``epsilon_end``."""
+    ``explore_iterations`` decisions, and stays at ``epsilon_end``.
+
+    An exploring decision takes a uniformly random candidate (``random``), or (``novelty``)
+    the candidate whose imagined perception lies farthest from every sample the
+    satisfaction model has in its STM: the robot goes where its satisfaction model has
+    no data yet (the other side of the ball, early on), so that model learns its shape
+    from a few samples instead of extrapolating one side's slope. Novelty steers only the
+    first ``explore_iterations`` decisions; exploring after them is random."""
 
     explore_iterations: int = 30
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
+    mode: str = "random"
 
     def __post_init__(self) -> None:
+        check_choice("mode", self.mode, list(EXPLORATION_MODES))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("epsilon_start", self.epsilon_start, 0.0, 1.0)
         check_range("epsilon_end", self.epsilon_end, 0.0, 1.0)
@@ -65,8 +77,18 @@ class ActionSelection:
         if imagined is None:
             decision = Decision(float(self.rng.choice(self.actions)), "no_model", None)
         elif explore:
-            decision = Decision(float(self.rng.choice(self.actions)), "explore", imagined)
+            decision = Decision(self._exploring(imagined), "explore", imagined)
         else:
             decision = Decision(float(self.actions[imagined.best]), "imagined", imagined)
         self.last = decision
         return decision
+
+    def _exploring(self, imagined: Imagined) -> float:
+        # Novelty while the models are young (the schedule's decay); the residual epsilon
+        # after it is random, so that a competent robot is not sent to the edges of what it knows.
+        if self.exploration.mode == "novelty" and self.decisions <= self.exploration.explore_iterations:
+            novelty = self.imagination.novelty(imagined)
+            if novelty is not None:
+                top = np.flatnonzero(novelty >= novelty.max() - 1e-6)
+                return float(self.actions[self.rng.choice(top)])
+        return float(self.rng.choice(self.actions))

@@ -33,7 +33,7 @@ from services.behavior.barrier import LockstepBarrier
 from services.behavior.controllers import ControllerConfig, ControllerEvolver
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
-from services.behavior.selection import ActionSelection, ExplorationConfig
+from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig
 
 NAME = "behavior"
 
@@ -43,10 +43,14 @@ class BehaviorConfig(Config):
     division: DivisionConfig = DivisionConfig()   # the memory's: one [division] table of the experiment
     actuator: str = "angular_speed"
     candidates: int = 11                          # actions imagined per decision
+    # Samples a candidate model is judged on before it becomes current: the newest STM
+    # and, beyond its size, the recent snapshots' older samples (0: the newest STM only).
+    model_window: int = 0
     selection: str = "direct"                     # direct: command each iteration; evolved: ship controllers
     explore_iterations: int = 30                  # epsilon decays from epsilon_start to epsilon_end over these
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
+    exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
     controller: ControllerConfig = ControllerConfig()
     evolve_every_s: float = 0.5
     query_timeout_s: float = 2.0
@@ -55,13 +59,15 @@ class BehaviorConfig(Config):
     def __post_init__(self) -> None:
         check_choice("selection", self.selection, ["direct", "evolved"])
         check_range("candidates", self.candidates, 2, 1001)
+        check_range("model_window", self.model_window, 0, 100_000)
+        check_choice("exploration_mode", self.exploration_mode, list(EXPLORATION_MODES))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("stall_report_s", self.stall_report_s, 0.01)
 
     @property
     def exploration(self) -> ExplorationConfig:
         return ExplorationConfig(explore_iterations=self.explore_iterations, epsilon_start=self.epsilon_start,
-                                 epsilon_end=self.epsilon_end)
+                                 epsilon_end=self.epsilon_end, mode=self.exploration_mode)
 
 
 class Behavior:
@@ -73,7 +79,8 @@ class Behavior:
             raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
         lo, hi = robot.actuator_ranges()[conf.actuator]
         self.required = set(robot.perception_ranges())
-        self.models = CurrentModels({m: s.n_inputs for m, s in self.division.models.items()})
+        self.models = CurrentModels({m: s.n_inputs for m, s in self.division.models.items()}, conf.model_window,
+                                    frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
@@ -140,7 +147,8 @@ class Behavior:
         for model in sorted(self.models.slots):
             snap = self.snapshots.pop(model, None)
             if snap is not None:
-                self.models.new_snapshot(model, snap.version, snap.inputs.array(), snap.targets.array())
+                self.models.new_snapshot(model, snap.version, snap.inputs.array(), snap.targets.array(),
+                                         snap.motivation)
                 self._trace_fig3(model, snap.version)
             for worker in sorted(self.pending_bests[model]):
                 if self.models.offer(model, self.pending_bests[model][worker].genome):
