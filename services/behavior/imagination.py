@@ -84,7 +84,7 @@ class Imagination:
         """Per candidate: the distance (normalized units) from its imagined satisfaction-model
         input to the nearest sample of the satisfaction model's STM; None without samples."""
         stm = self.models.slots[self.satisfaction.id].x
-        if not len(stm) or stm.shape[1] != len(self.satisfaction.inputs):
+        if not len(stm):
             return None
         x = self._satisfaction_inputs(imagined.predicted)
         return np.sqrt(((x[:, None, :] - stm[None, :, :]) ** 2).sum(-1)).min(1)

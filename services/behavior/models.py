@@ -87,7 +87,7 @@ class CurrentModels:
 
     def _judge_on(self, slot: Slot, model: str, x: np.ndarray, y: np.ndarray, motivation: str) -> None:
         """The window: the snapshot's samples, then the older distinct ones, newest first."""
-        if self.window <= len(x) or not len(slot.judge_x) or slot.judge_x.shape[1] != x.shape[1] \
+        if self.window <= len(x) or not len(slot.judge_x) \
                 or (model in self.contextual and motivation != slot.motivation):
             slot.judge_x, slot.judge_y = x, y
             return
