@@ -27,8 +27,14 @@ def test_a_restarted_simulator_goes_on_from_the_gateways_next_seq():
                                lambda who, e: errors.append(e), port=0).start()
     try:
         config = SimConfig(port=server.address[1], iterations=3, seed=0)
-        first = SimRobot(config).run()
-        second = SimRobot(config).run()     # a supervisor's restart: a new world, from iteration 0
+        summaries = []
+        for _ in range(2):                  # the second: a supervisor's restart, a new world from iteration 0
+            robot = SimRobot(config)
+            try:
+                summaries.append(robot.run())
+            finally:
+                robot.close()
+        first, second = summaries
     finally:
         server.close()
     assert errors == []
