@@ -1,4 +1,4 @@
-"""STM replacement strategies: FIFO and saliency, on streams where they must differ."""
+"""STM replacement strategies: FIFO, saliency and coverage, on streams where they must differ."""
 
 from __future__ import annotations
 
@@ -58,6 +58,23 @@ def test_age_makes_old_samples_give_way():
     assert sorted(stm.times().tolist()) == [1, 2, 3, 4, 100]
 
 
+def test_under_coverage_a_rare_sample_survives_a_flood_and_the_flood_keeps_its_newest():
+    stm = Stm(StmConfig(capacity=20, strategy="coverage"), 3)
+    alive = flood_with_rare(stm)
+    assert len(alive) == 199                         # never the nearest to a flood sample
+    assert stm.times().max() == 199                  # every new sample goes in
+
+
+def test_coverage_refreshes_the_nearest_region_and_leaves_the_others():
+    stm = Stm(StmConfig(capacity=3, strategy="coverage"), 1)
+    for t, x in enumerate([-1.0, 0.0, 1.0]):
+        stm.add(np.array([x]), 0.0, t)
+    assert stm.add(np.array([0.9]), 5.0, 3)          # the target near 1 changed
+    snap = stm.snapshot()
+    assert snap.inputs[:, 0].tolist() == pytest.approx([-1.0, 0.0, 0.9])
+    assert snap.targets[:, 0].tolist() == [0.0, 0.0, 5.0] and snap.version == 4
+
+
 @pytest.mark.parametrize("x, y, message", [
     (np.zeros(2), 0.0, "inputs: 2 values, this STM holds 3"),
     (np.array([0.0, np.nan, 0.0]), 0.0, "NaN or infinity"),
@@ -70,7 +87,7 @@ def test_bad_samples_are_refused_and_nothing_changes(x, y, message):
     assert stm.size == 0 and stm.version == 0
 
 
-@pytest.mark.parametrize("strategy", ["fifo", "saliency"])
+@pytest.mark.parametrize("strategy", ["fifo", "saliency", "coverage"])
 def test_state_round_trip(strategy):
     a = Stm(StmConfig(capacity=6, strategy=strategy), 2)
     rng = np.random.default_rng(1)

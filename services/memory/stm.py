@@ -19,6 +19,11 @@ Strategies, chosen by name:
   so a rare sample survives a flood of repetitive ones (they are close to each other,
   hence low distance), a badly predicted one is kept for the evolver to learn, and old
   ones slowly give way.
+- ``coverage``: the new sample always goes in, in place of the stored sample nearest to it
+  in the model's (normalized) input space. The STM stays spread over every input the robot
+  has met, while each region holds its newest sample: a robot that now keeps the ball
+  centred does not push out what it learned with the ball to one side (FIFO forgets it
+  within ``capacity`` iterations), and a region whose targets changed is refreshed.
 
 Every change of content increments ``version``.
 """
@@ -32,7 +37,7 @@ import numpy as np
 
 from mdb.config import Config, check_choice, check_range
 
-STRATEGIES = ("fifo", "saliency")
+STRATEGIES = ("fifo", "saliency", "coverage")
 
 
 class StmConfig(Config):
@@ -89,6 +94,8 @@ class Stm:
         elif self.config.strategy == "fifo":
             slot = self._next
             self._next = (self._next + 1) % self.config.capacity
+        elif self.config.strategy == "coverage":
+            slot = int(np.argmin(((self._x - x) ** 2).sum(1)))
         else:
             slot = self._least_salient(x, float(y), t, float(relevance))
             if slot is None:
@@ -142,7 +149,7 @@ class Stm:
         return None if worst == n else worst
 
     def snapshot(self) -> Snapshot:
-        """Samples in insertion order for FIFO, in slot order for saliency."""
+        """Samples in insertion order for FIFO, in slot order otherwise."""
         n = self.size
         if self.config.strategy == "fifo" and n == self.config.capacity:
             order = np.r_[self._next:n, 0:self._next]
