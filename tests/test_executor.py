@@ -10,7 +10,7 @@ import pytest
 from mdb.genome import Genome
 from mdb.messages import BehaviorCurrent, Command, Perception
 from services.robot_gateway.executor import ReactiveExecutor
-from services.robot_gateway.mailbox import CommandMailbox
+from services.robot_gateway.mailbox import ANSWERED, CommandMailbox
 
 RANGES = {"angular_speed": (-0.5, 0.5), "linear_speed": (0.0, 0.15)}
 DEFAULTS = {"angular_speed": 0.0, "linear_speed": 0.1}
@@ -106,3 +106,74 @@ def test_a_driving_controller_acts_at_once_without_waiting_for_a_command():
     assert result["first"][1] == "behavior"
     actuators, source = result["second"]
     assert source == "command" and actuators["angular_speed"] == 0.1  # a command already here still wins
+
+
+def _put_when_waiting(box: CommandMailbox, command: Command) -> threading.Thread:
+    """Put ``command`` from another thread once ``box`` waits for its seq."""
+    def put() -> None:
+        while box._waiting != command.seq or box._answer is None:
+            threading.Event().wait(0.001)
+        box.put(command)
+    t = threading.Thread(target=put, daemon=True)
+    t.start()
+    return t
+
+
+def test_a_command_that_comes_during_the_wait_is_answered_on_the_putting_thread():
+    box, calls = CommandMailbox(), []
+    putter = _put_when_waiting(box, Command(seq=3, actuators={"angular_speed": 0.2}))
+    result = box.take(3, 5.0, answer=lambda c: calls.append((c.seq, threading.current_thread())))
+    putter.join(5)
+    assert result is ANSWERED and calls == [(3, putter)]
+    box.put(Command(seq=3, actuators={}))      # a duplicate after the answer: stale, not answered again
+    assert box.stale == 1 and len(calls) == 1
+
+
+def test_a_command_already_there_or_too_late_is_not_answered_inline():
+    box, calls = CommandMailbox(), []
+    box.put(Command(seq=1, actuators={}))
+    assert box.take(1, 5.0, answer=calls.append).seq == 1       # already here: returned, not answered
+    assert box.take(2, 0.01, answer=calls.append) is None       # deadline: the waiter decides
+    box.put(Command(seq=2, actuators={}))                       # late
+    assert calls == [] and box.stale == 1
+
+
+def test_an_inline_answer_that_fails_is_raised_in_the_waiting_thread():
+    box = CommandMailbox()
+
+    def broken(command: Command) -> None:
+        raise ConnectionResetError("robot gone")
+    putter = _put_when_waiting(box, Command(seq=7, actuators={}))
+    with pytest.raises(ConnectionResetError, match="robot gone"):
+        box.take(7, 5.0, answer=broken)
+    putter.join(5)
+    assert box.take(8, 0.0) is None            # the mailbox goes on with the next seq
+
+
+def test_the_link_sends_a_timely_command_from_the_bus_thread_before_publishing_it():
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+    from services.robot_gateway.link import RobotLink
+    from sim.world import World, WorldConfig
+
+    events = []
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    link = RobotLink("aibo", robot, lambda p: None, lambda a: events.append(("published", a.source)),
+                     command_timeout_s=5.0)
+    with World(WorldConfig()) as world:
+        f = world.reset(0)
+    putter = _put_when_waiting(link.mailbox, Command(seq=f.seq, actuators={"angular_speed": 0.1}))
+
+    def send(actuators, source) -> None:
+        events.append(("sent", source, actuators["angular_speed"], threading.current_thread()))
+    actuators, source = link.iteration(f.seq, f.time, f.image, f.sensors, send=send)
+    putter.join(5)
+    assert (source, actuators["angular_speed"]) == ("command", 0.1)
+    assert events == [("sent", "command", 0.1, putter), ("published", "command")]
+
+    # No command in time: the connection thread falls back and sends it itself.
+    events.clear()
+    link.timeout_s = 0.01
+    actuators, source = link.iteration(f.seq + 1, f.time, f.image, f.sensors, send=send)
+    assert events[0][:2] == ("sent", source) and events[0][3] is threading.current_thread()
+    assert source != "command" and link.snapshot()["commanded"] == 1

@@ -19,7 +19,7 @@ from tests.helpers.robot_client import RawRobot
 
 
 class _Link:
-    def iteration(self, seq, stamp, image, sensors):
+    def iteration(self, seq, stamp, image, sensors, send=None):
         return {"angular_speed": 0.0, "linear_speed": 0.1}, "command"
 
     def detach(self) -> None:
@@ -153,7 +153,7 @@ class _CountingLink(_Link):
     def __init__(self) -> None:
         self.seqs: list[int] = []
 
-    def iteration(self, seq, stamp, image, sensors):
+    def iteration(self, seq, stamp, image, sensors, send=None):
         self.seqs.append(seq)
         return {"angular_speed": 0.01 * seq, "linear_speed": 0.1}, "command"
 
@@ -258,9 +258,9 @@ class _SlowLink(_Link):
     def __init__(self, delay_s: float) -> None:
         self.delay_s = delay_s
 
-    def iteration(self, seq, stamp, image, sensors):
+    def iteration(self, seq, stamp, image, sensors, send=None):
         threading.Event().wait(self.delay_s)
-        return super().iteration(seq, stamp, image, sensors)
+        return super().iteration(seq, stamp, image, sensors, send)
 
 
 def test_a_robot_waiting_for_a_slow_action_is_not_dropped_as_silent():

@@ -4,8 +4,9 @@
 An iteration has two halves: :meth:`RobotLink.sense` (the perception package, then the
 perception goes out) and :meth:`RobotLink.act` (the command for that ``seq``, or the
 reactive executor's fallback at the deadline, then the action goes out). The TCP server
-runs both in one connection thread (:meth:`RobotLink.iteration`); the in-process lab runs
-them around its own bus.
+runs both in one connection thread (:meth:`RobotLink.iteration`), and hands it a ``send``
+so that a command arriving in time is answered to the robot straight from the bus
+callback; the in-process lab runs them around its own bus.
 """
 
 from __future__ import annotations
@@ -16,12 +17,13 @@ from typing import Callable
 
 import numpy as np
 
-from mdb.messages import Action, Perception
+from mdb.messages import Action, Command, Perception
 from mdb.robot_config import RobotConfig
 from services.robot_gateway.executor import ReactiveExecutor
-from services.robot_gateway.mailbox import CommandMailbox
+from services.robot_gateway.mailbox import ANSWERED, CommandMailbox
 from services.robot_gateway.perception import Camera, TargetReading, perceive
 
+Send = Callable[[dict[str, float], str], None]
 Trace = Callable[[str, np.ndarray, dict[str, TargetReading], Perception, Action], None]
 
 
@@ -104,16 +106,31 @@ class RobotLink:
         self._publish_perception(perception)
         return perception
 
-    def act(self, seq: int) -> tuple[dict[str, float], str]:
-        """The action for the sensed ``seq``: its command, or the executor's fallback."""
+    def act(self, seq: int, send: Send | None = None) -> tuple[dict[str, float], str]:
+        """The action for the sensed ``seq``: its command, or the executor's fallback.
+
+        ``send(actuators, source)`` writes the action to the robot. With it, a command that
+        comes while this waits is answered on the bus's callback thread (the mailbox's
+        inline answer), and the action is sent before it is published or traced."""
         if self._sensed is None or self._sensed[0].seq != seq:
             raise RuntimeError(f"act({seq}): sense that iteration first")
-        perception, rgb, readings = self._sensed
         on_wait = None if self._on_wait is None else (lambda waited: self._on_wait(seq, waited))
         with self._lock:
             driven = self.executor.driven
+        answered: list[tuple[dict[str, float], str]] = []
+
+        def answer(command: Command) -> None:
+            answered.append(self._answer(seq, command, send))
+
         # Driven by a shipped controller, take a command only if one is already here.
-        command = self.mailbox.take(seq, 0.0 if driven else self.timeout_s, abort=self._abort, on_wait=on_wait)
+        command = self.mailbox.take(seq, 0.0 if driven else self.timeout_s, abort=self._abort, on_wait=on_wait,
+                                    answer=answer if send is not None else None)
+        if command is ANSWERED:
+            return answered[0]
+        return self._answer(seq, command, send)
+
+    def _answer(self, seq: int, command: Command | None, send: Send | None) -> tuple[dict[str, float], str]:
+        perception, rgb, readings = self._sensed
         with self._lock:
             actuators, source = self.executor.decide(perception, command)
             s = self.stats
@@ -123,13 +140,15 @@ class RobotLink:
                 s.commanded += 1
             else:
                 s.fallbacks[source] = s.fallbacks.get(source, 0) + 1
+        if send is not None:
+            send(actuators, source)   # the robot first: publishing and tracing are off its path
         action = Action(seq=seq, stamp=perception.stamp, actuators=actuators, source=source)
         self._publish_action(action)
         if self._trace is not None:
             self._trace(self.robot, rgb, readings, perception, action)
         return actuators, source
 
-    def iteration(self, seq: int, stamp: float, image: bytes,
-                  sensors: dict[str, float]) -> tuple[dict[str, float], str]:
+    def iteration(self, seq: int, stamp: float, image: bytes, sensors: dict[str, float],
+                  send: Send | None = None) -> tuple[dict[str, float], str]:
         self.sense(seq, stamp, image, sensors)
-        return self.act(seq)
+        return self.act(seq, send)

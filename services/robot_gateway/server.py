@@ -32,8 +32,11 @@ ACCEPT_BACKOFF_MAX_S = 1.0
 
 
 class Link(Protocol):
-    def iteration(self, seq: int, stamp: float, image: bytes,
-                  sensors: dict[str, float]) -> tuple[dict[str, float], str]: ...
+    def iteration(self, seq: int, stamp: float, image: bytes, sensors: dict[str, float],
+                  send: Callable[[dict[str, float], str], None]) -> tuple[dict[str, float], str]:
+        """One iteration's action; the link may send it itself with ``send`` (at most once,
+        on any thread, before it returns), or the server sends what it returns."""
+        ...
 
     def detach(self) -> None: ...
 
@@ -206,13 +209,22 @@ class GatewayServer:
                                                "robot, across reconnects, while the gateway runs")
                     resumed = False
                     self._last[robot] = (seq, None, "")
-                    actuators, source = link.iteration(seq, stamp, image, values)
-                    self._last[robot] = (seq, dict(actuators), source)
-                    conn.sendall(proto.encode_frame(
-                        {"type": "action", "seq": seq, "actuators": actuators, "source": source}))
-                    # The robot owed nothing while it waited for this action (in lockstep that
-                    # wait has no bound): its silence counts from the answer, not its frame.
-                    reader.answered()
+                    sent: list[bool] = []
+
+                    def send(actuators: dict[str, float], source: str, seq: int = seq) -> None:
+                        # On whichever thread answers: this one, or the bus callback that
+                        # brought the command while this one waited (it sends nothing then).
+                        self._last[robot] = (seq, dict(actuators), source)
+                        conn.sendall(proto.encode_frame(
+                            {"type": "action", "seq": seq, "actuators": actuators, "source": source}))
+                        sent.append(True)
+                        # The robot owed nothing while it waited for this action (in lockstep that
+                        # wait has no bound): its silence counts from the answer, not its frame.
+                        reader.answered()
+
+                    actuators, source = link.iteration(seq, stamp, image, values, send=send)
+                    if not sent:   # a link that leaves the sending to the server
+                        send(actuators, source)
                 elif kind == "heartbeat":
                     conn.sendall(proto.encode_frame({"type": "heartbeat", "time": time.time()}))
                 elif kind == "bye":
