@@ -195,7 +195,11 @@ def test_a_jump_no_action_could_make_stays_out_of_the_world_models(tmp_path):
     m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
     changed = m.add_perception(_perception(1, d=1.4)).changed   # the teacher re-placed the ball
     assert "w_ball_distance" not in changed and m.counters["implausible.w_ball_distance"] == 1
-    assert "w_ball_angle" in changed                     # the angle's own change was plausible
+    # The bearing model reads the distance: its transition is the teacher's doing too.
+    assert "w_ball_angle" not in changed and m.counters["implausible.w_ball_angle"] == 1
+    m.add_action(Action(seq=1, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    changed = m.add_perception(_perception(2, d=1.3)).changed   # an ordinary step after it
+    assert {"w_ball_distance", "w_ball_angle"} <= changed
 
 
 def test_the_store_rule_survives_a_restart_of_the_memory(tmp_path):

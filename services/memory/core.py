@@ -76,9 +76,12 @@ class Ingest:
 
 def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndarray, float] | None, str]:
     """A model's sample (normalized inputs, target) from one pair, or (None, why not):
-    ``invalid`` when a target it needs was not seen, ``implausible`` when its target changed
-    more than one iteration can change it (``max_change``: the teacher moved the ball).
-    Raises ``KeyError`` naming a sensor or actuator the pair does not have."""
+    ``invalid`` when a target it needs was not seen, ``implausible`` when a sensor the world
+    model reads or predicts changed more than one iteration can change it (``max_change``:
+    the teacher moved the ball). The whole transition is then not the action's doing: a
+    re-placed ball's new bearing is as arbitrary as its new distance, and one such sample
+    in a 20-sample STM bends the bearing model. Raises ``KeyError`` naming a sensor or
+    actuator the pair does not have."""
     if not all(pair.before.visible.get(t, False) for t in spec.needs_visible_t) or \
             not all(pair.after.visible.get(t, False) for t in spec.needs_visible_t1):
         return None, "invalid"
@@ -87,11 +90,12 @@ def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndar
     if spec.kind == "satisfaction":
         y = d.normalize(spec.target, pair.satisfaction.value)
     else:
-        limit = d.max_change.get(spec.target)
-        before, after = pair.before.sensors.get(spec.target), pair.after.sensors[spec.target]
-        if limit is not None and before is not None and abs(after - before) > limit:
-            return None, "implausible"
-        y = d.normalize(spec.target, after)
+        for name in (spec.target, *spec.inputs):
+            limit = d.max_change.get(name)
+            before, after = pair.before.sensors.get(name), pair.after.sensors.get(name)
+            if limit is not None and before is not None and after is not None and abs(after - before) > limit:
+                return None, "implausible"
+        y = d.normalize(spec.target, pair.after.sensors[spec.target])
     return (np.array(xs, np.float32), y), ""
 
 
