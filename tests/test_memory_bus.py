@@ -87,7 +87,9 @@ def feed(session, n, start=0):
 
 
 def query(session, selector, schema=StmSnapshot):
-    replies = list(session.get(selector, timeout=5.0))
+    # The bound only ends a test that failed: a memory just restarted on a loaded 2-core
+    # machine, reading 1,000 LTM entries, has taken longer than 5 s to answer.
+    replies = list(session.get(selector, timeout=30.0))
     assert len(replies) == 1, replies
     r = replies[0]
     if r.ok is not None:
