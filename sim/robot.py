@@ -113,6 +113,7 @@ class SimRobot:
         self.rec = open_recording(f"sim-{config.robot}", self.run_context)
         self.conn: Connection | None = None
         self.reconnects = 0
+        self._lost_in_a_row = 0   # connections lost in a row without an answer
         # Added to the world's iteration to make the frame's seq: a simulator restarted while
         # the gateway runs goes on from the welcome's next_seq, as the protocol asks of a
         # robot that lost count. Fixed once this process has sent its first frame.
@@ -158,12 +159,18 @@ class SimRobot:
                 while True:
                     reply = self.conn.receive()
                     if reply.get("type") == "action" and reply.get("seq") == seq:
+                        self._lost_in_a_row = 0
                         return reply
             except (ConnectionError, OSError) as exc:
                 log.warning("lost the gateway (%s); reconnecting", exc)
                 self.conn.close()
                 self.conn = None
                 self.reconnects += 1
+                # Back off while connections are lost before any answer (a gateway that
+                # accepts and drops us at once), as _connect does for refused connections.
+                self._lost_in_a_row += 1
+                if self._lost_in_a_row > 1 and self.stop.wait(min(0.1 * 2 ** (self._lost_in_a_row - 2), 1.0)):
+                    raise Stopped()
 
     def run(self) -> dict[str, Any]:
         c = self.config

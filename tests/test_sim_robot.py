@@ -13,7 +13,7 @@ class _RecordingLink:
     def __init__(self) -> None:
         self.seqs: list[int] = []
 
-    def iteration(self, seq, stamp, image, sensors):
+    def iteration(self, seq, stamp, image, sensors, send=None):
         self.seqs.append(seq)
         return {"angular_speed": 0.1, "linear_speed": 0.1}, "command"
 
@@ -41,3 +41,33 @@ def test_a_restarted_simulator_goes_on_from_the_gateways_next_seq():
     assert link.seqs == [0, 1, 2, 3, 4, 5]
     assert first["iterations"] == second["iterations"] == 3
     assert second["action_sources"] == {"command": 3}
+
+
+class _BrokenLink(_RecordingLink):
+    def iteration(self, seq, stamp, image, sensors, send=None):
+        super().iteration(seq, stamp, image, sensors)
+        raise RuntimeError("a defect in the brain's link")
+
+
+def test_a_gateway_that_drops_the_robot_at_once_is_retried_with_back_off():
+    """Connections that are accepted and then lost before any answer are retried after a
+    growing pause, not in a tight loop (which filled the memory of a test run)."""
+    link = _BrokenLink()
+    server = srv.GatewayServer(load_robot(resolve_path("deploy/robots/aibo.toml")), lambda r: link,
+                               lambda who, e: None, port=0).start()
+    robot = SimRobot(SimConfig(port=server.address[1], iterations=3, seed=0))
+    pauses: list[float] = []
+
+    def wait(timeout: float) -> bool:   # the robot's pauses, recorded; stopped after six
+        pauses.append(timeout)
+        if len(pauses) == 6:
+            robot.stop.set()
+        return robot.stop.is_set()
+    robot.stop.wait = wait
+    try:
+        robot.run()
+    finally:
+        robot.close()
+        server.close()
+    assert pauses[:6] == [0.1, 0.2, 0.4, 0.8, 1.0, 1.0]
+    assert len(link.seqs) == 7 and set(link.seqs) == {0}   # the same frame, resent each time
