@@ -3,7 +3,10 @@
 Independent sensor groups give separate world models with one output each: every
 coloured target of the robot is a group (``<target>_distance``, ``<target>_angle``), so
 for the AIBO the world models are ball distance(t+1) and ball angle(t+1) from (ball
-distance, ball angle, angular speed)(t), and the same for the dock. Each internal sensor
+distance, ball angle, angular speed)(t), and the same for the dock. With
+``group_models = true`` a group is instead one world model with an output per sensor
+(the paper's other division: ``w_ball`` predicts ball distance and angle at once), for
+robots whose groups are not single values. Each internal sensor
 (``internal = true`` in the robot file, e.g. battery) gets an internal model from itself
 and the action. One satisfaction model maps the world models' outputs (at t+1) to the
 satisfaction at t+1. An experiment can override any of this with explicit model lists.
@@ -35,15 +38,21 @@ class ModelOverride(Config):
     id: str
     kind: ModelKind
     inputs: list[str]
-    target: str
+    target: str = ""            # the one sensor it predicts ...
+    outputs: list[str] = []     # ... or several (a group model); exactly one of the two
 
     def __post_init__(self) -> None:
         check_segment(self.id, "id")
+        if bool(self.target) == bool(self.outputs):
+            raise ValueError(f"models[{self.id!r}]: give either target or outputs")
+        if self.kind == "satisfaction" and len(self.outputs) > 1:
+            raise ValueError(f"models[{self.id!r}]: a satisfaction model has one output")
 
 
 class DivisionConfig(Config):
     action_inputs: list[str] = []          # [] = every actuator of the robot
     groups: list[list[str]] = []           # [] = one group per coloured target
+    group_models: bool = False             # one world model per group, one output per sensor
     targets: list[str] = []                # [] = every target of the robot; else only these
     internal: bool = True                  # internal models for internal sensors
     satisfaction_inputs: list[str] = []    # [] = every world-model output
@@ -61,12 +70,13 @@ class DivisionConfig(Config):
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """One model: its inputs at t, its target at t+1, and when a sample is valid."""
+    """One model: its inputs at t, the sensors it predicts at t+1 (its outputs; one, or a
+    group's), and when a sample is valid."""
 
     id: str
     kind: ModelKind
     inputs: tuple[str, ...]
-    target: str
+    outputs: tuple[str, ...]
     # Targets whose visibility gates the sample: (at t, at t+1).
     needs_visible_t: tuple[str, ...]
     needs_visible_t1: tuple[str, ...]
@@ -74,6 +84,17 @@ class ModelSpec:
     @property
     def n_inputs(self) -> int:
         return len(self.inputs)
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.outputs)
+
+    @property
+    def target(self) -> str:
+        """The one sensor a single-output model predicts."""
+        if len(self.outputs) != 1:
+            raise ValueError(f"model {self.id} predicts {len(self.outputs)} sensors, not one")
+        return self.outputs[0]
 
 
 @dataclass
@@ -123,7 +144,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     models: dict[str, ModelSpec] = {}
 
     def add(spec: ModelSpec) -> None:
-        for name in (*spec.inputs, spec.target):
+        for name in (*spec.inputs, *spec.outputs):
             if name not in known:
                 raise ValueError(f"models[{spec.id!r}]: unknown sensor {name!r}")
         models[spec.id] = spec
@@ -131,27 +152,34 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     if conf.models:
         for m in conf.models:
             vis_t = tuple(sorted({t for n in m.inputs if (t := _target_of(n, all_targets))}))
-            vis_t1 = tuple(sorted({t for n in [m.target] if (t := _target_of(n, all_targets))}))
+            outputs = tuple(m.outputs) if m.outputs else (m.target,)
+            vis_t1 = tuple(sorted({t for n in outputs if (t := _target_of(n, all_targets))}))
             if m.kind == "satisfaction":  # inputs are predictions of t+1
                 vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
-            add(ModelSpec(m.id, m.kind, tuple(m.inputs), m.target, vis_t, vis_t1))
+            add(ModelSpec(m.id, m.kind, tuple(m.inputs), outputs, vis_t, vis_t1))
         return Division(models, ranges, actions, dict(conf.max_change))
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
     world_outputs: list[str] = []
-    for group in groups:
-        group_targets = tuple(sorted({t for n in group if (t := _target_of(n, all_targets))}))
-        for sensor in group:
-            add(ModelSpec(f"w_{sensor}", "world", (*group, *actions), sensor, group_targets, group_targets))
-            world_outputs.append(sensor)
+    of_group = [tuple(sorted({t for n in group if (t := _target_of(n, all_targets))})) for group in groups]
+    for group, group_targets in zip(groups, of_group):
+        if conf.group_models:
+            # Named after its target when no other group shares that target.
+            alone = len(group_targets) == 1 and of_group.count(group_targets) == 1
+            name = group_targets[0] if alone else "_".join(group)
+            add(ModelSpec(f"w_{name}", "world", (*group, *actions), tuple(group), group_targets, group_targets))
+        else:
+            for sensor in group:
+                add(ModelSpec(f"w_{sensor}", "world", (*group, *actions), (sensor,), group_targets, group_targets))
+        world_outputs.extend(group)
     if conf.internal:
         for sensor in robot.internal_sensors():
-            add(ModelSpec(f"i_{sensor}", "internal", (sensor, *actions), sensor, (), ()))
+            add(ModelSpec(f"i_{sensor}", "internal", (sensor, *actions), (sensor,), (), ()))
     sat_inputs = tuple(conf.satisfaction_inputs or world_outputs)
     sat_targets = tuple(sorted({t for n in sat_inputs if (t := _target_of(n, all_targets))}))
     if not conf.satisfaction_gating:
         sat_targets = ()
-    add(ModelSpec("s_satisfaction", "satisfaction", sat_inputs, SATISFACTION, (), sat_targets))
+    add(ModelSpec("s_satisfaction", "satisfaction", sat_inputs, (SATISFACTION,), (), sat_targets))
     for name in conf.max_change:
         if name not in known:
             raise ValueError(f"max_change: unknown sensor {name!r}")

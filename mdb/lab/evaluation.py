@@ -102,7 +102,7 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
                       other_actions: dict[str, float], actuator: str = "angular_speed",
                       seed: int = 0) -> Controller:
     """The behaviour's own decision code on frozen models, exploration off."""
-    frozen = CurrentModels({m: s.n_inputs for m, s in division.models.items()})
+    frozen = CurrentModels.of(division)
     for model, genome in models.items():
         if genome is not None:
             frozen.slots[model].current = genome
@@ -131,7 +131,7 @@ class FreshData:
             rows = [s for p in self.pairs if (s := make_sample(self.division, spec, p)[0]) is not None]
             if rows:
                 x = np.stack([r[0] for r in rows])
-                y = np.array([[r[1]] for r in rows], np.float32)
+                y = np.stack([r[1] for r in rows]).astype(np.float32)
                 out[model] = mse(models[model], x, y)
         return out
 

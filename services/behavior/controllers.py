@@ -36,7 +36,7 @@ class ControllerEvolver:
         self.rng = np.random.default_rng(seed)
         self.state = None
         specs = division.models.values()
-        self.dynamics = [s for s in specs if s.kind in ("world", "internal") and s.target in inputs]
+        self.dynamics = [s for s in specs if s.kind in ("world", "internal") and set(s.outputs) <= set(inputs)]
         self.satisfaction = next(s for s in specs if s.kind == "satisfaction")
 
     def _rollout(self, population: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -51,8 +51,9 @@ class ControllerEvolver:
             nxt = z.copy()
             for spec in self.dynamics:
                 cols = [actions if n == self.actuator else z[:, self.inputs.index(n)] for n in spec.inputs]
-                nxt[:, self.inputs.index(spec.target)] = np.clip(
-                    forward(self.models.get(spec.id), np.stack(cols, 1).astype(np.float32))[:, 0], -1, 1)
+                y = np.clip(forward(self.models.get(spec.id), np.stack(cols, 1).astype(np.float32)), -1, 1)
+                for j, name in enumerate(spec.outputs):
+                    nxt[:, self.inputs.index(name)] = y[:, j]
             z = nxt
             x = np.stack([z[:, self.inputs.index(n)] for n in self.satisfaction.inputs], 1).astype(np.float32)
             total += forward(self.models.get(self.satisfaction.id), x)[:, 0]

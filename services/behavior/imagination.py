@@ -64,10 +64,11 @@ class Imagination:
             if genome is None or not all(p.visible.get(t, False) for t in spec.needs_visible_t):
                 continue
             try:
-                y = forward(genome, self._inputs(spec, now, actions, other_actions))[:, 0]
+                y = forward(genome, self._inputs(spec, now, actions, other_actions))
             except KeyError:
                 return None
-            predicted[spec.target] = self.division.denormalize(spec.target, np.clip(y, -1, 1))
+            for j, name in enumerate(spec.outputs):   # one sensor, or a group model's several
+                predicted[name] = self.division.denormalize(name, np.clip(y[:, j], -1, 1))
         s = self.satisfaction
         if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
             return None

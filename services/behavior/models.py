@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mdb.division import Division
 from mdb.genome import Genome, mse
 
 POOL = 4  # recent candidates kept per model, re-scored on every new snapshot
@@ -41,19 +42,29 @@ class Slot:
 
 
 class CurrentModels:
-    def __init__(self, n_inputs: dict[str, int], window: int = 0, contextual: frozenset[str] = frozenset()) -> None:
+    def __init__(self, n_inputs: dict[str, int], window: int = 0, contextual: frozenset[str] = frozenset(),
+                 n_outputs: dict[str, int] | None = None) -> None:
         """``window``: samples candidates are judged on (0 or at most the STM's size: the
-        newest snapshot alone). ``contextual``: models whose window holds one motivation."""
+        newest snapshot alone). ``contextual``: models whose window holds one motivation.
+        ``n_outputs``: per model, its outputs (default 1; a group model has several)."""
         self.n_inputs = n_inputs
+        self.n_outputs = {m: (n_outputs or {}).get(m, 1) for m in n_inputs}
         self.window, self.contextual = window, contextual
         self.slots = {m: Slot() for m in n_inputs}
+
+    @classmethod
+    def of(cls, division: Division, window: int = 0, contextual: frozenset[str] = frozenset()) -> "CurrentModels":
+        """One slot per model of ``division``, shaped as its networks must be."""
+        return cls({m: s.n_inputs for m, s in division.models.items()}, window, contextual,
+                   {m: s.n_outputs for m, s in division.models.items()})
 
     def check(self, model: str, genome: Genome) -> None:
         if model not in self.slots:
             raise ValueError(f"ModelBest: unknown model {model!r}")
-        if genome.n_inputs != self.n_inputs[model] or genome.n_outputs != 1:
+        n_in, n_out = self.n_inputs[model], self.n_outputs[model]
+        if genome.n_inputs != n_in or genome.n_outputs != n_out:
             raise ValueError(f"ModelBest: network {genome.layers} does not fit model {model} "
-                             f"({self.n_inputs[model]} inputs -> 1 output)")
+                             f"({n_in} inputs -> {n_out} output{'s' if n_out != 1 else ''})")
 
     def offer(self, model: str, genome: Genome) -> bool:
         """A candidate from an evolver; True when it became the current model."""

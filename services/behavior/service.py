@@ -79,8 +79,8 @@ class Behavior:
             raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
         lo, hi = robot.actuator_ranges()[conf.actuator]
         self.required = set(robot.perception_ranges())
-        self.models = CurrentModels({m: s.n_inputs for m, s in self.division.models.items()}, conf.model_window,
-                                    frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
+        self.models = CurrentModels.of(self.division, conf.model_window,
+                                       frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
@@ -133,9 +133,10 @@ class Behavior:
     def _fetch(self, model: str) -> None:
         selector = keys.stm(self.rt.robot, model)
         for snap in self.rt.query(selector, StmSnapshot, self.conf.query_timeout_s):
-            if snap.inputs.cols != self.division.models[model].n_inputs:
-                self.rt.reject(selector, f"StmSnapshot: {snap.inputs.cols} inputs, model {model} has "
-                                         f"{self.division.models[model].n_inputs}")
+            spec = self.division.models[model]
+            if (snap.inputs.cols, snap.targets.cols) != (spec.n_inputs, spec.n_outputs):
+                self.rt.reject(selector, f"StmSnapshot: {snap.inputs.cols} inputs -> {snap.targets.cols} targets, "
+                                         f"model {model} has {spec.n_inputs} -> {spec.n_outputs}")
                 continue
             if snap.version > self._known_version(model):
                 self.snapshots[model] = snap
@@ -163,13 +164,18 @@ class Behavior:
         if slot.current is None or not self.tracer.enabled:
             return
         idx = np.arange(len(slot.y), dtype=np.float32)
-        stm = np.column_stack([idx, slot.y[:, 0]])
-        pred = np.column_stack([idx, forward(slot.current, slot.x)[:, 0]])
+        outputs = self.division.models[model].outputs
+        predicted = forward(slot.current, slot.x)
+        # One plot per output: a group model's sensors each get theirs.
+        paths = {name: f"behavior/stm_vs_model/{model}" + (f"/{name}" if len(outputs) > 1 else "") for name in outputs}
+        strips = {name: (np.column_stack([idx, slot.y[:, j]]), np.column_stack([idx, predicted[:, j]]))
+                  for j, name in enumerate(outputs)}
 
         def log(rec: rr.RecordingStream) -> None:
             rec.set_time("stm_version", sequence=version)
-            rec.log(f"behavior/stm_vs_model/{model}", rr.LineStrips2D(
-                [stm, pred], colors=[(200, 200, 200), (40, 40, 40)], labels=["STM", "model"]))
+            for name, (stm, pred) in strips.items():
+                rec.log(paths[name], rr.LineStrips2D(
+                    [stm, pred], colors=[(200, 200, 200), (40, 40, 40)], labels=["STM", "model"]))
 
         self.tracer.submit(log)
 

@@ -127,16 +127,17 @@ class Evolver:
         if snap.model != self.conf.model:
             self.rt.reject(where, f"StmSnapshot: model {snap.model!r}, expected {self.conf.model!r}")
             return
-        if snap.targets.cols != 1 or snap.inputs.cols < 1:
+        if snap.targets.cols < 1 or snap.inputs.cols < 1:
             self.rt.reject(where, f"StmSnapshot: {snap.inputs.cols} inputs -> {snap.targets.cols} targets; "
-                                  "an island models one output")
+                                  "a model needs at least one of each")
             return
         if self.island is None:
-            self.island = Island(self.island_config, snap.inputs.cols, 1, self.conf.device)
+            # One output per target column: a group model's networks predict its sensors together.
+            self.island = Island(self.island_config, snap.inputs.cols, snap.targets.cols, self.conf.device)
             self._restore()
-        elif snap.inputs.cols != self.island.layers[0]:
-            self.rt.reject(where, f"StmSnapshot: {snap.inputs.cols} input columns, the island's networks "
-                                  f"take {self.island.layers[0]}")
+        elif (snap.inputs.cols, snap.targets.cols) != (self.island.layers[0], self.island.layers[-1]):
+            self.rt.reject(where, f"StmSnapshot: {snap.inputs.cols} inputs -> {snap.targets.cols} targets, the "
+                                  f"island's networks are {self.island.layers[0]} -> {self.island.layers[-1]}")
             return
         if snap.inputs.rows == 0:
             return

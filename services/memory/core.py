@@ -74,8 +74,8 @@ class Ingest:
     completed: list[int]
 
 
-def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndarray, float] | None, str]:
-    """A model's sample (normalized inputs, target) from one pair, or (None, why not):
+def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+    """A model's sample (normalized inputs, targets: one per output) from one pair, or (None, why not):
     ``invalid`` when a target it needs was not seen, ``implausible`` when a sensor the world
     model reads or predicts changed more than one iteration can change it (``max_change``:
     the teacher moved the ball). The whole transition is then not the action's doing: a
@@ -88,15 +88,15 @@ def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndar
     source_x = pair.after.sensors if spec.kind == "satisfaction" else pair.before.sensors
     xs = [d.normalize(n, pair.action.actuators[n] if n in d.actions else source_x[n]) for n in spec.inputs]
     if spec.kind == "satisfaction":
-        y = d.normalize(spec.target, pair.satisfaction.value)
+        y = [d.normalize(spec.target, pair.satisfaction.value)]
     else:
-        for name in (spec.target, *spec.inputs):
+        for name in (*spec.outputs, *spec.inputs):
             limit = d.max_change.get(name)
             before, after = pair.before.sensors.get(name), pair.after.sensors.get(name)
             if limit is not None and before is not None and after is not None and abs(after - before) > limit:
                 return None, "implausible"
-        y = d.normalize(spec.target, pair.after.sensors[spec.target])
-    return (np.array(xs, np.float32), y), ""
+        y = [d.normalize(name, pair.after.sensors[name]) for name in spec.outputs]
+    return (np.array(xs, np.float32), np.array(y, np.float32)), ""
 
 
 @dataclass
@@ -119,7 +119,7 @@ class Memory:
 
     def __post_init__(self) -> None:
         self.division = divide(self.robot, self.config.division)
-        self.stms = {m: Stm(self.config.stm_models.get(m, self.config.stm), spec.n_inputs)
+        self.stms = {m: Stm(self.config.stm_models.get(m, self.config.stm), spec.n_inputs, spec.n_outputs)
                      for m, spec in self.division.models.items()}
         unknown = sorted(set(self.config.stm_models) - set(self.stms))
         if unknown:
@@ -222,7 +222,7 @@ class Memory:
         if max_samples is not None:
             x, y = x[-max_samples:], y[-max_samples:]
         return StmSnapshot(model=model, version=snap.version, inputs=Matrix.of(x), targets=Matrix.of(y),
-                           input_names=list(spec.inputs), target_names=[f"{spec.target}(t+1)"],
+                           input_names=list(spec.inputs), target_names=[f"{o}(t+1)" for o in spec.outputs],
                            motivation=self.stms[model].context)
 
     def _spec(self, model: str) -> ModelSpec:
@@ -235,9 +235,9 @@ class Memory:
 
     def check_genome(self, model: str, genome: Genome, what: str) -> None:
         spec = self._spec(model)
-        if genome.n_inputs != spec.n_inputs or genome.n_outputs != 1:
+        if genome.n_inputs != spec.n_inputs or genome.n_outputs != spec.n_outputs:
             raise MemoryInputError(f"{what}: network {genome.layers} does not fit model {model} "
-                               f"({spec.n_inputs} inputs -> 1 output)")
+                               f"({spec.n_inputs} inputs -> {spec.n_outputs} output{'s' if spec.n_outputs != 1 else ''})")
 
     def on_model_best(self, best: ModelBest) -> bool:
         """Use an island's best for saliency's complexity, and store it if it earned it."""

@@ -74,7 +74,7 @@ class MemoryService:
         rt.every(1.0, self._tick)
         rt.every(conf.stm_flush_s, self.memory.flush)
         rt.set_status(models=sorted(self.memory.models), ltm=self.ltm.path)
-        rt.log.info("models: %s", ", ".join(f"{m.id}({', '.join(m.inputs)} -> {m.target})"
+        rt.log.info("models: %s", ", ".join(f"{m.id}({', '.join(m.inputs)} -> {', '.join(m.outputs)})"
                                             for m in self.memory.models.values()))
 
     def _part(self, add):

@@ -60,16 +60,16 @@ Predictor = Callable[[np.ndarray], np.ndarray]
 class Snapshot:
     version: int
     inputs: np.ndarray   # (n, n_inputs) float32
-    targets: np.ndarray  # (n, 1) float32
+    targets: np.ndarray  # (n, n_outputs) float32
 
 
 class Stm:
-    def __init__(self, config: StmConfig, n_inputs: int) -> None:
+    def __init__(self, config: StmConfig, n_inputs: int, n_outputs: int = 1) -> None:
         self.config = config
-        self.n_inputs = n_inputs
+        self.n_inputs, self.n_outputs = n_inputs, n_outputs
         cap = config.capacity
         self._x = np.zeros((cap, n_inputs), np.float32)
-        self._y = np.zeros((cap, 1), np.float32)
+        self._y = np.zeros((cap, n_outputs), np.float32)
         self._time = np.zeros(cap, np.int64)
         self._relevance = np.zeros(cap, np.float32)
         # Pairwise distances between stored samples, kept up to date one row at a time, so
@@ -81,12 +81,16 @@ class Stm:
         self.predictor: Predictor | None = None
         self.context = ""       # the motivation the newest stored sample was taken under
 
-    def add(self, x: np.ndarray, y: float, t: int, relevance: float = 1.0, context: str = "") -> bool:
-        """Offer a sample seen at iteration ``t``; return whether it was stored."""
+    def add(self, x: np.ndarray, y: float | np.ndarray, t: int, relevance: float = 1.0, context: str = "") -> bool:
+        """Offer a sample seen at iteration ``t`` (``y``: one target per output); return
+        whether it was stored."""
         x = np.asarray(x, np.float32).reshape(-1)
+        y = np.asarray(y, np.float32).reshape(-1)
         if x.shape[0] != self.n_inputs:
             raise ValueError(f"inputs: {x.shape[0]} values, this STM holds {self.n_inputs}")
-        if not (np.isfinite(x).all() and np.isfinite(y)):
+        if y.shape[0] != self.n_outputs:
+            raise ValueError(f"targets: {y.shape[0]} values, this STM holds {self.n_outputs}")
+        if not (np.isfinite(x).all() and np.isfinite(y).all()):
             raise ValueError("sample: contains NaN or infinity")
         if self.size < self.config.capacity:
             slot = self.size
@@ -97,10 +101,10 @@ class Stm:
         elif self.config.strategy == "coverage":
             slot = int(np.argmin(((self._x - x) ** 2).sum(1)))
         else:
-            slot = self._least_salient(x, float(y), t, float(relevance))
+            slot = self._least_salient(x, y, t, float(relevance))
             if slot is None:
                 return False
-        self._x[slot], self._y[slot, 0] = x, y
+        self._x[slot], self._y[slot] = x, y
         self._time[slot], self._relevance[slot] = t, np.clip(relevance, 0.0, 1.0)
         if self._dist is not None:
             self._update_distances(slot)
@@ -111,14 +115,14 @@ class Stm:
     def _joint(self, n: int) -> np.ndarray:
         return np.concatenate([self._x[:n], self._y[:n]], axis=1).astype(np.float64)
 
-    def _distances_to(self, x: np.ndarray, y: float, n: int) -> np.ndarray:
+    def _distances_to(self, x: np.ndarray, y: np.ndarray, n: int) -> np.ndarray:
         joint = self._joint(n)
-        point = np.concatenate([x, [y]]).astype(np.float64)
+        point = np.concatenate([x, y]).astype(np.float64)
         return np.sqrt(((joint - point) ** 2).sum(1))
 
     def _update_distances(self, slot: int) -> None:
         n = self.size
-        row = self._distances_to(self._x[slot], float(self._y[slot, 0]), n)
+        row = self._distances_to(self._x[slot], self._y[slot], n)
         row[slot] = 0.0
         self._dist[slot, :n] = row
         self._dist[:n, slot] = row
@@ -130,16 +134,17 @@ class Stm:
         distance = mean_d / mean_d.max() if mean_d.max() > 0 else np.zeros_like(mean_d)
         complexity = np.zeros(len(mean_d))
         if self.predictor is not None and c.w_complexity:
-            err = np.abs(np.asarray(self.predictor(x), np.float64).reshape(-1) - y.reshape(-1))
+            pred = np.asarray(self.predictor(x), np.float64).reshape(len(x), -1)
+            err = np.abs(pred - y.reshape(len(x), -1)).mean(1)
             err = np.where(np.isfinite(err), err, 0.0)
             complexity = err / err.max() if err.max() > 0 else complexity
         age = np.minimum(1.0, (now - times) / c.capacity)
         return c.w_distance * distance + c.w_complexity * complexity + c.w_relevance * relevance - c.w_age * age
 
-    def _least_salient(self, x: np.ndarray, y: float, t: int, relevance: float) -> int | None:
+    def _least_salient(self, x: np.ndarray, y: np.ndarray, t: int, relevance: float) -> int | None:
         n = self.size
         xs = np.concatenate([self._x[:n], x[None, :]])
-        ys = np.concatenate([self._y[:n], [[y]]]).astype(np.float32)
+        ys = np.concatenate([self._y[:n], y[None, :]]).astype(np.float32)
         times = np.concatenate([self._time[:n], [t]])
         rel = np.concatenate([self._relevance[:n], [relevance]])
         to_candidate = self._distances_to(x, y, n)
@@ -172,7 +177,7 @@ class Stm:
         n = min(int(state["size"]), self.config.capacity)
         x = np.frombuffer(state["x"], np.float32).reshape(-1, self.n_inputs)[:n]
         self._x[:n] = x
-        self._y[:n, 0] = np.frombuffer(state["y"], np.float32)[:n]
+        self._y[:n] = np.frombuffer(state["y"], np.float32).reshape(-1, self.n_outputs)[:n]
         self._time[:n] = np.frombuffer(state["time"], np.int64)[:n]
         self._relevance[:n] = np.frombuffer(state["relevance"], np.float32)[:n]
         self.size, self.version = n, int(state["version"])
