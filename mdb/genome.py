@@ -118,12 +118,20 @@ def forward(genome: Genome, x: np.ndarray) -> np.ndarray:
     return h[0] if single else h
 
 
-def mse(genome: Genome, inputs: np.ndarray, targets: np.ndarray) -> float:
-    """Mean squared error of ``genome`` on a data set; ``inf`` for no data or non-finite outputs."""
+def mse(genome: Genome, inputs: np.ndarray, targets: np.ndarray, huber_delta: float = 0.0) -> float:
+    """Mean squared error of ``genome`` on a data set; ``inf`` for no data or non-finite
+    outputs. With ``huber_delta`` > 0, the mean Huber loss the evolvers then minimize: the
+    squared error up to ``huber_delta``, linear beyond (``delta * (2|e| - delta)``), so a
+    few samples of another regime (the robot pushing the ball) weigh by their error, not
+    its square."""
     if len(inputs) == 0:
         return float("inf")
     with np.errstate(all="ignore"):
         err = forward(genome, inputs) - targets
-        value = float(np.mean(err * err))
+        if huber_delta > 0:
+            a = np.abs(err)
+            value = float(np.mean(np.where(a > huber_delta, huber_delta * (2 * a - huber_delta), err * err)))
+        else:
+            value = float(np.mean(err * err))
     return value if np.isfinite(value) else float("inf")
 

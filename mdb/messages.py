@@ -228,9 +228,14 @@ class StmSnapshot(Message):
     # Optional per-sample weights for the fitness (e.g. saliency); one column.
     weights: Matrix | None = None
     motivation: str = ""
+    # The fitness to fit these samples with: 0 the MSE, > 0 the Huber loss with this delta
+    # (normalized units); the evolvers minimize it and the behaviour judges models by it.
+    huber_delta: float = 0.0
 
     def __post_init__(self) -> None:
         _non_negative("version", self.version)
+        if not (math.isfinite(self.huber_delta) and self.huber_delta >= 0):
+            raise ValueError(f"huber_delta: must be a finite number >= 0, got {self.huber_delta}")
         if self.inputs.rows != self.targets.rows:
             raise ValueError(
                 f"targets: {self.targets.rows} rows but inputs has {self.inputs.rows}")

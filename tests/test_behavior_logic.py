@@ -149,3 +149,17 @@ def test_evolved_controller_turns_toward_the_ball_and_exports_to_raw_units():
     x_n = np.array([DIVISION.normalize("ball_distance", 1.2), DIVISION.normalize("ball_angle", 0.1)])
     assert forward(raw, x_raw)[0] == pytest.approx(forward(genome, x_n)[0] * 0.25, abs=1e-5)
     assert evo.score(genome, starts) == pytest.approx(fitness, abs=0.05)
+
+
+def test_with_a_huber_snapshot_a_model_that_ignores_one_outlier_beats_one_that_bends_to_it():
+    x = np.linspace(-1, 1, 20, dtype=np.float32)[:, None]
+    y = 0.5 * x
+    y[-1] = -0.5                                      # one sample of another regime
+    straight = linear([0.5], 0.0)                     # the line: one big error
+    bent = linear([0.3], -0.05)                       # a compromise: many smaller errors
+    for delta, winner in ((0.0, bent), (0.05, straight)):
+        m = CurrentModels({"w": 1})
+        m.offer("w", straight)
+        m.offer("w", bent)
+        m.new_snapshot("w", 1, x, y, huber_delta=delta)
+        assert m.get("w") is winner

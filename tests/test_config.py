@@ -140,3 +140,17 @@ def test_the_division_is_one_table_shared_by_the_memory_and_the_behaviour(tmp_pa
     twice.write_text('[division]\ntargets = ["ball"]\n[memory]\n[memory.division]\ntargets = ["dock"]\n')
     with pytest.raises(cfg.ConfigError, match=r"'memory.division': the file's \[division\] table is shared"):
         svc.parse(svc.load_spec("memory"), ["--config", str(twice)], env={})
+
+
+def test_the_memorys_stm_strategy_and_huber_delta_are_checked(tmp_path):
+    from services.memory.core import MemoryConfig
+
+    path = _write(tmp_path, '[memory]\n[memory.stm]\nstrategy = "lru"\n')
+    with pytest.raises(cfg.ConfigError, match="key 'stm.strategy': expected one of 'fifo', 'saliency', 'coverage'"):
+        cfg.load(path, MemoryConfig, "memory")
+    path = _write(tmp_path, '[memory]\n[memory.stm]\nhuber_delta = -0.5\n')
+    with pytest.raises(cfg.ConfigError, match="key 'stm.huber_delta': expected a value in"):
+        cfg.load(path, MemoryConfig, "memory")
+    conf = cfg.load(_write(tmp_path, '[memory]\n[memory.stm]\nstrategy = "coverage"\nhuber_delta = 0.05\n'),
+                    MemoryConfig, "memory")
+    assert (conf.stm.strategy, conf.stm.huber_delta) == ("coverage", 0.05)

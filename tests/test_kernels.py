@@ -19,18 +19,20 @@ def test_rational_tanh_is_within_float32_noise_of_numpy():
     assert err.max() < 5e-7
 
 
-@pytest.mark.parametrize("layers, act, out, weighted", [
-    ([3, 8, 1], "tanh", "linear", False), ([3, 8, 1], "tanh", "linear", True),
-    ([2, 5, 4, 2], "sigmoid", "tanh", True), ([4, 1], "relu", "linear", False), ([3, 16, 3], "relu", "sigmoid", False),
+@pytest.mark.parametrize("layers, act, out, weighted, delta", [
+    ([3, 8, 1], "tanh", "linear", False, 0.0), ([3, 8, 1], "tanh", "linear", True, 0.0),
+    ([2, 5, 4, 2], "sigmoid", "tanh", True, 0.0), ([4, 1], "relu", "linear", False, 0.0),
+    ([3, 16, 3], "relu", "sigmoid", False, 0.0), ([3, 8, 1], "tanh", "linear", False, 0.05),
+    ([2, 5, 4, 2], "sigmoid", "tanh", True, 0.2),
 ])
-def test_compiled_mse_matches_the_torch_evaluation(layers, act, out, weighted):
+def test_compiled_mse_matches_the_torch_evaluation(layers, act, out, weighted, delta):
     rng = np.random.default_rng(1)
     pop = rng.normal(0, 1, (13, n_weights(layers))).astype(np.float32)
     x = rng.uniform(-1, 1, (37, layers[0])).astype(np.float32)
     y = rng.uniform(-1, 1, (37, layers[-1])).astype(np.float32)
     w = rng.uniform(0, 1, 37) if weighted else None
     net = BatchedMLP(layers, act, out)
-    net.set_data(x, y, w)
+    net.set_data(x, y, w, huber_delta=delta)
     compiled = net.fitness(pop)
     reference = net.fitness(torch.from_numpy(pop))  # a tensor takes the torch path
     np.testing.assert_allclose(compiled, reference, rtol=2e-5)

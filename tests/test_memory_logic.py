@@ -257,3 +257,12 @@ def test_initial_relevance_marks_samples_after_a_change_of_motivation_and_near_a
     by_time = dict(zip(stm.times().tolist(), stm._relevance[:stm.size].tolist()))
     # the pair ending at seq 2 (satisfied), and those ending within 2 of the change at 4
     assert by_time == {0: 0.25, 1: 1.0, 2: 0.25, 3: 1.0, 4: 1.0, 5: 1.0, 6: 0.25}
+
+
+def test_a_snapshot_carries_the_loss_its_stm_asks_for(tmp_path):
+    from services.memory.stm import StmConfig
+
+    m = _memory(tmp_path, stm=StmConfig(capacity=10, huber_delta=0.05))
+    assert m.snapshot("w_ball_angle").huber_delta == 0.05
+    (tmp_path / "plain").mkdir()
+    assert _memory(tmp_path / "plain").snapshot("w_ball_angle").huber_delta == 0.0

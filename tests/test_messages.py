@@ -102,6 +102,17 @@ def test_snapshot_rows_must_agree():
         decode(StmSnapshot, payload)
 
 
+@pytest.mark.parametrize("delta", [float("nan"), -0.1, float("inf")])
+def test_a_snapshot_asks_for_a_finite_non_negative_huber_delta(delta):
+    payload = msgpack.packb({
+        "model": "m", "version": 1, "huber_delta": delta,
+        "inputs": {"rows": 1, "cols": 1, "data": np.zeros(1, "<f4").tobytes()},
+        "targets": {"rows": 1, "cols": 1, "data": np.zeros(1, "<f4").tobytes()},
+    })
+    with pytest.raises(MessageError, match="huber_delta: must be a finite number >= 0"):
+        decode(StmSnapshot, payload)
+
+
 def test_genome_in_message_is_validated():
     payload = msgpack.packb({"model": "m", "worker": "w", "fitness": 0.1, "stm_version": 1,
                              "generation": 1,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mdb.genome import Genome, forward, n_weights
+from mdb.genome import Genome, forward, mse, n_weights
 from mdb.evolution.population import BatchedMLP
 
 
@@ -50,3 +50,21 @@ def test_shapes_are_checked():
 
 def test_empty_stm_gives_worst_fitness():
     assert (BatchedMLP([3, 1]).fitness(np.zeros((2, 4), np.float32)) == np.inf).all()
+
+
+def test_the_huber_fitness_weighs_an_outlier_by_its_error_not_its_square():
+    net = BatchedMLP([1, 1], "tanh", "linear")
+    x = np.array([[0.0], [0.5], [1.0]], np.float32)
+    y = np.array([[0.0], [0.0], [1.0]], np.float32)      # one sample far off the line y = 0
+    pop = np.array([[0.0, 0.0], [1.0, 0.0]], np.float32)  # y = 0 (errors 0, 0, 1); y = x (0, 0.5, 0)
+    net.set_data(x, y)
+    plain = net.fitness(pop)
+    assert plain[0] == pytest.approx(1 / 3) and plain[1] == pytest.approx(0.25 / 3)
+    net.set_data(x, y, huber_delta=0.1)
+    robust = net.fitness(pop)
+    assert robust[0] == pytest.approx(0.1 * (2 * 1 - 0.1) / 3) and robust[1] == pytest.approx(0.1 * (1 - 0.1) / 3)
+    for i in range(2):      # the core's loss, which the behaviour judges models by, is the same
+        g = Genome.from_vector([1, 1], pop[i], "tanh", "linear")
+        assert mse(g, x, y, huber_delta=0.1) == pytest.approx(robust[i], rel=1e-6)
+    with pytest.raises(ValueError, match="huber_delta: must be a finite number >= 0"):
+        net.set_data(x, y, huber_delta=float("nan"))

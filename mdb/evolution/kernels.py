@@ -69,11 +69,23 @@ def _activate(row, code):
             row[k] = max(row[k], np.float32(0.0))
 
 
+@njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})
+def _loss(diff, delta):
+    """Squared error, or with ``delta > 0`` Huber's: squared up to ``delta``, then linear
+    (scaled by 2 so that it equals the squared error where that is below ``delta``)."""
+    if delta > 0:
+        a = abs(diff)
+        if a > delta:
+            return delta * (np.float32(2.0) * a - delta)
+    return diff * diff
+
+
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-def mlp_mse(pop, xt, yt, weights, layers, hidden_act, output_act):
+def mlp_mse(pop, xt, yt, weights, layers, hidden_act, output_act, delta):
     """MSE of every genome of ``pop`` (P, D) on inputs ``xt`` (n_in, N) and targets ``yt``
     (n_out, N), weighted by ``weights`` (N,) summing to 1, or the plain mean when it is
-    empty. Outputs are averaged first when there are several. A genome whose error is not
+    empty; with ``delta > 0`` (float32) the mean Huber loss instead (see ``_loss``).
+    Outputs are averaged first when there are several. A genome whose error is not
     finite gets ``inf``.
 
     Activations are laid out unit-major, ``(units, N)``, so that every inner loop runs
@@ -115,12 +127,10 @@ def mlp_mse(pop, xt, yt, weights, layers, hidden_act, output_act):
             pos += n_in * units + units
             src = dst
         for k in range(n):
-            diff = dst[0, k] - yt[0, k]
-            sq[k] = diff * diff
+            sq[k] = _loss(dst[0, k] - yt[0, k], delta)
         for j in range(1, n_out):
             for k in range(n):
-                diff = dst[j, k] - yt[j, k]
-                sq[k] += diff * diff
+                sq[k] += _loss(dst[j, k] - yt[j, k], delta)
         if weighted:
             for k in range(n):
                 sq[k] *= weights[k]
@@ -303,7 +313,7 @@ def warm() -> None:
     fitness = np.zeros(4, np.float64)
     u = np.zeros((4, 3 + 10), np.float32)
     mlp_mse(x, np.zeros((1, 2), np.float32), np.zeros((1, 2), np.float32), np.zeros(0, np.float32),
-            np.array([1, 1], np.int64), TANH, LINEAR)
+            np.array([1, 1], np.int64), TANH, LINEAR, np.float32(0.0))
     de_trials(x, u, 0.5, 0.9, 5.0)
     _, f, cr = jade_trials(x, fitness, np.zeros((0, 3), np.float32), u, 0.5, 0.5, 0.1, 5.0)
     jade_tell(x, fitness, x, fitness, np.zeros((0, 3), np.float32), np.zeros(8, np.float32), f, cr, 0.5, 0.5, 0.1)

@@ -48,13 +48,19 @@ class BatchedMLP:
         self._index_t = [(torch.as_tensor(w, device=self.device), torch.as_tensor(bi, device=self.device), a, b)
                          for w, bi, a, b in self._index]
         self._x = self._xt = self._yt = self._w = None
+        self.huber_delta = 0.0
         self._codes = np.array(self.layers, np.int64), ACTIVATIONS.index(activation), ACTIVATIONS.index(output_activation)
         self._np_data: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._buffers: dict[int, list] = {}
         self._tensors: dict[int, list] = {}
 
-    def set_data(self, inputs: np.ndarray, targets: np.ndarray, weights: np.ndarray | None = None) -> None:
-        """The STM snapshot every evaluation uses until the next call."""
+    def set_data(self, inputs: np.ndarray, targets: np.ndarray, weights: np.ndarray | None = None,
+                 huber_delta: float = 0.0) -> None:
+        """The STM snapshot every evaluation uses until the next call; with ``huber_delta``
+        > 0 the fitness is the mean Huber loss (:func:`mdb.genome.loss`), not the MSE."""
+        if not (np.isfinite(huber_delta) and huber_delta >= 0):
+            raise ValueError(f"huber_delta: must be a finite number >= 0, got {huber_delta}")
+        self.huber_delta = float(huber_delta)
         if inputs.ndim != 2 or inputs.shape[1] != self.layers[0]:
             raise ValueError(f"inputs: shape {inputs.shape}, the network takes {self.layers[0]} inputs")
         if targets.shape != (inputs.shape[0], self.layers[-1]):
@@ -154,8 +160,14 @@ class BatchedMLP:
             if p.ndim != 2 or p.shape[1] != self.n_weights:
                 raise ValueError(f"population: shape {p.shape}, expected (P, {self.n_weights})")
             layers, hidden, output = self._codes
-            return kernels.mlp_mse(np.ascontiguousarray(p), *self._np_data, layers, hidden, output)
-        err = self._hidden_out(population).sub_(self._yt).square_()  # (P, n_out, N)
+            return kernels.mlp_mse(np.ascontiguousarray(p), *self._np_data, layers, hidden, output,
+                                   np.float32(self.huber_delta))
+        err = self._hidden_out(population).sub_(self._yt)  # (P, n_out, N)
+        if self.huber_delta > 0:
+            a, d = err.abs(), self.huber_delta
+            err = torch.where(a > d, d * (2 * a - d), err * err)
+        else:
+            err = err.square_()
         sq = err.mean(dim=1) if err.shape[1] > 1 else err.squeeze(1)             # (P, N)
         mse = (sq @ self._w) if self._w is not None else sq.mean(dim=1)
         mse = torch.nan_to_num_(mse, nan=float("inf"), posinf=float("inf"), neginf=float("inf"))

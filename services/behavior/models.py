@@ -35,6 +35,7 @@ class Slot:
     x: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))   # the newest snapshot
     y: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.float32))
     motivation: str = ""              # of the newest snapshot
+    huber_delta: float = 0.0          # the loss the newest snapshot asks models to be fitted with
     judge_x: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))   # window of samples
     judge_y: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.float32))
     pool: list[Genome] = field(default_factory=list)
@@ -76,21 +77,23 @@ class CurrentModels:
                 slot.current = genome
                 return True
             return False
-        score = mse(genome, slot.judge_x, slot.judge_y)
+        score = mse(genome, slot.judge_x, slot.judge_y, slot.huber_delta)
         if score < slot.score:
             slot.current, slot.score = genome, score
             slot.swaps += 1
             return True
         return False
 
-    def new_snapshot(self, model: str, version: int, x: np.ndarray, y: np.ndarray, motivation: str = "") -> None:
+    def new_snapshot(self, model: str, version: int, x: np.ndarray, y: np.ndarray, motivation: str = "",
+                     huber_delta: float = 0.0) -> None:
         slot = self.slots[model]
         self._judge_on(slot, model, x, y, motivation)
         slot.version, slot.x, slot.y, slot.motivation = version, x, y, motivation
+        slot.huber_delta = huber_delta
         candidates = [g for g in [slot.current, *slot.pool] if g is not None]
         if not candidates:
             return
-        scores = [mse(g, slot.judge_x, slot.judge_y) for g in candidates]
+        scores = [mse(g, slot.judge_x, slot.judge_y, slot.huber_delta) for g in candidates]
         best = int(np.argmin(scores))
         if candidates[best] is not slot.current:
             slot.swaps += 1

@@ -149,7 +149,7 @@ class Behavior:
             snap = self.snapshots.pop(model, None)
             if snap is not None:
                 self.models.new_snapshot(model, snap.version, snap.inputs.array(), snap.targets.array(),
-                                         snap.motivation)
+                                         snap.motivation, snap.huber_delta)
                 self._trace_fig3(model, snap.version)
             for worker in sorted(self.pending_bests[model]):
                 if self.models.offer(model, self.pending_bests[model][worker].genome):

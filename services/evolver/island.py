@@ -63,8 +63,8 @@ class Island:
     # --- data --------------------------------------------------------------------------
 
     def set_stm(self, version: int, inputs: np.ndarray, targets: np.ndarray,
-                weights: np.ndarray | None = None) -> None:
-        self.net.set_data(inputs, targets, weights)
+                weights: np.ndarray | None = None, huber_delta: float = 0.0) -> None:
+        self.net.set_data(inputs, targets, weights, huber_delta)
         self.stm_version = version
         if self.state is None:
             c = self.config

@@ -145,7 +145,7 @@ class Evolver:
             return
         resumed = snap.version == self.island.stm_version  # a checkpoint of this very version
         weights = snap.weights.array() if snap.weights is not None else None
-        self.island.set_stm(snap.version, snap.inputs.array(), snap.targets.array(), weights)
+        self.island.set_stm(snap.version, snap.inputs.array(), snap.targets.array(), weights, snap.huber_delta)
         self.rt.count("stm_versions")
         changed_context = self.context is not None and snap.motivation != self.context
         self.context = snap.motivation

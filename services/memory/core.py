@@ -223,6 +223,7 @@ class Memory:
             x, y = x[-max_samples:], y[-max_samples:]
         return StmSnapshot(model=model, version=snap.version, inputs=Matrix.of(x), targets=Matrix.of(y),
                            input_names=list(spec.inputs), target_names=[f"{o}(t+1)" for o in spec.outputs],
+                           huber_delta=self.stms[model].config.huber_delta,
                            motivation=self.stms[model].context)
 
     def _spec(self, model: str) -> ModelSpec:

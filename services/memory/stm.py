@@ -47,9 +47,13 @@ class StmConfig(Config):
     w_complexity: float = 1.0
     w_relevance: float = 0.5
     w_age: float = 0.5
+    # How the evolvers fit these samples (sent with every snapshot): 0 the MSE, > 0 the
+    # Huber loss with this delta in normalized units.
+    huber_delta: float = 0.0
 
     def __post_init__(self) -> None:
         check_range("capacity", self.capacity, 1, 100_000)
+        check_range("huber_delta", self.huber_delta, 0.0, 2.0)
         check_choice("strategy", self.strategy, STRATEGIES)
 
 
