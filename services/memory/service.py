@@ -180,7 +180,7 @@ PORTS = (
     Port("subscribes", keys.ltm_store, "LtmEntry", note="a model handed to the LTM to keep (no shipped service does)"),
     Port("publishes", keys.stm_version, "StmVersion", note="new STM content"),
     Port("publishes", keys.stm_ingested, "StmIngested", note="the STM versions that include an iteration"),
-    Port("answers", keys.stm, "StmSnapshot", parameters="max=N", note="version, inputs, targets, motivation"),
+    Port("answers", keys.stm, "StmSnapshot", parameters="max=N", note="version, inputs, targets (a column per output), motivation, huber_delta"),
     Port("answers", keys.ltm, "LtmReply", parameters="k=K;motivation=M",
          note="the best K stored models: those stored under motivation M first, each group by its error on the current STM"),
 )
