@@ -169,7 +169,7 @@ def test_the_link_sends_a_timely_command_from_the_bus_thread_before_publishing_i
     actuators, source = link.iteration(f.seq, f.time, f.image, f.sensors, send=send)
     putter.join(5)
     assert (source, actuators["angular_speed"]) == ("command", 0.1)
-    assert events == [("sent", "command", 0.1, putter), ("published", "command")]
+    assert events == [("sent", "command", 0.1, putter), ("published", "command")]   # published after, by the waiter
 
     # No command in time: the connection thread falls back and sends it itself.
     events.clear()

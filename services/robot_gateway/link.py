@@ -120,17 +120,23 @@ class RobotLink:
         answered: list[tuple[dict[str, float], str]] = []
 
         def answer(command: Command) -> None:
-            answered.append(self._answer(seq, command, send))
+            # On the bus's callback thread: decide and send, nothing that publishes (a
+            # blocking put inside a Zenoh callback can stall the session); the waiting
+            # thread publishes and traces once it wakes.
+            answered.append(self._decide_and_send(seq, command, send))
 
         # Driven by a shipped controller, take a command only if one is already here.
         command = self.mailbox.take(seq, 0.0 if driven else self.timeout_s, abort=self._abort, on_wait=on_wait,
                                     answer=answer if send is not None else None)
-        if command is ANSWERED:
-            return answered[0]
-        return self._answer(seq, command, send)
+        if command is not ANSWERED:
+            answered.append(self._decide_and_send(seq, command, send))
+        actuators, source = answered[0]
+        self._publish(seq, actuators, source)
+        return actuators, source
 
-    def _answer(self, seq: int, command: Command | None, send: Send | None) -> tuple[dict[str, float], str]:
-        perception, rgb, readings = self._sensed
+    def _decide_and_send(self, seq: int, command: Command | None,
+                         send: Send | None) -> tuple[dict[str, float], str]:
+        perception = self._sensed[0]
         with self._lock:
             actuators, source = self.executor.decide(perception, command)
             s = self.stats
@@ -142,11 +148,14 @@ class RobotLink:
                 s.fallbacks[source] = s.fallbacks.get(source, 0) + 1
         if send is not None:
             send(actuators, source)   # the robot first: publishing and tracing are off its path
+        return actuators, source
+
+    def _publish(self, seq: int, actuators: dict[str, float], source: str) -> None:
+        perception, rgb, readings = self._sensed
         action = Action(seq=seq, stamp=perception.stamp, actuators=actuators, source=source)
         self._publish_action(action)
         if self._trace is not None:
             self._trace(self.robot, rgb, readings, perception, action)
-        return actuators, source
 
     def iteration(self, seq: int, stamp: float, image: bytes, sensors: dict[str, float],
                   send: Send | None = None) -> tuple[dict[str, float], str]:

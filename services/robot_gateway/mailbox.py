@@ -3,7 +3,8 @@ or lets the callback answer the robot itself.
 
 A connection thread that waits for ``seq`` may leave an ``answer`` function: a command
 for ``seq`` that comes while it waits is then answered on the bus's callback thread at
-once (decide, send the action frame), and the waiting thread only learns that it was.
+once (decide, send the action frame; nothing that publishes on the bus), and the waiting
+thread learns that it was and does the rest.
 That takes the wake-up of the sleeping connection thread off the robot's critical path
 (one thread hand-off per iteration, measured by ``bench/loop_latency.py``). Exactly one
 side answers an iteration: the callback when the command comes in time, the waiting
