@@ -44,11 +44,13 @@ def test_de_donors_are_distinct_and_never_the_target():
     x = np.arange(n, dtype=np.float32)[:, None].repeat(d, 1)   # row i holds i
     u = rng.random((20_000, d + 4), dtype=np.float32)
     seen = set()
-    for block in range(0, len(u), n):
+    # Whole blocks only: the kernel reads one row of u per row of x, unchecked (a short
+    # last block made it read past the array and, once, segfault).
+    for block in range(0, len(u) - n + 1, n):
         # f = 1, cr = 1: every gene is x[r0] + x[r1] - x[r2]; with rows equal to their
         # index the three donors are recovered from one trial by brute force below.
         t = kernels.de_trials(x, u[block:block + n], 1.0, 1.0, 100.0)
-        for i in range(min(n, len(u) - block)):
+        for i in range(n):
             ok = [(a, b, c) for a in range(n) for b in range(n) for c in range(n)
                   if len({a, b, c, i}) == 4 and a + b - c == t[i, 0]]
             assert ok, f"row {i}: no distinct donors give {t[i, 0]}"
