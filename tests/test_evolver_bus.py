@@ -16,7 +16,7 @@ import pytest
 from mdb import keys
 from mdb.bus import MSGPACK
 from mdb.messages import Action, Migrants, ModelBest, Perception, StmVersion, decode, encode
-from tests.helpers.bus import AliveWatch, publisher, spawn, terminate, wait_status
+from tests.helpers.bus import AliveWatch, publisher, spawn, stm_version_reached, terminate, wait_status
 
 pytestmark = pytest.mark.integration
 
@@ -93,17 +93,13 @@ def test_two_islands_learn_migrate_survive_a_kill_and_resume(router, session, tm
     procs = [memory]
     try:
         watch.wait_join("memory")
-        versions = threading.Semaphore(0)
-        sub = session.declare_subscriber(keys.stm_version("aibo", "w_ball_angle"),
-                                         lambda s: decode(StmVersion, s.payload.to_bytes()).version >= 80
-                                         and versions.release())
         pubs = [publisher(session, k)
                 for k in (keys.perception("aibo"), keys.action("aibo"))]
-        for p, a in known_world(81):
-            pubs[0].put(encode(p))
-            pubs[1].put(encode(a))
-        assert versions.acquire(timeout=30)
-        sub.undeclare()
+        with stm_version_reached(session, "w_ball_angle", 80) as reached:
+            for p, a in known_world(81):
+                pubs[0].put(encode(p))
+                pubs[1].put(encode(a))
+            assert reached.wait(30)
 
         bests = Bests(session)
         a = spawn(["run", "evolver", "--config", str(tmp_path / "evolver.toml"), "--instance", "a"], router)

@@ -12,14 +12,14 @@ from mdb import keys
 from mdb.config import resolve_path
 from mdb.division import DivisionConfig, ModelOverride, divide
 from mdb.genome import Genome
-from mdb.messages import Action, ModelBest, Perception, StmVersion, decode, encode
+from mdb.messages import Action, ModelBest, Perception, decode, encode
 from mdb.robot_config import load_robot
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
 from services.memory.core import Memory, MemoryConfig
 from services.memory.ltm import Ltm
 from services.memory.stm import Stm, StmConfig
-from tests.helpers.bus import AliveWatch, publisher, spawn, terminate
+from tests.helpers.bus import AliveWatch, publisher, spawn, stm_version_reached, terminate
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
 GROUPED = DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False, group_models=True)
@@ -152,20 +152,16 @@ def test_an_evolver_learns_a_group_model_from_a_real_memory(router, session, tmp
             cv.notify_all()
     try:
         watch.wait_join("memory")
-        ready = threading.Semaphore(0)
-        sub = session.declare_subscriber(keys.stm_version("aibo", "w_ball"),
-                                         lambda s: decode(StmVersion, s.payload.to_bytes()).version >= 60
-                                         and ready.release())
         p_pub, a_pub = publisher(session, keys.perception("aibo")), publisher(session, keys.action("aibo"))
         rng = np.random.default_rng(1)
         d, a = 3.5, 0.3
-        for seq in range(61):
-            w = float(rng.uniform(-0.25, 0.25))
-            p_pub.put(encode(_perception(seq, d, a)))
-            a_pub.put(encode(Action(seq=seq, stamp=seq * 0.8, actuators={"angular_speed": w, "linear_speed": 0.1})))
-            d, a = d - 0.05, float(np.clip(0.8 * a - 0.4 * w, -0.6, 0.6))
-        assert ready.acquire(timeout=30)
-        sub.undeclare()
+        with stm_version_reached(session, "w_ball", 60) as reached:
+            for seq in range(61):
+                w = float(rng.uniform(-0.25, 0.25))
+                p_pub.put(encode(_perception(seq, d, a)))
+                a_pub.put(encode(Action(seq=seq, stamp=seq * 0.8, actuators={"angular_speed": w, "linear_speed": 0.1})))
+                d, a = d - 0.05, float(np.clip(0.8 * a - 0.4 * w, -0.6, 0.6))
+            assert reached.wait(30)
         best_sub = session.declare_subscriber(keys.model_best("aibo", "w_ball", "*"), on_best)
         procs.append(spawn(["run", "evolver", "--config", str(tmp_path / "evolver.toml")], router))
         with cv:

@@ -194,3 +194,20 @@ class Inbox:
 
     def wait_len(self, n: int, timeout: float = 20.0) -> bool:
         return self.wait_for(lambda items: len(items) >= n, timeout)
+
+
+@contextlib.contextmanager
+def stm_version_reached(session: zenoh.Session, model: str, version: int,
+                        robot: str = "aibo") -> Iterator[threading.Event]:
+    """An event set once the memory announces ``model``'s STM at ``version`` or later;
+    subscribed before the body feeds the memory, so no announcement is missed."""
+    from mdb.messages import StmVersion
+
+    reached = threading.Event()
+    sub = session.declare_subscriber(
+        keys.stm_version(robot, model),
+        lambda s: decode(StmVersion, s.payload.to_bytes()).version >= version and reached.set())
+    try:
+        yield reached
+    finally:
+        sub.undeclare()
