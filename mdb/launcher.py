@@ -30,6 +30,7 @@ from mdb.config import resolve_path
 from mdb.deployment import Deployment, GoalConfig, HostConfig, ProcessConfig, service_of
 from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
 from mdb.restart import RestartBudget
+from mdb.signals import on_stop_signals
 from mdb.supervision import ENV as SUPERVISOR_ENV
 from mdb.run_context import RunContext
 
@@ -321,8 +322,7 @@ class Launcher:
         return f"[{elapsed:6.1f}s] {self.progress.line(elapsed)} | {procs}"
 
     def run(self, progress_every: float = 2.0) -> int:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.stopping.set())
+        on_stop_signals(lambda _signum: self.stopping.set())
         if self.host.router:
             self.start_router()
         with open_session(BusOptions(connect=_client_endpoint(self.host), robot=self.deployment.robot)) as session:

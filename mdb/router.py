@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 
 from mdb.bus import BusOptions, open_session, zenoh_config
+from mdb.signals import on_stop_signals
 
 log = logging.getLogger("mdb.router")
 
@@ -15,9 +15,7 @@ def serve(opts: BusOptions, ready: threading.Event | None = None,
           stop: threading.Event | None = None) -> None:
     """Run a router until SIGINT/SIGTERM (or ``stop``)."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    on_stop_signals(lambda _signum: stop.set())
     endpoints = zenoh_config(opts).get_json("listen/endpoints")
     with open_session(opts) as session:
         log.info("router %s listening on %s", session.zid(), endpoints or "(config file endpoints)")

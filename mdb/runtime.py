@@ -23,7 +23,6 @@ import itertools
 import logging
 import os
 import queue
-import signal
 import socket
 import threading
 import time
@@ -36,6 +35,7 @@ from mdb.bus import BusOptions, open_session
 from mdb.logs import BurstLog
 from mdb.messages import DEFAULT_MAX_PAYLOAD, ErrorReply, Message, MessageError, Status, decode, encode
 from mdb.run_context import RunContext
+from mdb.signals import on_stop_signals
 from mdb.transport import Handle, PublisherHandle, Query, Request, Transport, ZenohTransport
 
 M = TypeVar("M", bound=Message)
@@ -177,7 +177,8 @@ class Runtime:
         self._stack.close()
 
     def stop(self) -> None:
-        """Ask :meth:`run` to return; safe from any thread or a signal handler."""
+        """Ask :meth:`run` to return; safe from any thread (not from a signal handler: see
+        :mod:`mdb.signals`)."""
         self._stop.set()
         if isinstance(self._loop, _ThreadLoop):
             self._loop.post(None)
@@ -194,9 +195,7 @@ class Runtime:
         in-process bus, whoever drives the bus does the work)."""
         if not isinstance(self._loop, _ThreadLoop):
             raise RuntimeError("run(): this runtime is on an in-process bus; drive the bus instead")
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self.stop())
+        on_stop_signals(lambda _signum: self.stop())
         self.ready()
         self._loop.run(self._stop, until)
         self.log.info("stopping")

@@ -13,7 +13,6 @@ import json
 import logging
 import math
 import os
-import signal
 import socket
 import struct
 import sys
@@ -29,6 +28,7 @@ from mdb import config as cfg
 from mdb.digest import Digest
 from mdb.logs import setup_logging
 from mdb.run_context import RunContext, add_run_arguments
+from mdb.signals import on_stop_signals
 from mdb.trace import open_recording
 from sim import summary as run_summary
 from sim.records import SensorFrame, iterations_of
@@ -279,8 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):  # before the world is built: that takes a while
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signals(lambda _signum: stop.set())  # before the world is built: that takes a while
     robot = SimRobot(conf, stop, run)
     try:
         summary = robot.run()
