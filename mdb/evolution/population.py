@@ -162,13 +162,19 @@ class BatchedMLP:
             layers, hidden, output = self._codes
             return kernels.mlp_mse(np.ascontiguousarray(p), *self._np_data, layers, hidden, output,
                                    np.float32(self.huber_delta))
-        err = self._hidden_out(population).sub_(self._yt)  # (P, n_out, N)
+        with torch.no_grad():
+            mse = self.loss(population)
+        mse = torch.nan_to_num_(mse, nan=float("inf"), posinf=float("inf"), neginf=float("inf"))
+        return mse.cpu().numpy().astype(np.float64)
+
+    def loss(self, population: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """The fitness as a tensor ``(P,)``: differentiable in a torch ``population`` that
+        requires grad (the local search's gradient), the same loss as the kernel's."""
+        err = self._hidden_out(population) - self._yt   # (P, n_out, N)
         if self.huber_delta > 0:
             a, d = err.abs(), self.huber_delta
             err = torch.where(a > d, d * (2 * a - d), err * err)
         else:
-            err = err.square_()
+            err = err * err
         sq = err.mean(dim=1) if err.shape[1] > 1 else err.squeeze(1)             # (P, N)
-        mse = (sq @ self._w) if self._w is not None else sq.mean(dim=1)
-        mse = torch.nan_to_num_(mse, nan=float("inf"), posinf=float("inf"), neginf=float("inf"))
-        return mse.cpu().numpy().astype(np.float64)
+        return (sq @ self._w) if self._w is not None else sq.mean(dim=1)

@@ -17,6 +17,7 @@ import numpy as np
 from mdb.config import Config, check_range
 from mdb.genome import Genome, n_weights
 from mdb.evolution.algorithms import AlgorithmConfig, State, dump, load, make, rng_from, rng_state
+from mdb.evolution.local_search import refine
 from mdb.evolution.population import BatchedMLP
 
 
@@ -30,6 +31,11 @@ class IslandConfig(Config):
     migrate_every: int = 10
     collapse_factor: float = 3.0       # new-STM best > factor x previous best: a sharp change
     random_immigrants: int = 2         # with LTM seeds, this many fresh random individuals
+    # Every refine_every generations (0: never) the best individual takes refine_iterations
+    # L-BFGS steps on the STM and, if that improved it, replaces the worst
+    # (mdb/evolution/local_search.py).
+    refine_every: int = 0
+    refine_iterations: int = 30
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -37,6 +43,8 @@ class IslandConfig(Config):
         check_range("migrate_every", self.migrate_every, 1)
         check_range("collapse_factor", self.collapse_factor, 1.0)
         check_range("random_immigrants", self.random_immigrants, 0)
+        check_range("refine_every", self.refine_every, 0)
+        check_range("refine_iterations", self.refine_iterations, 1)
 
 
 @dataclass
@@ -45,6 +53,7 @@ class Step:
     best_fitness: float
     improved: bool
     collapsed: bool = False
+    refined: bool = False              # the local search improved the best this generation
 
 
 class Island:
@@ -104,8 +113,24 @@ class Island:
         else:
             trial_scores = self.net.fitness(trials)
         self.state = self.algorithm.tell(state, trials, trial_scores)
+        refined = self._refine() if self.config.refine_every and \
+            self.state.generation % self.config.refine_every == 0 else False
         best = float(self.state.fitness.min())
-        return Step(self.state.generation, best, best < before, bool(collapsed))
+        return Step(self.state.generation, best, best < before, bool(collapsed), refined)
+
+    def _refine(self) -> bool:
+        """Local search from the best; the result, if better, in place of the worst (the
+        best stays too, so the population keeps what evolution found)."""
+        i = self.state.best_index
+        vector, fitness = refine(self.net, self.state.population[i], self.config.refine_iterations,
+                                 self.config.algorithm.bound)
+        if not fitness < self.state.fitness[i]:
+            return False
+        pop, fit = self.state.population.copy(), self.state.fitness.copy()
+        worst = int(np.argmax(fit))
+        pop[worst], fit[worst] = vector, fitness
+        self.state = dataclasses.replace(self.state, population=pop, fitness=fit)
+        return True
 
     def best(self) -> tuple[Genome, float]:
         i = self.state.best_index

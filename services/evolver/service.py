@@ -185,6 +185,8 @@ class Evolver:
             step = island.step()
             self.budget -= 1
             self.rt.count("generations")
+            if step.refined:
+                self.rt.count("refinements")     # the local search improved the best
             if step.collapsed and self.conf.seed_on_collapse:
                 self.rt.log.info("best fitness collapsed on STM v%d (%.3g): seeding from the LTM",
                                  island.stm_version, step.best_fitness)
