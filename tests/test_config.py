@@ -146,7 +146,7 @@ def test_the_memorys_stm_strategy_and_huber_delta_are_checked(tmp_path):
     from services.memory.core import MemoryConfig
 
     path = _write(tmp_path, '[memory]\n[memory.stm]\nstrategy = "lru"\n')
-    with pytest.raises(cfg.ConfigError, match="key 'stm.strategy': expected one of 'fifo', 'saliency', 'coverage'"):
+    with pytest.raises(cfg.ConfigError, match="key 'stm.strategy': expected one of 'fifo', 'saliency', 'coverage', 'spread'"):
         cfg.load(path, MemoryConfig, "memory")
     path = _write(tmp_path, '[memory]\n[memory.stm]\nhuber_delta = -0.5\n')
     with pytest.raises(cfg.ConfigError, match="key 'stm.huber_delta': expected a value in"):
@@ -154,3 +154,16 @@ def test_the_memorys_stm_strategy_and_huber_delta_are_checked(tmp_path):
     conf = cfg.load(_write(tmp_path, '[memory]\n[memory.stm]\nstrategy = "coverage"\nhuber_delta = 0.05\n'),
                     MemoryConfig, "memory")
     assert (conf.stm.strategy, conf.stm.huber_delta) == ("coverage", 0.05)
+
+
+def test_an_evolver_takes_its_models_own_island_and_checks_it(tmp_path):
+    from services.evolver.service import EvolverConfig
+
+    text = ('[evolver]\nmodel = "{model}"\n[evolver.island]\nhidden = [4]\n'
+            '[evolver.island_models.s_satisfaction]\nhidden = [4]\nrefine_every = {every}\n')
+    conf = cfg.load(_write(tmp_path, text.format(model="s_satisfaction", every=20)), EvolverConfig, "evolver")
+    assert conf.model_island.refine_every == 20
+    conf = cfg.load(_write(tmp_path, text.format(model="w_ball_angle", every=20)), EvolverConfig, "evolver")
+    assert conf.model_island.refine_every == 0 and conf.model_island is conf.island
+    with pytest.raises(cfg.ConfigError, match="refine_every"):
+        cfg.load(_write(tmp_path, text.format(model="s_satisfaction", every=-1)), EvolverConfig, "evolver")

@@ -1,4 +1,4 @@
-"""STM replacement strategies: FIFO, saliency and coverage, on streams where they must differ."""
+"""STM replacement strategies: FIFO, saliency, coverage and spread, on streams where they must differ."""
 
 from __future__ import annotations
 
@@ -75,6 +75,43 @@ def test_coverage_refreshes_the_nearest_region_and_leaves_the_others():
     assert snap.targets[:, 0].tolist() == [0.0, 0.0, 5.0] and snap.version == 4
 
 
+def _creep(strategy: str) -> tuple[list[float], int]:
+    """Five samples spread over [-1, 1], then a stream creeping from the left edge to the
+    centre, each new sample next to the last (the robot turning the ball back to centre)."""
+    stm = Stm(StmConfig(capacity=5, strategy=strategy), 1)
+    for t, x in enumerate([-1.0, -0.5, 0.0, 0.5, 1.0]):
+        stm.add(np.array([x]), 0.0, t)
+    stored = sum(stm.add(np.array([x]), 0.0, t) for t, x in enumerate(np.linspace(-0.9, -0.1, 9), start=5))
+    return sorted(stm.snapshot().inputs[:, 0].tolist()), stored
+
+
+def test_coverage_lets_a_creeping_stream_erode_the_edge_and_spread_keeps_it():
+    kept, stored = _creep("coverage")
+    assert min(kept) > -0.7 and stored == 9              # every sample went in; the left edge is gone
+    kept, _ = _creep("spread")
+    assert kept == pytest.approx([-1.0, -0.5, 0.0, 0.5, 1.0])
+
+
+def test_spread_takes_a_sample_where_it_adds_coverage_and_thins_the_densest_region():
+    stm = Stm(StmConfig(capacity=4, strategy="spread"), 1)
+    for t, x in enumerate([-1.0, 0.4, 0.5, 1.0]):
+        stm.add(np.array([x]), float(t), t)
+    assert stm.add(np.array([-0.2]), 9.0, 4)             # a gap: of 0.4 / 0.5, 0.5 (nearer to 1) goes
+    snap = stm.snapshot()
+    assert sorted(snap.inputs[:, 0].tolist()) == pytest.approx([-1.0, -0.2, 0.4, 1.0])
+    assert snap.targets[snap.inputs[:, 0] == np.float32(-0.2), 0].tolist() == [9.0]
+    assert not stm.add(np.array([0.45]), 7.0, 5)         # next to 0.4, it adds nothing: refused
+    assert stm.version == 5
+
+
+def test_spread_replaces_the_older_of_two_copies():
+    stm = Stm(StmConfig(capacity=2, strategy="spread"), 1)
+    stm.add(np.array([0.0]), 1.0, 0)
+    stm.add(np.array([5.0]), 0.0, 1)
+    assert stm.add(np.array([0.0]), 2.0, 2)              # a tie: the stored copy is older
+    assert sorted(stm.snapshot().targets[:, 0].tolist()) == [0.0, 2.0]
+
+
 @pytest.mark.parametrize("x, y, message", [
     (np.zeros(2), 0.0, "inputs: 2 values, this STM holds 3"),
     (np.array([0.0, np.nan, 0.0]), 0.0, "NaN or infinity"),
@@ -87,7 +124,7 @@ def test_bad_samples_are_refused_and_nothing_changes(x, y, message):
     assert stm.size == 0 and stm.version == 0
 
 
-@pytest.mark.parametrize("strategy", ["fifo", "saliency", "coverage"])
+@pytest.mark.parametrize("strategy", ["fifo", "saliency", "coverage", "spread"])
 def test_state_round_trip(strategy):
     a = Stm(StmConfig(capacity=6, strategy=strategy), 2)
     rng = np.random.default_rng(1)

@@ -39,6 +39,9 @@ PACES = ("per_version", "continuous")
 class EvolverConfig(Config):
     model: str = ""                   # the model id this island evolves (required)
     island: IslandConfig = IslandConfig()
+    # Per model id, an island configuration of its own in place of ``island`` (one
+    # experiment file serves every evolver; the satisfaction model may be fitted otherwise).
+    island_models: dict[str, IslandConfig] = {}
     # per_version: generations_per_version per STM version (gradual learning, the paper's
     # way); continuous: never stop. A lockstep run always paces per version.
     pace: str = "per_version"
@@ -60,6 +63,13 @@ class EvolverConfig(Config):
         if not self.model:
             raise ValueError("model: the model id to evolve is required (e.g. w_ball_angle)")
         keys.check_segment(self.model, "model")
+        for model in self.island_models:
+            keys.check_segment(model, "island_models")
+
+    @property
+    def model_island(self) -> IslandConfig:
+        """The island configuration of this evolver's model."""
+        return self.island_models.get(self.model, self.island)
         check_choice("pace", self.pace, PACES)
         check_range("generations_per_version", self.generations_per_version, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
@@ -79,7 +89,7 @@ class Evolver:
         # Each island its own stream: the run seed, the model and the worker, and the
         # configured seed as an offset.
         self.island_config = msgspec.structs.replace(
-            conf.island, seed=rt.context.seed_for(NAME, conf.model, self.worker, conf.island.seed))
+            conf.model_island, seed=rt.context.seed_for(NAME, conf.model, self.worker, conf.model_island.seed))
         self.island: Island | None = None
         self.budget = 0
         self.siblings: set[str] = set()
@@ -191,7 +201,7 @@ class Evolver:
                 self.rt.log.info("best fitness collapsed on STM v%d (%.3g): seeding from the LTM",
                                  island.stm_version, step.best_fitness)
                 self._seed_from_ltm("collapse")
-            c = self.conf.island
+            c = self.island_config
             if c.migrants and self.siblings and step.generation % c.migrate_every == 0:
                 genomes, fitness = island.emigrants(c.migrants)
                 self.migrant_pub.put(Migrants(model=self.conf.model, worker=self.worker,

@@ -25,6 +25,14 @@ Strategies, chosen by name:
   centred does not push out what it learned with the ball to one side (FIFO forgets it
   within ``capacity`` iterations), and a region whose targets changed is refreshed.
 
+- ``spread``: the STM keeps the samples farthest apart (in the model's normalized input
+  space). Of the two closest samples, the new one included, the one nearer to its next
+  neighbour leaves (the older on a tie), so a new sample goes in only where it adds
+  coverage, and the extremes stay. Under ``coverage`` a stream of samples creeping from
+  the edge of what was seen towards its centre replaces the edge sample after sample;
+  measured: a satisfaction STM under ``coverage`` had lost one side of the ball by
+  iteration 60, and a tightly fitted model then peaked on the side it no longer saw.
+
 Every change of content increments ``version``.
 """
 
@@ -37,7 +45,7 @@ import numpy as np
 
 from mdb.config import Config, check_choice, check_range
 
-STRATEGIES = ("fifo", "saliency", "coverage")
+STRATEGIES = ("fifo", "saliency", "coverage", "spread")
 
 
 class StmConfig(Config):
@@ -104,6 +112,10 @@ class Stm:
             self._next = (self._next + 1) % self.config.capacity
         elif self.config.strategy == "coverage":
             slot = int(np.argmin(((self._x - x) ** 2).sum(1)))
+        elif self.config.strategy == "spread":
+            slot = self._least_spread(x)
+            if slot is None:
+                return False
         else:
             slot = self._least_salient(x, y, t, float(relevance))
             if slot is None:
@@ -115,6 +127,26 @@ class Stm:
         self.version += 1
         self.context = context
         return True
+
+    def _least_spread(self, x: np.ndarray) -> int | None:
+        """The stored slot to overwrite with ``x``, or None when ``x`` itself adds least.
+
+        Removing one of the closest pair is what keeps the smallest distance between the
+        samples largest (greedy k-centre); of the two, the one whose next neighbour is
+        nearer is the more redundant."""
+        points = np.concatenate([self._x, x[None, :]]).astype(np.float64)
+        d = ((points[:, None, :] - points[None, :, :]) ** 2).sum(-1)
+        np.fill_diagonal(d, np.inf)
+        i, j = (int(k) for k in np.unravel_index(int(np.argmin(d)), d.shape))
+        d[i, j] = d[j, i] = np.inf
+        second_i, second_j = d[i].min(), d[j].min()
+        new = len(self._x)
+        if second_i == second_j:
+            # The older leaves; the new sample is the newest of all.
+            drop = min((i, j), key=lambda k: (np.inf if k == new else self._time[k], k))
+        else:
+            drop = i if second_i < second_j else j
+        return None if drop == new else drop
 
     def _joint(self, n: int) -> np.ndarray:
         return np.concatenate([self._x[:n], self._y[:n]], axis=1).astype(np.float64)
