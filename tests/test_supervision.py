@@ -24,7 +24,7 @@ def test_a_burst_of_stop_signals_reaches_the_callback_and_never_hangs_the_proces
     # floods the process with SIGTERM and SIGINT. A handler that took a lock could block on
     # the Event's own lock here; the callback runs on the watcher thread instead.
     proc = _python("""
-        import os, signal, threading
+        import os, signal, threading, time
         from mdb.signals import on_stop_signals
         woken = threading.Event()
         seen = []
@@ -37,10 +37,16 @@ def test_a_burst_of_stop_signals_reaches_the_callback_and_never_hangs_the_proces
                 os.kill(os.getpid(), signal.SIGTERM if i % 2 else signal.SIGINT)
         sender = threading.Thread(target=flood)
         sender.start()
-        while sender.is_alive() or not seen:
+        while sender.is_alive():
             woken.wait(0.001)
             woken.clear()
         sender.join()
+        # Both kinds were sent: the watcher reports each at least once, however loaded the
+        # machine (signals of one kind that arrive while one is pending merge into one).
+        deadline = time.monotonic() + 60
+        while {s for s, _ in seen} != {signal.SIGINT, signal.SIGTERM} and time.monotonic() < deadline:
+            woken.wait(0.05)
+            woken.clear()
         names = {name for _, name in seen}
         kinds = {signum for signum, _ in seen}
         print(len(seen), sorted(names), sorted(kinds))
