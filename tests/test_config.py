@@ -167,3 +167,13 @@ def test_an_evolver_takes_its_models_own_island_and_checks_it(tmp_path):
     assert conf.model_island.refine_every == 0 and conf.model_island is conf.island
     with pytest.raises(cfg.ConfigError, match="refine_every"):
         cfg.load(_write(tmp_path, text.format(model="s_satisfaction", every=-1)), EvolverConfig, "evolver")
+
+
+@pytest.mark.parametrize("line, message", [('pace = "fast"', "key 'pace': expected one of"),
+                                           ("generations_per_version = 0", "key 'generations_per_version'"),
+                                           ("threads = 0", "key 'threads'")])
+def test_bad_evolver_settings_are_rejected_by_name(tmp_path, line, message):
+    from services.evolver.service import EvolverConfig
+
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load(_write(tmp_path, f'[evolver]\nmodel = "w_ball_angle"\n{line}\n'), EvolverConfig, "evolver")

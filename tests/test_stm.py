@@ -104,6 +104,11 @@ def test_spread_takes_a_sample_where_it_adds_coverage_and_thins_the_densest_regi
     assert stm.version == 5
 
 
+def test_a_spread_stm_too_large_to_compare_every_pair_is_refused():
+    with pytest.raises(ValueError, match="capacity: a spread STM holds at most 2000 samples, got 5000"):
+        StmConfig(capacity=5000, strategy="spread")
+
+
 def test_spread_replaces_the_older_of_two_copies():
     stm = Stm(StmConfig(capacity=2, strategy="spread"), 1)
     stm.add(np.array([0.0]), 1.0, 0)

@@ -65,16 +65,16 @@ class EvolverConfig(Config):
         keys.check_segment(self.model, "model")
         for model in self.island_models:
             keys.check_segment(model, "island_models")
-
-    @property
-    def model_island(self) -> IslandConfig:
-        """The island configuration of this evolver's model."""
-        return self.island_models.get(self.model, self.island)
         check_choice("pace", self.pace, PACES)
         check_range("generations_per_version", self.generations_per_version, 1)
         check_range("checkpoint_every", self.checkpoint_every, 1)
         check_range("threads", self.threads, 1, 256)
         check_range("reseed_at_turnover", self.reseed_at_turnover, 0.0, 1.0)
+
+    @property
+    def model_island(self) -> IslandConfig:
+        """The island configuration of this evolver's model."""
+        return self.island_models.get(self.model, self.island)
 
 
 class Evolver:

@@ -46,6 +46,7 @@ import numpy as np
 from mdb.config import Config, check_choice, check_range
 
 STRATEGIES = ("fifo", "saliency", "coverage", "spread")
+SPREAD_MAX_CAPACITY = 2000
 
 
 class StmConfig(Config):
@@ -63,6 +64,10 @@ class StmConfig(Config):
         check_range("capacity", self.capacity, 1, 100_000)
         check_range("huber_delta", self.huber_delta, 0.0, 2.0)
         check_choice("strategy", self.strategy, STRATEGIES)
+        if self.strategy == "spread" and self.capacity > SPREAD_MAX_CAPACITY:
+            # Every new sample is compared with every pair of stored ones.
+            raise ValueError(f"capacity: a spread STM holds at most {SPREAD_MAX_CAPACITY} samples, "
+                             f"got {self.capacity}")
 
 
 Predictor = Callable[[np.ndarray], np.ndarray]
