@@ -118,3 +118,20 @@ def test_a_lockstep_run_names_the_service_it_waits_for():
     without_memory = msgspec.structs.replace(d, process=[p for p in d.process if p.name != "memory"])
     with InProcessRun(without_memory, seed=0) as run, pytest.raises(BusStalled, match="memory"):
         run.step()
+
+
+def test_the_behaviour_tallies_each_islands_bests_and_adoptions():
+    with InProcessRun("deploy/paper.toml", seed=0) as run:
+        run.run(12)
+        islands = run.behavior.summary()["islands"]
+        status = run.runtimes["behavior"].status().extra["islands"]
+    assert {m: sorted(w) for m, w in islands.items()} == {
+        "s_satisfaction": ["evolver-satisfaction"], "w_ball_angle": ["evolver-angle"],
+        "w_ball_distance": ["evolver-distance"]}
+    for workers in islands.values():
+        for counts in workers.values():
+            # In lockstep every island publishes a best per STM version; some are adopted.
+            assert counts["bests"] > 0 and 0 < counts["adopted"] <= counts["bests"]
+    # The status shows the tally as of the last decision.
+    assert {m: set(w) for m, w in status.items()} == {m: set(w) for m, w in islands.items()}
+    assert all(status[m][w]["bests"] <= islands[m][w]["bests"] for m in islands for w in islands[m])

@@ -1,6 +1,10 @@
 """Three hosts of a LAN, made of network namespaces joined by veth to a bridge: each runs
-its share of deploy/lan.toml with `mdb up --host`, routers connect, the robot learns across
-them, and an evolver island started on another host at run time joins."""
+its share of deploy/lan.toml with `mdb up --host` and the routers connect.
+
+In lockstep the three hosts make exactly the decisions one process makes (so what the
+robot learns across them is what tests/test_closed_loop.py asserts for one machine); free-
+running, an evolver island started on another host at run time joins and feeds the brain.
+What a free-running run learns depends on the machine's load, so it is not asserted here."""
 
 from __future__ import annotations
 
@@ -11,17 +15,17 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
-from tests.helpers.baselines import catches as reference_catches
-from tests.helpers.baselines import iterations_per_catch
 from tests.helpers.bus import REPO, child_env
 
 pytestmark = pytest.mark.system
 
 HOSTS = {"robot": "10.231.0.10", "brain": "10.231.0.11", "evolvers": "10.231.0.12"}
-ITERATIONS = 200
+LOCKSTEP_ITERATIONS = 60
+SEED = 0
 
 
 def sh(*args: str) -> None:
@@ -79,9 +83,10 @@ def in_ns(ns: str, args: list[str], **kw) -> subprocess.Popen:
                             env=child_env(), **kw)
 
 
-def files(tmp_path) -> str:
+def files(tmp_path, iterations: int) -> str:
+    """deploy/lan.toml on the namespaces' addresses, its run dir and experiment in ``tmp_path``."""
     experiment = (REPO / "deploy/experiments/paper.toml").read_text().replace(
-        "iterations = 300", f"iterations = {ITERATIONS}")
+        "iterations = 300", f"iterations = {iterations}")
     (tmp_path / "paper.toml").write_text(experiment)
     text = (REPO / "deploy/lan.toml").read_text()
     for old, new in (("192.168.1.10", HOSTS["robot"]), ("192.168.1.11", HOSTS["brain"]),
@@ -93,57 +98,107 @@ def files(tmp_path) -> str:
     return str(tmp_path / "lan.toml")
 
 
-def test_three_hosts_learn_together_and_a_worker_joins(lan, tmp_path):
-    path = files(tmp_path)
-    shares = {h: in_ns(lan[h], ["up", path, "--host", h, "--run-id", "lan-test"], stdout=subprocess.PIPE,
-                       stderr=subprocess.PIPE, text=True) for h in ("brain", "evolvers", "robot")}
+def up_all(lan, path: str, *extra: str) -> dict[str, subprocess.Popen]:
+    """Each host's share; its output goes to a file beside the run (a pipe nobody reads
+    would fill up and block a long run)."""
+    logs = Path(path).parent
+    return {h: in_ns(lan[h], ["up", path, "--host", h, "--run-id", "lan-test", *extra],
+                     stdout=subprocess.DEVNULL, stderr=open(logs / f"up-{h}.log", "w"))
+            for h in ("brain", "evolvers", "robot")}
+
+
+def tail(tmp_path, host: str) -> str:
+    return (tmp_path / f"up-{host}.log").read_text()[-3000:]
+
+
+def stop_all(procs: list[subprocess.Popen | None]) -> None:
+    for proc in procs:
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for proc in procs:
+        if proc is not None:
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def status(lan, host: str = "robot") -> list[dict]:
+    """`mdb status --json` asked on ``host`` of every service of the run (on any host)."""
+    out = subprocess.run(["ip", "netns", "exec", lan[host], sys.executable, "-m", "mdb", "status", "--json",
+                          "--connect", "tcp/127.0.0.1:7447"], cwd=REPO, env=child_env(),
+                         capture_output=True, text=True, timeout=60)
+    return json.loads(out.stdout) if out.returncode == 0 and out.stdout.strip() else []
+
+
+def summaries(tmp_path, host: str) -> dict[str, dict]:
+    (run,) = [r for r in (tmp_path / "runs").iterdir() if r.name.endswith(f"-{host}")]
+    return {f.name.removesuffix("-summary.json"): json.loads(f.read_text()) for f in run.glob("*-summary.json")}
+
+
+def test_three_hosts_in_lockstep_decide_exactly_as_one_process(lan, tmp_path):
+    from mdb.lab import InProcessRun
+
+    path = files(tmp_path, LOCKSTEP_ITERATIONS)
+    shares = up_all(lan, path, "--lockstep", "--seed", str(SEED))
+    try:
+        shares["robot"].wait(timeout=480)
+        assert shares["robot"].returncode == 0, tail(tmp_path, "robot")
+    finally:
+        stop_all(list(shares.values()))
+    robot = summaries(tmp_path, "robot")["robot"]
+    behavior = summaries(tmp_path, "brain")["behavior"]
+    assert robot["iterations"] == LOCKSTEP_ITERATIONS and robot["timing"] == "lockstep"
+    assert robot["action_sources"] == {"command": LOCKSTEP_ITERATIONS}   # every one decided on the brain host
+    # Every model's island ran on the evolver host and fed the brain host's behaviour.
+    assert {m: sorted(w) for m, w in behavior["islands"].items()} == {
+        "s_satisfaction": ["evolver-satisfaction"], "w_ball_angle": ["evolver-angle"],
+        "w_ball_distance": ["evolver-distance"]}
+    # The same deployment in one process over the in-process bus: bit-identical actions,
+    # decisions and models, so a LAN learns what one machine learns.
+    with InProcessRun(path, seed=SEED) as lab:
+        lab.run(LOCKSTEP_ITERATIONS)
+        assert robot["actions"]["sha256"] == lab.actions.summary()["sha256"]
+        assert behavior["digest"]["sha256"] == lab.behavior.digest.summary()["sha256"]
+        assert behavior["models"] == json.loads(json.dumps(lab.behavior.summary()["models"]))
+
+
+def test_an_island_started_on_another_host_at_run_time_joins_and_feeds_the_brain(lan, tmp_path):
+    path = files(tmp_path, 0)   # the robot runs until it is stopped
+    shares = up_all(lan, path)
     extra = None
     try:
-        # A worker joins at run time, started by hand on the brain host.
-        deadline = time.monotonic() + 120
-        listing = ""
+        deadline = time.monotonic() + 240
+        listing: list[dict] = []
         while time.monotonic() < deadline:
-            out = subprocess.run(["ip", "netns", "exec", lan["robot"], sys.executable, "-m", "mdb", "status", "--json",
-                                  "--connect", "tcp/127.0.0.1:7447"], cwd=REPO, env=child_env(),
-                                 capture_output=True, text=True, timeout=60)
-            listing = out.stdout
-            if out.returncode == 0 and '"behavior"' in listing and '"evolver"' in listing:
+            listing = status(lan)
+            services = {e["service"] for e in listing}
+            if {"behavior", "evolver", "memory", "dms", "robot_gateway"} <= services:
                 break
             time.sleep(0.5)
-        assert '"behavior"' in listing and '"evolver"' in listing, listing  # the robot host sees the others
+        assert {"behavior", "evolver"} <= {e["service"] for e in listing}, listing  # the robot host sees the others
+        # A worker joins at run time, started by hand on the brain host.
         extra = in_ns(lan["brain"], ["run", "evolver", "--config", str(tmp_path / "paper.toml"), "--model",
                                      "w_ball_angle", "--instance", "joined", "--checkpoint-dir", str(tmp_path / "ckpt"),
                                      "--connect", "tcp/127.0.0.1:7447"])
-        joined = False
-        while time.monotonic() < deadline and not joined:
-            out = subprocess.run(["ip", "netns", "exec", lan["robot"], sys.executable, "-m", "mdb", "status", "--json",
-                                  "--connect", "tcp/127.0.0.1:7447"], cwd=REPO, env=child_env(),
-                                 capture_output=True, text=True, timeout=60)
-            entries = json.loads(out.stdout or "[]")
-            joined = any(e["instance"] == "joined" and e["status"] and e["status"]["counters"].get("bests", 0) > 0
-                         for e in entries)
+
+        def fed() -> bool:
+            """The brain host's behaviour has received bests from the joined island."""
+            for e in status(lan):
+                if e["service"] == "behavior" and e["status"]:
+                    islands = e["status"]["extra"].get("islands", {}).get("w_ball_angle", {})
+                    return islands.get("joined", {}).get("bests", 0) > 0
+            return False
+
+        while time.monotonic() < deadline and not fed():
             time.sleep(0.5)
-        assert joined, "the new island is seen from the robot host, publishing"
-        stdout, stderr = shares["robot"].communicate(timeout=300)
-        assert shares["robot"].returncode == 0, stderr[-2000:]
+        assert fed(), "the behaviour on the brain host receives the joined island's bests"
+        assert any(e["instance"] == "joined" and e["status"]["counters"].get("bests", 0) > 0 for e in status(lan))
     finally:
-        for proc in [extra, *shares.values()]:
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGINT if proc is not extra else signal.SIGTERM)
-        for proc in [extra, *shares.values()]:
-            if proc is not None:
-                try:
-                    proc.wait(60)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-    runs = list((tmp_path / "runs").iterdir())
-    robot_dir = next(r for r in runs if r.name.endswith("-robot"))
-    summary = json.loads((robot_dir / "robot-summary.json").read_text())
-    assert summary["iterations"] == ITERATIONS
-    assert summary["action_sources"].get("command", 0) >= 0.9 * ITERATIONS  # decided on the brain host
-    # Learned, with models evolved on the third host: in the second half it catches far more
-    # often than a random controller does on the same seeded world.
-    learner = summary["catch_iterations"]
-    half = ITERATIONS // 2
-    random = reference_catches("random", 0, ITERATIONS)
-    assert iterations_per_catch(learner, half, ITERATIONS) < iterations_per_catch(random, 0, ITERATIONS) / 1.5
+        stop_all([extra, shares["robot"], shares["brain"], shares["evolvers"]])
+    assert shares["robot"].returncode == 0, tail(tmp_path, "robot")
+    robot = summaries(tmp_path, "robot")["robot"]
+    assert robot["iterations"] > 0 and robot["action_sources"].get("command", 0) > 0   # decided on the brain host
+    islands = summaries(tmp_path, "brain")["behavior"]["islands"]
+    assert islands["w_ball_angle"]["joined"]["bests"] > 0
+    assert set(islands["w_ball_angle"]) == {"evolver-angle", "joined"}

@@ -88,6 +88,9 @@ class Behavior:
         self.lockstep = rt.context.lockstep
         self.barrier = LockstepBarrier(sorted(self.division.models))
         self.pending_bests: dict[str, dict[str, ModelBest]] = {m: {} for m in self.division.models}
+        # Per model and island: bests received and adopted, so a user sees which islands
+        # (e.g. one started later on another host) actually feed the current models.
+        self.islands: dict[str, dict[str, dict[str, int]]] = {m: {} for m in self.division.models}
         self.snapshots: dict[str, StmSnapshot] = {}
         self.waiting: Perception | None = None
         self.waiting_since = 0.0
@@ -119,6 +122,7 @@ class Behavior:
             self.rt.reject(key, str(exc))
             return
         self.pending_bests[best.model][best.worker] = best
+        self._tally(best.model, best.worker, "bests")
         self.barrier.on_best(best.model, best.worker, best.stm_version)
         self._try_decide()
 
@@ -154,9 +158,15 @@ class Behavior:
             for worker in sorted(self.pending_bests[model]):
                 if self.models.offer(model, self.pending_bests[model][worker].genome):
                     self.rt.count("model_swaps")
+                    self._tally(model, worker, "adopted")
             self.pending_bests[model].clear()
         self.rt.set_status(models={m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
-                                       "swaps": s.swaps} for m, s in self.models.slots.items()})
+                                       "swaps": s.swaps} for m, s in self.models.slots.items()},
+                           islands={m: {w: dict(c) for w, c in ws.items()} for m, ws in self.islands.items()})
+
+    def _tally(self, model: str, worker: str, what: str) -> None:
+        counts = self.islands[model].setdefault(worker, {"bests": 0, "adopted": 0})
+        counts[what] += 1
 
     def _trace_fig3(self, model: str, version: int) -> None:
         """The paper's Fig. 3: the STM's targets against the current model's outputs."""
@@ -299,7 +309,8 @@ class Behavior:
         return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in ("imagined", "explore", "no_model")},
                 "digest": self.digest.summary(),
                 "models": {m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
-                               "swaps": s.swaps} for m, s in sorted(self.models.slots.items())}}
+                               "swaps": s.swaps} for m, s in sorted(self.models.slots.items())},
+                "islands": self.islands}
 
     def close(self) -> None:
         self.tracer.close()
