@@ -14,7 +14,7 @@ from mdb.robot_config import load_robot
 from services.behavior.controllers import ControllerConfig, ControllerEvolver
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
-from services.behavior.selection import ActionSelection, ExplorationConfig
+from services.behavior.selection import NO_EXPLORATION, ActionSelection, ExplorationConfig, UndecidedConfig
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
 DIVISION = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False))
@@ -163,3 +163,38 @@ def test_with_a_huber_snapshot_a_model_that_ignores_one_outlier_beats_one_that_b
         m.offer("w", bent)
         m.new_snapshot("w", 1, x, y, huber_delta=delta)
         assert m.get("w") is winner
+
+
+def test_a_scanning_robot_searches_towards_where_its_target_went_out_of_view():
+    scan = ActionSelection(Imagination(DIVISION, perfect_models(), "angular_speed"), ACTIONS, {}, NO_EXPLORATION,
+                           np.random.default_rng(0), UndecidedConfig(mode="scan"))
+    assert scan.decide(perception(0.2)).why == "imagined"          # turning left, to the ball
+    lost = [scan.decide(perception(0.0, visible=False)) for _ in range(5)]
+    assert {(d.why, d.value) for d in lost} == {("search", 0.25)}  # left, at the limit, until it is seen
+    assert scan.decide(perception(-0.2)).value == pytest.approx(-0.25)   # seen again: imagined
+    assert scan.decide(perception(0.0, visible=False)).value == pytest.approx(-0.25)   # now searches right
+
+
+def test_a_scanning_robot_searches_when_every_candidate_is_imagined_alike():
+    flat = perfect_models()
+    flat.offer("s_satisfaction", Genome.from_vector([2, 1], np.array([0.0, 0.0, 0.5]), output_activation="linear"))
+    flat.slots["s_satisfaction"].current = flat.slots["s_satisfaction"].pool[-1]
+    decisions = {mode: ActionSelection(Imagination(DIVISION, flat, "angular_speed"), ACTIONS, {}, NO_EXPLORATION,
+                                       np.random.default_rng(1), UndecidedConfig(mode=mode)).decide(perception(0.2))
+                 for mode in ("random", "scan")}
+    assert (decisions["random"].why, decisions["random"].value) == ("imagined", 0.0)   # the gentlest of the tie
+    assert decisions["scan"].why == "search" and abs(decisions["scan"].value) == 0.25
+
+
+def test_without_a_satisfaction_model_the_young_robot_explores_at_random_whatever_the_mode():
+    empty = CurrentModels({k: s.n_inputs for k, s in DIVISION.models.items()})
+    scan = ActionSelection(Imagination(DIVISION, empty, "angular_speed"), ACTIONS, {}, NO_EXPLORATION,
+                           np.random.default_rng(0), UndecidedConfig(mode="scan"))
+    picks = [scan.decide(perception(0.2)) for _ in range(20)]
+    assert {d.why for d in picks} == {"no_model"} and len({d.value for d in picks}) > 3
+
+
+@pytest.mark.parametrize("field, value, match", [("mode", "spin", "mode"), ("tolerance", -1.0, "tolerance")])
+def test_bad_undecided_settings_are_rejected_by_name(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        UndecidedConfig(**{field: value})

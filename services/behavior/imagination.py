@@ -52,10 +52,14 @@ class Imagination:
                 cols.append(np.array([self.division.normalize(name, v) for v in np.broadcast_to(sensors[name], actions.shape)]))
         return np.stack(cols, axis=1).astype(np.float32)
 
+    def ready(self) -> bool:
+        """There is a satisfaction model to imagine with (its target may still be out of view)."""
+        return self.satisfaction is not None and self.models.get(self.satisfaction.id) is not None
+
     def imagine(self, p: Perception, actions: np.ndarray, other_actions: dict[str, float]) -> Imagined | None:
         """Predicted satisfaction of each candidate, or None when the models cannot tell
         (a model missing, or the satisfaction's target not in view)."""
-        if self.satisfaction is None or self.models.get(self.satisfaction.id) is None:
+        if not self.ready():
             return None
         now = {k: np.full(len(actions), v) for k, v in p.sensors.items()}
         predicted = dict(now)

@@ -18,6 +18,7 @@ from services.behavior.imagination import Imagination, Imagined
 
 
 EXPLORATION_MODES = ("random", "novelty")
+UNDECIDED_MODES = ("random", "scan")
 
 
 class ExplorationConfig(Config):
@@ -46,20 +47,44 @@ class ExplorationConfig(Config):
 NO_EXPLORATION = ExplorationConfig(explore_iterations=0, epsilon_start=0.0, epsilon_end=0.0)
 
 
+class UndecidedConfig(Config):
+    """What the robot does when its models cannot tell the candidate actions apart: the
+    satisfaction's target is out of view, or every candidate is imagined within
+    ``tolerance`` (satisfaction units) of the best (a target behind the robot is "unchanged"
+    whatever it does, so nothing it could do is imagined to help).
+
+    ``random`` takes the gentlest of the tied candidates (with the target out of view, a
+    uniformly random one): the robot walks on and finds its target only by chance. ``scan``
+    searches: it turns at the actuator's limit, towards the side it last turned to while it
+    could still decide (where the target went out of view), and keeps that direction until
+    the models can tell the candidates apart again. Without a satisfaction model yet
+    (``no_model``) the choice stays uniformly random either way: that is the young robot's
+    exploration."""
+
+    mode: str = "random"
+    tolerance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        check_choice("mode", self.mode, list(UNDECIDED_MODES))
+        check_range("tolerance", self.tolerance, 0.0)
+
+
 @dataclass
 class Decision:
     value: float               # the actuator's value
-    why: str                   # imagined | explore | no_model
+    why: str                   # imagined | explore | search | no_model
     imagined: Imagined | None
 
 
 class ActionSelection:
     def __init__(self, imagination: Imagination, actions: np.ndarray, other_actions: dict[str, float],
-                 exploration: ExplorationConfig, rng: np.random.Generator) -> None:
+                 exploration: ExplorationConfig, rng: np.random.Generator,
+                 undecided: UndecidedConfig = UndecidedConfig()) -> None:
         self.imagination, self.actions, self.other_actions = imagination, actions, other_actions
-        self.exploration, self.rng = exploration, rng
+        self.exploration, self.rng, self.undecided = exploration, rng, undecided
         self.decisions = 0
         self.last: Decision | None = None
+        self.scan_direction = 0.0    # sign of the last decided turn; the side a search turns to
 
     def epsilon(self) -> float:
         c = self.exploration
@@ -69,19 +94,33 @@ class ActionSelection:
         return c.epsilon_start + (c.epsilon_end - c.epsilon_start) * frac
 
     def decide(self, p: Perception) -> Decision:
-        """The action for perception ``p``; without a usable imagination (a model missing,
-        the satisfaction's target out of view), a uniformly random candidate."""
+        """The action for perception ``p``: the best imagined candidate, an exploring one,
+        or (see :class:`UndecidedConfig`) what to do when the models cannot tell."""
         imagined = self.imagination.imagine(p, self.actions, self.other_actions)
         explore = self.rng.random() < self.epsilon()
         self.decisions += 1
-        if imagined is None:
+        scan = self.undecided.mode == "scan"
+        if imagined is None and not (scan and self.imagination.ready()):
             decision = Decision(float(self.rng.choice(self.actions)), "no_model", None)
+        elif imagined is None or (scan and self._tied(imagined)):
+            decision = Decision(self._scan(), "search", imagined)
         elif explore:
             decision = Decision(self._exploring(imagined), "explore", imagined)
         else:
             decision = Decision(float(self.actions[imagined.best]), "imagined", imagined)
+            if decision.value != 0.0:
+                self.scan_direction = float(np.sign(decision.value))
         self.last = decision
         return decision
+
+    def _tied(self, imagined: Imagined) -> bool:
+        sat = imagined.satisfaction
+        return bool(np.ptp(sat) <= self.undecided.tolerance) if len(sat) else True
+
+    def _scan(self) -> float:
+        if self.scan_direction == 0.0:
+            self.scan_direction = float(self.rng.choice([-1.0, 1.0]))
+        return float(self.actions.max() if self.scan_direction > 0 else self.actions.min())
 
     def _exploring(self, imagined: Imagined) -> float:
         # Novelty while the models are young (the schedule's decay); the residual epsilon

@@ -33,9 +33,10 @@ from services.behavior.barrier import LockstepBarrier
 from services.behavior.controllers import ControllerConfig, ControllerEvolver
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
-from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig
+from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig, UndecidedConfig
 
 NAME = "behavior"
+DECISION_KINDS = ("imagined", "explore", "search", "no_model")
 
 
 class BehaviorConfig(Config):
@@ -51,6 +52,7 @@ class BehaviorConfig(Config):
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
+    undecided: UndecidedConfig = UndecidedConfig()  # [behavior.undecided]: when the models cannot tell
     controller: ControllerConfig = ControllerConfig()
     evolve_every_s: float = 0.5
     query_timeout_s: float = 2.0
@@ -84,7 +86,8 @@ class Behavior:
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
-                                         np.random.default_rng(rt.context.seed_for(NAME, rt.instance)))
+                                         np.random.default_rng(rt.context.seed_for(NAME, rt.instance)),
+                                         conf.undecided)
         self.lockstep = rt.context.lockstep
         self.barrier = LockstepBarrier(sorted(self.division.models))
         self.pending_bests: dict[str, dict[str, ModelBest]] = {m: {} for m in self.division.models}
@@ -247,7 +250,7 @@ class Behavior:
         n = self.selection.decisions
         if n % 50 == 0:
             self.rt.log.info("%d decisions: %s", n,
-                             {k: self.rt.counter(f"decisions.{k}") for k in ("imagined", "explore", "no_model")})
+                             {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS})
         self.command_pub.put(Command(seq=p.seq, actuators={self.conf.actuator: value}, stamp=p.stamp, by=why))
         self.digest.add([p.seq, value, why, {m: float(s.score) for m, s in sorted(self.models.slots.items())
                                              if np.isfinite(s.score)}])
@@ -306,7 +309,7 @@ class Behavior:
     # --- the run's record ------------------------------------------------------------
 
     def summary(self) -> dict:
-        return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in ("imagined", "explore", "no_model")},
+        return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS},
                 "digest": self.digest.summary(),
                 "models": {m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
                                "swaps": s.swaps} for m, s in sorted(self.models.slots.items())},
