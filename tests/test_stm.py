@@ -155,3 +155,34 @@ def test_incremental_distances_match_a_full_recomputation():
     joint = np.concatenate([stm._x[:n], stm._y[:n]], axis=1).astype(np.float64)
     full = np.sqrt(((joint[:, None] - joint[None]) ** 2).sum(-1))
     np.testing.assert_allclose(stm._dist[:n, :n], full, atol=1e-9)
+
+
+@pytest.mark.parametrize("strategy", ["fifo", "saliency", "coverage", "spread"])
+def test_a_per_context_stm_starts_over_when_the_motivation_changes(strategy):
+    stm = Stm(StmConfig(capacity=5, strategy=strategy, per_context=True), 2)
+    rng = np.random.default_rng(2)
+    for t in range(8):
+        stm.add(rng.normal(size=2), 0.5, t, context="play")
+    before = stm.version
+    assert stm.add(np.array([0.3, -0.3]), -1.0, 8, context="energy")
+    snap = stm.snapshot()
+    assert snap.targets[:, 0].tolist() == [-1.0] and snap.version == before + 1 and stm.context == "energy"
+    for t in range(9, 20):
+        stm.add(rng.normal(size=2), -1.0, t, context="energy")
+    assert (stm.snapshot().targets == -1.0).all() and stm.size >= 2   # only the new motivation's samples
+    restored = Stm(StmConfig(capacity=5, strategy=strategy, per_context=True), 2)
+    restored.restore(stm.state())
+    restored.add(np.zeros(2), 0.5, 20, context="energy")   # same context after a restart: kept
+    assert restored.size >= 2
+    if strategy == "saliency":
+        n = stm.size
+        joint = np.concatenate([stm._x[:n], stm._y[:n]], axis=1).astype(np.float64)
+        np.testing.assert_allclose(stm._dist[:n, :n], np.sqrt(((joint[:, None] - joint[None]) ** 2).sum(-1)),
+                                   atol=1e-6)
+
+
+def test_a_plain_stm_keeps_the_samples_of_every_motivation():
+    stm = Stm(StmConfig(capacity=5), 1)
+    stm.add(np.array([0.1]), 0.5, 0, context="play")
+    stm.add(np.array([0.2]), -1.0, 1, context="energy")
+    assert stm.size == 2

@@ -59,6 +59,11 @@ class StmConfig(Config):
     # How the evolvers fit these samples (sent with every snapshot): 0 the MSE, > 0 the
     # Huber loss with this delta in normalized units.
     huber_delta: float = 0.0
+    # Hold one context's samples only: a sample taken under another motivation than the
+    # stored ones empties the STM first, so the satisfaction model (and the LTM's models
+    # of that motivation, which the evolvers are seeded with) are judged on the new
+    # motivation's samples alone, not on a mix that any constant fits.
+    per_context: bool = False
 
     def __post_init__(self) -> None:
         check_range("capacity", self.capacity, 1, 100_000)
@@ -109,6 +114,8 @@ class Stm:
             raise ValueError(f"targets: {y.shape[0]} values, this STM holds {self.n_outputs}")
         if not (np.isfinite(x).all() and np.isfinite(y).all()):
             raise ValueError("sample: contains NaN or infinity")
+        if self.config.per_context and self.size and context != self.context:
+            self.size, self._next = 0, 0   # another motivation: start over
         if self.size < self.config.capacity:
             slot = self.size
             self.size += 1
