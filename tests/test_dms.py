@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mdb.messages import Perception
-from services.dms.core import Dms, DmsConfig, satisfaction
+from services.dms.core import Dms, DmsConfig, SkillConfig, satisfaction
 from services.dms.store import QStore
 
 
@@ -74,3 +74,57 @@ def test_q_tables_survive_a_restart(tmp_path):
     for t in dms.q.q:
         np.testing.assert_array_equal(again.q.q[t], dms.q.q[t])
     assert (again.q.alpha, again.q.updates) == pytest.approx((dms.q.alpha, dms.q.updates))
+
+
+def _only(skill: SkillConfig) -> DmsConfig:
+    """The default skills with ``skill`` in place of its namesake; the oracle picks it, and
+    play stays dominant after a catch (a small relief)."""
+    from services.dms.core import DriveConfig, _default_drives, _default_skills
+
+    skills = [skill if s.name == skill.name else s for s in _default_skills()]
+    drives = [DriveConfig(name="play", target="ball", relief=0.1, initial=0.5), *_default_drives()[1:]]
+    return DmsConfig(skills=skills, drives=drives, decision_every=5, policy="oracle")
+
+
+def test_a_periodic_skill_is_chosen_again_every_decision_every_iterations():
+    dms = Dms(_only(SkillConfig(name="chase_ball", motivation="play", target="ball")))
+    chosen = [dms.step(perception(seq)) and dms.active.iteration for seq in range(1, 13)]
+    assert sorted(set(chosen)) == [1, 6, 11]
+
+
+def test_an_event_skill_runs_until_its_target_is_caught():
+    dms = Dms(_only(SkillConfig(name="chase_ball", motivation="play", target="ball", mode="events",
+                                ends_on=["caught"])))
+    for seq in range(1, 20):
+        dms.step(perception(seq))                  # far from the ball: 19 iterations, one choice
+    assert dms.active.iteration == 1
+    dms.step(perception(20, ball=(0.2, 0.1)))      # caught: the skill ends, the policy chooses again
+    assert dms.dominant() == "play" and dms.motivation_changes == 0   # not an interruption
+    assert dms.active.iteration == 20 and dms.active.skill.name == "chase_ball"
+
+
+def test_an_event_skill_ends_at_its_max_iterations_or_once_it_is_blocked():
+    dms = Dms(_only(SkillConfig(name="chase_ball", motivation="play", target="ball", mode="events",
+                                max_iterations=8)))
+    starts = {dms.step(perception(seq)) and dms.active.iteration for seq in range(1, 20)}
+    assert starts == {1, 9, 17}
+    dms = Dms(DmsConfig(skills=[SkillConfig(name="chase_ball", motivation="play", target="ball"),
+                                SkillConfig(name="recharge", motivation="energy", target="dock", mode="events",
+                                            blocked_above={"battery": 0.99}),
+                                SkillConfig(name="rest", motivation="rest", target="dock")], policy="oracle"))
+    for seq in range(1, 40):
+        skill, _ = dms.step(perception(seq, battery=0.2 + 0.02 * seq, dock=(0.3, 0.0)))
+        if 0.2 + 0.02 * seq >= 0.99:
+            assert skill.name != "recharge"        # full: blocked, so it ended
+            break
+        if dms.dominant() == "energy":
+            assert skill.name == "recharge"        # no period: it runs while it is needed
+
+
+@pytest.mark.parametrize("fields, match", [({"mode": "always"}, "mode"), ({"mode": "events", "ends_on": ["docked"]},
+                                                                         "ends_on"),
+                                           ({"ends_on": ["caught"]}, "ends_on"),
+                                           ({"mode": "events", "max_iterations": -1}, "max_iterations")])
+def test_bad_skill_modes_are_rejected_by_name(fields, match):
+    with pytest.raises(ValueError, match=match):
+        SkillConfig(name="chase_ball", motivation="play", target="ball", **fields)

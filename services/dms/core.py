@@ -60,12 +60,37 @@ class DriveConfig(Config):
         check_range("weight", self.weight, 0.0)
 
 
+SKILL_MODES = ("periodic", "events")
+SKILL_EVENTS = ("caught",)
+
+
 class SkillConfig(Config):
+    """A skill of the AD architecture. Its working mode says when it ends and the policy
+    chooses again (besides an interruption by a change of the dominant motivation, and the
+    skill becoming blocked, which end it in every mode):
+
+    - ``periodic``: after ``decision_every`` iterations (the DMS's);
+    - ``events``: when one of ``ends_on`` happens (``caught``: its target is caught), or
+      after ``max_iterations`` (0: no limit). A recharge that runs until the battery is full
+      (blocked) or the motivation changes is rewarded for the charge it brought, not for
+      the search that came before it within a fixed period."""
+
     name: str
     motivation: str              # a drive's name, or "rest"
     target: str                  # the interaction target whose Q table holds it (seed 001's "user")
     # Blocked while a sensor is at or above its value (recharging with a full battery).
     blocked_above: dict[str, float] = {}
+    mode: str = "periodic"
+    ends_on: list[str] = []
+    max_iterations: int = 0
+
+    def __post_init__(self) -> None:
+        check_choice("mode", self.mode, list(SKILL_MODES))
+        for event in self.ends_on:
+            check_choice("ends_on", event, list(SKILL_EVENTS))
+        if self.ends_on and self.mode != "events":
+            raise ValueError(f"ends_on: skill {self.name!r} ends on events only with mode = \"events\"")
+        check_range("max_iterations", self.max_iterations, 0)
 
 
 class ScheduleEntry(Config):
@@ -165,6 +190,9 @@ class Skill:
     name: str
     motivation: str
     target: str
+    mode: str = "periodic"
+    ends_on: tuple[str, ...] = ()
+    max_iterations: int = 0
 
 
 @dataclass
@@ -191,7 +219,8 @@ class Dms:
 
     def __post_init__(self) -> None:
         c = self.config
-        self.skills = [Skill(s.name, s.motivation, s.target) for s in c.skills]
+        self.skills = [Skill(s.name, s.motivation, s.target, s.mode, tuple(s.ends_on), s.max_iterations)
+                       for s in c.skills]
         self.targets = c.targets
         self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
         if self.q is None:
@@ -271,7 +300,7 @@ class Dms:
             return skill, changed
         blocked = self._blocked(p)
         interrupted = self.active is not None and self.motivation_at_choice != motivation
-        due = self.active is None or self.iteration - self.active.iteration >= self.config.decision_every
+        due = self.active is None or self._ended(self.active, p)
         if not (due or interrupted or (self.active and self.active.skill.name in blocked)):
             return self.active.skill, False
         state = self.state(p, motivation)
@@ -290,6 +319,15 @@ class Dms:
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
         return skill, changed
+
+    def _ended(self, active: Decision, p: Perception) -> bool:
+        """The active skill's working mode says it is done (see :class:`SkillConfig`)."""
+        skill, ran = active.skill, self.iteration - active.iteration
+        if skill.mode == "periodic":
+            return ran >= self.config.decision_every
+        if skill.max_iterations and ran >= skill.max_iterations:
+            return True
+        return "caught" in skill.ends_on and self._caught(p, skill.target)
 
     def _choose(self, state: dict[str, int], motivation: str, blocked: set[str]) -> Skill:
         policy = self.config.policy
