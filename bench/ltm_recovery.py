@@ -3,9 +3,18 @@
 The full experiment (deploy/full.toml: ball, dock, battery, satisfaction seeing both
 targets) in lockstep on the services' own code (mdb.lab), with the DMS's motivation
 scripted: the robot plays, is made to recharge, then plays again. Measured: how many
-iterations after the return to play the satisfaction model needs to be back to its error
-before the first change, with the islands seeded from the LTM at each change of the STM's
-motivation (the evolver's `seed_on_motivation`, on by default) and without.
+iterations after the return to play the satisfaction model needs to be back, with the
+islands seeded from the LTM at each change of the STM's motivation (the evolver's
+`seed_on_motivation`, on by default) and without. Two measures of "back":
+
+- on the play samples (the headline): the behaviour's current satisfaction model is
+  scored on a fixed set of play samples, the satisfaction STM at the end of the first play
+  phase; back when its error there is within 1.5x of its median over that phase's last 15
+  iterations. This asks whether the robot knows play's satisfaction again.
+- on the STM (the evolver's reported fitness on its current STM): back when within 1.5x
+  of its median before the first change. Just after the return the STM still holds the
+  recharge phase's samples; where those are all alike (the dock out of view, satisfaction
+  0) any model fits them, and a model that knows nothing of play is "back" at once.
 
     python bench/ltm_recovery.py [--quick] [--seeds A-B] [--config FILE] [--json PATH] [--jobs N]
 """
@@ -22,9 +31,10 @@ import numpy as np
 from benchlib import parse_seeds, write_json
 
 
-def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int]) -> int | None:
-    """Iterations after the return to play until the satisfaction model's error is back
-    within 1.5x of its median before the first change (None: not within the phase)."""
+def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int]) -> dict[str, int | None]:
+    """Iterations after the return to play until the satisfaction model is back, by each
+    measure (None: not within the phase)."""
+    from mdb.genome import mse
     from mdb.lab import InProcessRun, replace_config
     from services.dms.core import ScheduleEntry
 
@@ -40,14 +50,32 @@ def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int]) ->
         return conf
 
     with InProcessRun(config, seed=seed, edit=edit) as run:
-        first = [run.step() for _ in range(play1)]
-        target = 1.5 * float(np.median([r.fitness["s_satisfaction"] for r in first[-15:] if "s_satisfaction" in r.fitness]))
+        models = run.behavior.models
+        first, currents = [], []
+        for _ in range(play1):
+            first.append(run.step())
+            currents.append(models.get("s_satisfaction"))
+        slot = models.slots["s_satisfaction"]
+        play_x, play_y = slot.x.copy(), slot.y.copy()
+
+        def on_play(genome) -> float:
+            return float("inf") if genome is None else mse(genome, play_x, play_y)
+
+        play_target = 1.5 * float(np.median([on_play(g) for g in currents[-15:]]))
+        stm_target = 1.5 * float(np.median([r.fitness["s_satisfaction"] for r in first[-15:]
+                                            if "s_satisfaction" in r.fitness]))
         for _ in range(energy):
             run.step()
+        back: dict[str, int | None] = {"play_samples": None, "stm": None}
         for i in range(1, play2 + 1):
-            if run.step().fitness.get("s_satisfaction", np.inf) <= target:
-                return i
-        return None
+            record = run.step()
+            if back["stm"] is None and record.fitness.get("s_satisfaction", np.inf) <= stm_target:
+                back["stm"] = i
+            if back["play_samples"] is None and on_play(models.get("s_satisfaction")) <= play_target:
+                back["play_samples"] = i
+            if None not in back.values():
+                break
+        return back
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,18 +92,34 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(ns.config, seed, ltm, phases) for seed in seeds for ltm in (True, False)]
     with ProcessPoolExecutor(max(1, ns.jobs), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(recovery, *zip(*jobs)))
+    # with_ltm / without_ltm: on the play samples; *_stm_fitness: on the STM (see above).
     out = {"config": ns.config, "phases_play_energy_play": list(phases), "seeds": seeds,
-           "with_ltm": [], "without_ltm": []}
+           "with_ltm": [], "without_ltm": [], "with_ltm_stm_fitness": [], "without_ltm_stm_fitness": []}
     for (_, seed, ltm, _), r in zip(jobs, results):
-        out["with_ltm" if ltm else "without_ltm"].append(r)
-        print(f"seed {seed} {'with' if ltm else 'without'} LTM seeds: back to its error after {r} iterations")
+        key = "with_ltm" if ltm else "without_ltm"
+        out[key].append(r["play_samples"])
+        out[f"{key}_stm_fitness"].append(r["stm"])
+        print(f"seed {seed} {'with' if ltm else 'without'} LTM seeds: back on the play samples after "
+              f"{r['play_samples']} iterations (on the STM: {r['stm']})")
     cap = phases[2] + 1
-    for k in ("with_ltm", "without_ltm"):
-        out[f"median_recovery_iterations_{k}"] = float(np.median([cap if x is None else x for x in out[k]]))
+
+    def capped(xs: list[int | None]) -> list[int]:
+        return [cap if x is None else x for x in xs]
+
+    for k in ("with_ltm", "without_ltm", "with_ltm_stm_fitness", "without_ltm_stm_fitness"):
+        out[f"median_recovery_iterations_{k}"] = float(np.median(capped(out[k])))
+    ratios = [b / a for a, b in zip(capped(out["with_ltm"]), capped(out["without_ltm"]))]
+    out["seeds_at_least_2x_faster_with_ltm"] = [s for s, r in zip(seeds, ratios) if r >= 2.0]
+    out["seeds_slower_with_ltm"] = [s for s, r in zip(seeds, ratios) if r < 1.0]
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     print(f"\nRecovery of the satisfaction model after returning to play ({len(seeds)} seeds; a seed that does "
-          f"not recover counts as {cap}): median {out['median_recovery_iterations_with_ltm']:.0f} iterations "
-          f"with the LTM's seeds, {out['median_recovery_iterations_without_ltm']:.0f} without ({out['wall_s']} s)")
+          f"not recover counts as {cap}), on the play samples: median "
+          f"{out['median_recovery_iterations_with_ltm']:.0f} iterations with the LTM's seeds, "
+          f"{out['median_recovery_iterations_without_ltm']:.0f} without; at least 2x faster with the LTM on "
+          f"{len(out['seeds_at_least_2x_faster_with_ltm'])}/{len(seeds)} seeds, slower on "
+          f"{len(out['seeds_slower_with_ltm'])}. On the STM: "
+          f"{out['median_recovery_iterations_with_ltm_stm_fitness']:.0f} with, "
+          f"{out['median_recovery_iterations_without_ltm_stm_fitness']:.0f} without ({out['wall_s']} s)")
     if ns.json:
         write_json(ns.json, out)
     return 0
