@@ -163,9 +163,13 @@ class Behavior:
                     self.rt.count("model_swaps")
                     self._tally(model, worker, "adopted")
             self.pending_bests[model].clear()
-        self.rt.set_status(models={m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
-                                       "swaps": s.swaps} for m, s in self.models.slots.items()},
-                           islands={m: {w: dict(c) for w, c in ws.items()} for m, ws in self.islands.items()})
+        self.rt.set_status(**self._models_record())
+
+    def _models_record(self) -> dict:
+        """Each model's version, score and swaps, and each island's tally (copies)."""
+        return {"models": {m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
+                               "swaps": s.swaps} for m, s in sorted(self.models.slots.items())},
+                "islands": {m: {w: dict(c) for w, c in ws.items()} for m, ws in self.islands.items()}}
 
     def _tally(self, model: str, worker: str, what: str) -> None:
         counts = self.islands[model].setdefault(worker, {"bests": 0, "adopted": 0})
@@ -311,9 +315,7 @@ class Behavior:
     def summary(self) -> dict:
         return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS},
                 "digest": self.digest.summary(),
-                "models": {m: {"version": s.version, "score": s.score if np.isfinite(s.score) else None,
-                               "swaps": s.swaps} for m, s in sorted(self.models.slots.items())},
-                "islands": self.islands}
+                **self._models_record()}
 
     def close(self) -> None:
         self.tracer.close()
