@@ -10,7 +10,8 @@ otherwise). Per seed: mean wellbeing over the second half for each policy;
 battery; the greedy Q policy in each visited state against the oracle's choice
 (`policy_agreement`); skill switches per 100 iterations.
 
-    python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE] [--json PATH] [--jobs N]
+    python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE]
+                        [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]
 """
 
 from __future__ import annotations
@@ -23,17 +24,21 @@ from multiprocessing import get_context
 
 import numpy as np
 
-from benchlib import parse_seeds, write_json
+from benchlib import config_overrides, parse_seeds, write_json
 
 POLICIES = ("q", "random", "oracle")
 
 
-def run_policy(config: str, seed: int, policy: str, iterations: int) -> dict:
+def run_policy(config: str, seed: int, policy: str, iterations: int, settings: list[str] | None = None) -> dict:
     """One lockstep run of ``config`` with the DMS's ``policy``: its DMS summary and catches."""
     from mdb.lab import InProcessRun, replace_config
 
     t0 = time.perf_counter()
-    edit = lambda name, conf: replace_config(conf, policy=policy) if hasattr(conf, "policy") else conf  # noqa: E731
+    overrides = config_overrides(settings)
+
+    def edit(name, conf):
+        conf = overrides(name, conf)
+        return replace_config(conf, policy=policy) if hasattr(conf, "policy") else conf
     with InProcessRun(config, seed=seed, edit=edit) as run:
         if run.dms is None:
             raise SystemExit(f"{config}: the deployment has no DMS service")
@@ -56,16 +61,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", help="A-B or A,B,C (default 0-5; --quick 0-1)")
     ap.add_argument("--iterations", type=int, help="iterations per run (default 1000; --quick 150)")
     ap.add_argument("--config", default="deploy/full.toml", help="deployment file (default: the full experiment)")
+    ap.add_argument("--set", action="append", metavar="PROCESS.FIELD=VALUE", dest="settings",
+                    help="override a setting of every process whose name starts with PROCESS (TOML value)")
     ap.add_argument("--jobs", type=int, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-5"))
     iterations = ns.iterations or (150 if ns.quick else 1000)
     jobs = ns.jobs or max(1, len(__import__("os").sched_getaffinity(0)))
+    config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
     t0 = time.perf_counter()
     work = [(seed, policy) for seed in seeds for policy in POLICIES]
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
-        futures = {w: pool.submit(run_policy, ns.config, w[0], w[1], iterations) for w in work}
+        futures = {w: pool.submit(run_policy, ns.config, w[0], w[1], iterations, ns.settings) for w in work}
         runs = {w: f.result() for w, f in futures.items()}
     per_seed = []
     for seed in seeds:
@@ -82,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                          "skills_per_motivation": by["q"]["skills_per_motivation"],
                          "greedy_policy": by["q"]["greedy_policy"],
                          "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
-    result = {"config": ns.config, "seeds": seeds, "iterations": iterations, **summarize(per_seed),
+    result = {"config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations, **summarize(per_seed),
               "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed}
     report(result)
     if ns.json:

@@ -16,7 +16,8 @@ islands seeded from the LTM at each change of the STM's motivation (the evolver'
   recharge phase's samples; where those are all alike (the dock out of view, satisfaction
   0) any model fits them, and a model that knows nothing of play is "back" at once.
 
-    python bench/ltm_recovery.py [--quick] [--seeds A-B] [--config FILE] [--json PATH] [--jobs N]
+    python bench/ltm_recovery.py [--quick] [--seeds A-B] [--config FILE] [--set PROCESS.FIELD=VALUE ...]
+                                 [--json PATH] [--jobs N]
 """
 
 from __future__ import annotations
@@ -28,10 +29,11 @@ from multiprocessing import get_context
 
 import numpy as np
 
-from benchlib import parse_seeds, write_json
+from benchlib import config_overrides, parse_seeds, write_json
 
 
-def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int]) -> dict[str, int | None]:
+def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int],
+             settings: list[str] | None = None) -> dict[str, int | None]:
     """Iterations after the return to play until the satisfaction model is back, by each
     measure (None: not within the phase)."""
     from mdb.genome import mse
@@ -42,7 +44,10 @@ def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int]) ->
     schedule = [ScheduleEntry(at=0, motivation="play"), ScheduleEntry(at=play1, motivation="energy"),
                 ScheduleEntry(at=play1 + energy, motivation="play")]
 
+    overrides = config_overrides(settings)
+
     def edit(name, conf):
+        conf = overrides(name, conf)
         if name == "dms":
             return replace_config(conf, motivation_schedule=schedule)
         if hasattr(conf, "seed_on_motivation"):
@@ -83,19 +88,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 seeds, shorter phases")
     ap.add_argument("--seeds", help="A-B or A,B,C (default 0-5; --quick 0-1)")
     ap.add_argument("--config", default="deploy/full.toml", help="the deployment (default: the full experiment)")
+    ap.add_argument("--set", action="append", metavar="PROCESS.FIELD=VALUE", dest="settings",
+                    help="override a setting of every process whose name starts with PROCESS (TOML value), "
+                         "e.g. memory.stm_models.s_satisfaction.per_context=true")
     ap.add_argument("--jobs", type=int, default=2, help="processes running seeds side by side")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds) if ns.seeds else ([0, 1] if ns.quick else list(range(6)))
     phases = (50, 30, 30) if ns.quick else (80, 50, 60)
+    config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
     t0 = time.perf_counter()
-    jobs = [(ns.config, seed, ltm, phases) for seed in seeds for ltm in (True, False)]
+    jobs = [(ns.config, seed, ltm, phases, ns.settings) for seed in seeds for ltm in (True, False)]
     with ProcessPoolExecutor(max(1, ns.jobs), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(recovery, *zip(*jobs)))
     # with_ltm / without_ltm: on the play samples; *_stm_fitness: on the STM (see above).
-    out = {"config": ns.config, "phases_play_energy_play": list(phases), "seeds": seeds,
+    out = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases), "seeds": seeds,
            "with_ltm": [], "without_ltm": [], "with_ltm_stm_fitness": [], "without_ltm_stm_fitness": []}
-    for (_, seed, ltm, _), r in zip(jobs, results):
+    for (_, seed, ltm, _, _), r in zip(jobs, results):
         key = "with_ltm" if ltm else "without_ltm"
         out[key].append(r["play_samples"])
         out[f"{key}_stm_fitness"].append(r["stm"])

@@ -73,6 +73,16 @@ def test_store_criterion_needs_success_and_stability():
     assert t.observe(7, 0.007, "rest")        # the motivation changed: a new context
 
 
+def test_store_criterion_judges_clearly_better_on_the_current_data():
+    """The stored model's fitness was measured on an older STM: on the data the STM holds
+    now it may be far worse, and a newer model that fits those data is stored again."""
+    t = Tracker(StoreCriterion(success_mse=0.01, stable_versions=2, stability=1.0, improve_factor=0.7))
+    assert not t.observe(1, 0.0003, "play") and t.observe(2, 0.0003, "play")   # fitted to a few alike samples
+    assert not t.observe(3, 0.004, "play")                    # by the stored number alone: worse
+    assert t.observe(4, 0.004, "play", now=(0.004, 4.1))      # on the data of now: far better
+    assert not t.observe(5, 0.004, "play", now=(0.004, 0.005))  # only a little better
+
+
 def _genome(seed: int) -> Genome:
     return Genome.random([3, 4, 1], np.random.default_rng(seed), scale=0.5)
 
@@ -112,17 +122,27 @@ def test_ltm_retrieval_puts_the_asked_motivation_first(tmp_path):
     ltm.close()
 
 
-def test_ltm_size_bound_replaces_the_worst(tmp_path):
+def test_ltm_size_bound_drops_the_oldest_of_the_most_crowded_motivation(tmp_path):
     ltm = Ltm(tmp_path / "m.sqlite", max_per_model=3)
-    for i, f in enumerate([0.5, 0.3, 0.4]):
-        ltm.store(Entry(model="w", genome=_genome(i), fitness=f))
-    assert ltm.store(Entry(model="w", genome=_genome(9), fitness=0.9)) is None  # worse than all
-    assert ltm.store(Entry(model="w", genome=_genome(8), fitness=0.1)) is not None
-    assert sorted(e.fitness for e in ltm.entries("w")) == [0.1, 0.3, 0.4]
+    for i, (f, motivation) in enumerate([(0.0001, "play"), (0.3, "play"), (0.4, "energy")]):
+        ltm.store(Entry(model="w", genome=_genome(i), fitness=f, motivation=motivation, created=1.0 + i))
+    # A worse stored fitness is no reason to be refused: it was measured on another STM.
+    assert ltm.store(Entry(model="w", genome=_genome(9), fitness=0.9, motivation="energy", created=10.0))
+    # Play and energy hold two each now: the newcomer's motivation gives up its oldest.
+    assert ltm.store(Entry(model="w", genome=_genome(8), fitness=0.5, motivation="play", created=11.0))
+    assert [(e.fitness, e.motivation) for e in ltm.entries("w")] == [(0.5, "play"), (0.9, "energy"), (0.3, "play")]
     ltm.close()
     again = Ltm(tmp_path / "m.sqlite", max_per_model=3)  # survives a restart
     assert again.count("w") == 3
     again.close()
+
+
+def test_ltm_without_data_offers_the_newest_of_the_motivation_first(tmp_path):
+    ltm = Ltm(tmp_path / "m.sqlite", max_per_model=10)
+    for i, motivation in enumerate(["play", "play", "energy"]):
+        ltm.store(Entry(model="w", genome=_genome(i), fitness=0.001 * (3 - i), motivation=motivation, created=1.0 + i))
+    assert [e.genome for e in ltm.by_context(ltm.entries("w"), "play")] == [_genome(1), _genome(0), _genome(2)]
+    ltm.close()
 
 
 def _memory(tmp_path, **conf) -> Memory:
@@ -217,6 +237,32 @@ def test_the_store_rule_survives_a_restart_of_the_memory(tmp_path):
     assert not again.on_model_best(best(3, 0.004)) and not again.on_model_best(best(4, 0.004))  # worse: not stored
     assert again.on_model_best(best(5, 0.001))          # clearly better: stored
     assert again.ltm.count("w_ball_angle") == 2
+    assert again.trackers["w_ball_angle"].stored_genome == genome
+
+
+def test_a_model_is_stored_again_once_it_beats_the_stored_one_on_the_current_stm(tmp_path):
+    criterion = StoreCriterion(success_mse=0.01, stable_versions=2, stability=1.0, improve_factor=0.7)
+    m = _memory(tmp_path, store=criterion)
+    for seq in range(6):
+        m.add_perception(_perception(seq, d=1.0 + seq / 10))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    snap = m.stms["w_ball_angle"].snapshot()
+    assert len(snap.inputs) >= 3
+    rng = np.random.default_rng(3)
+    poor = Genome.random([snap.inputs.shape[1], 4, 1], rng, scale=2.0)
+    good = Genome.random([snap.inputs.shape[1], 4, 1], rng, scale=0.01)
+    assert mse(good, snap.inputs, snap.targets) < 0.7 * mse(poor, snap.inputs, snap.targets)
+
+    def best(genome, version, fitness):
+        return ModelBest(model="w_ball_angle", worker="x", genome=genome, fitness=fitness, stm_version=version,
+                         generation=version)
+
+    assert not m.on_model_best(best(poor, 1, 0.0001)) and m.on_model_best(best(poor, 2, 0.0001))
+    # The good model reports a worse fitness than the poor one once did, but it is far
+    # better on the samples the STM holds now: stored.
+    assert not m.on_model_best(best(poor, 3, 0.0001))     # the same model again: never twice
+    assert m.on_model_best(best(good, 4, 0.002))
+    assert m.ltm.count("w_ball_angle") == 2
 
 
 def test_stm_versions_are_never_reused_after_a_crash(tmp_path):

@@ -13,7 +13,7 @@ import numpy as np
 
 from mdb.config import Config, check_range
 from mdb.division import Division, DivisionConfig, ModelSpec, divide
-from mdb.genome import Genome, forward
+from mdb.genome import Genome, forward, mse
 from mdb.messages import Action, LtmEntry, LtmReply, Matrix, ModelBest, Perception, Satisfaction, StmSnapshot
 from mdb.robot_config import RobotConfig
 from services.memory.criterion import StoreCriterion, Tracker
@@ -245,13 +245,27 @@ class Memory:
         self.check_genome(best.model, best.genome, "ModelBest")
         genome = best.genome
         self.stms[best.model].predictor = lambda x, g=genome: forward(g, x)
-        if self.trackers[best.model].observe(best.stm_version, best.fitness, self.motivation):
+        tracker = self.trackers[best.model]
+        if tracker.observe(best.stm_version, best.fitness, self.motivation, self._errors_now(best.model, genome)):
             self.store(Entry(model=best.model, genome=genome, fitness=best.fitness,
                              motivation=self.motivation,
-                             fitness_history=tuple(f for _, f in self.trackers[best.model].history),
+                             fitness_history=tuple(f for _, f in tracker.history),
                              stm_summary=self.stm_summary(best.model)))
+            tracker.stored_genome = genome
             return True
         return False
+
+    def _errors_now(self, model: str, genome: Genome) -> tuple[float, float] | None:
+        """``genome``'s and the last stored model's errors on the current STM (None when
+        either cannot be scored there)."""
+        stored = self.trackers[model].stored_genome
+        stm = self.stms[model]
+        if stored is None or not stm.size:
+            return None
+        snap = stm.snapshot()
+        delta = stm.config.huber_delta
+        errors = (mse(genome, snap.inputs, snap.targets, delta), mse(stored, snap.inputs, snap.targets, delta))
+        return errors if all(np.isfinite(errors)) else None
 
     def store(self, entry: Entry) -> int | None:
         self.check_genome(entry.model, entry.genome, "LtmEntry")
@@ -311,6 +325,7 @@ class Memory:
             if entries:
                 last = max(entries, key=lambda e: (e.created, e.entry_id or 0))
                 tracker.stored_fitness, tracker.stored_motivation = last.fitness, last.motivation
+                tracker.stored_genome = last.genome
         for model, blob in self.ltm.load_stm().items():
             stm = self.stms.get(model)
             if stm is None:

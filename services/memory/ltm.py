@@ -2,9 +2,13 @@
 
 One database file per memory service (WAL journal, ``synchronous=FULL``: an entry whose
 ``store`` returned is on disk and survives a SIGKILL or a power cut). Retrieval re-scores
-every stored model of a model id on the current STM and returns the best ``k``. Each model
-id keeps at most ``max_per_model`` entries; when full, the entry with the worst stored
-fitness makes room (unless the newcomer is worse still).
+every stored model of a model id on the current STM and returns the best ``k``, those of
+the asked motivation first. Each model id keeps at most ``max_per_model`` entries; when
+full, the oldest entry of the motivation with the most entries makes room. Not the worst
+stored fitness: fitnesses were measured on different STMs, and the lowest belong to young
+models fitted to a few alike samples, which would then never leave. A model is stored
+again only once it is clearly better on the current data (``criterion``), so under one
+motivation a newer entry supersedes the older ones.
 
 The STM state is kept in the same database (table ``stm``) so that a restarted memory
 service resumes with the samples it had.
@@ -15,6 +19,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,19 +81,19 @@ class Ltm:
     def close(self) -> None:
         self.db.close()
 
-    def store(self, entry: Entry) -> int | None:
-        """Store ``entry``; its id, or None when it is worse than a full model's every entry."""
+    def store(self, entry: Entry) -> int:
+        """Store ``entry`` (making room when the model is full); its id."""
         g = entry.genome
         with self.db:  # one transaction: the bound and the insert together
             self.db.execute("BEGIN IMMEDIATE")
-            rows = self.db.execute("SELECT id, fitness FROM ltm WHERE model = ? ORDER BY fitness DESC",
+            rows = self.db.execute("SELECT id, motivation FROM ltm WHERE model = ? ORDER BY created, id",
                                    (entry.model,)).fetchall()
             if len(rows) >= self.max_per_model:
-                worst_id, worst_fitness = rows[0]
-                if entry.fitness >= worst_fitness:
-                    self.db.execute("ROLLBACK")
-                    return None
-                self.db.execute("DELETE FROM ltm WHERE id = ?", (worst_id,))
+                counts = Counter(m for _, m in rows)
+                # The most crowded motivation gives up its oldest; on a tie, the newcomer's own.
+                crowded = max(counts, key=lambda m: (counts[m], m == entry.motivation))
+                oldest = next(i for i, m in rows if m == crowded)
+                self.db.execute("DELETE FROM ltm WHERE id = ?", (oldest,))
             cur = self.db.execute(
                 "INSERT INTO ltm (model, motivation, layers, activation, output_activation, weights,"
                 " fitness, fitness_history, stm_summary, created) VALUES (?,?,?,?,?,?,?,?,?,?)",
@@ -99,9 +104,10 @@ class Ltm:
             return int(cur.lastrowid)
 
     def entries(self, model: str) -> list[Entry]:
+        """``model``'s entries, newest first."""
         rows = self.db.execute(
             "SELECT id, model, motivation, layers, activation, output_activation, weights, fitness,"
-            " fitness_history, stm_summary, created FROM ltm WHERE model = ? ORDER BY fitness ASC",
+            " fitness_history, stm_summary, created FROM ltm WHERE model = ? ORDER BY created DESC, id DESC",
             (model,)).fetchall()
         out = []
         for r in rows:
