@@ -11,6 +11,13 @@ islands seeded from the LTM at each change of the STM's motivation (the evolver'
   scored on a fixed set of play samples, the satisfaction STM at the end of the first play
   phase; back when its error there is within 1.5x of its median over that phase's last 15
   iterations. This asks whether the robot knows play's satisfaction again.
+- on fresh play samples: the same question asked of samples no model had seen yet, the
+  satisfaction STM at the end of the second play phase (its newest ``capacity`` samples).
+  The models current in the first iterations back are scored on them; back when within
+  1.5x of the median of play1's last 15 models there. Only the iterations before those
+  samples were taken count (60 - 20 = 40 of them in the full run). It matters once an
+  STM resumes a motivation with its old samples (``resume_context``): the play samples
+  above are then the very samples the models are fitted to on the return.
 - on the STM (the evolver's reported fitness on its current STM): back when within 1.5x
   of its median before the first change. Just after the return the STM still holds the
   recharge phase's samples; where those are all alike (the dock out of view, satisfaction
@@ -71,15 +78,27 @@ def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int],
                                             if "s_satisfaction" in r.fitness]))
         for _ in range(energy):
             run.step()
-        back: dict[str, int | None] = {"play_samples": None, "stm": None}
+        back: dict[str, int | None] = {"play_samples": None, "fresh_samples": None, "stm": None}
+        seconds = []
         for i in range(1, play2 + 1):
             record = run.step()
+            seconds.append(models.get("s_satisfaction"))
             if back["stm"] is None and record.fitness.get("s_satisfaction", np.inf) <= stm_target:
                 back["stm"] = i
             if back["play_samples"] is None and on_play(models.get("s_satisfaction")) <= play_target:
                 back["play_samples"] = i
-            if None not in back.values():
-                break
+        # The newest samples of the second play phase, taken after the first `unseen`
+        # iterations: the models current until then had not seen them.
+        fresh_x, fresh_y = slot.x.copy(), slot.y.copy()
+        unseen = play2 - len(fresh_x)
+
+        def on_fresh(genome) -> float:
+            return float("inf") if genome is None else mse(genome, fresh_x, fresh_y)
+
+        fresh_target = 1.5 * float(np.median([on_fresh(g) for g in currents[-15:]]))
+        back["fresh_samples"] = next((i for i, g in enumerate(seconds[:unseen], 1) if on_fresh(g) <= fresh_target),
+                                     None)
+        back["fresh_horizon"] = unseen
         return back
 
 
@@ -103,30 +122,48 @@ def main(argv: list[str] | None = None) -> int:
         results = list(pool.map(recovery, *zip(*jobs)))
     # with_ltm / without_ltm: on the play samples; *_stm_fitness: on the STM (see above).
     out = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases), "seeds": seeds,
-           "with_ltm": [], "without_ltm": [], "with_ltm_stm_fitness": [], "without_ltm_stm_fitness": []}
+           "with_ltm": [], "without_ltm": [], "with_ltm_fresh_samples": [], "without_ltm_fresh_samples": [],
+           "with_ltm_stm_fitness": [], "without_ltm_stm_fitness": []}
     for (_, seed, ltm, _, _), r in zip(jobs, results):
         key = "with_ltm" if ltm else "without_ltm"
         out[key].append(r["play_samples"])
+        out[f"{key}_fresh_samples"].append(r["fresh_samples"])
         out[f"{key}_stm_fitness"].append(r["stm"])
+        out["fresh_horizon_iterations"] = r["fresh_horizon"]
         print(f"seed {seed} {'with' if ltm else 'without'} LTM seeds: back on the play samples after "
-              f"{r['play_samples']} iterations (on the STM: {r['stm']})")
+              f"{r['play_samples']} iterations (on fresh play samples: {r['fresh_samples']}; on the STM: {r['stm']})")
     cap = phases[2] + 1
+    fresh_cap = out.get("fresh_horizon_iterations", 0) + 1
 
-    def capped(xs: list[int | None]) -> list[int]:
-        return [cap if x is None else x for x in xs]
+    def capped(xs: list[int | None], c: int = cap) -> list[int]:
+        return [c if x is None else x for x in xs]
 
     for k in ("with_ltm", "without_ltm", "with_ltm_stm_fitness", "without_ltm_stm_fitness"):
         out[f"median_recovery_iterations_{k}"] = float(np.median(capped(out[k])))
-    ratios = [b / a for a, b in zip(capped(out["with_ltm"]), capped(out["without_ltm"]))]
+    for k in ("with_ltm", "without_ltm"):
+        out[f"median_recovery_iterations_{k}_fresh_samples"] = float(np.median(capped(out[f"{k}_fresh_samples"],
+                                                                                       fresh_cap)))
+
+    def faster(a: list[int | None], b: list[int | None], c: int) -> list[float]:
+        return [y / x for x, y in zip(capped(a, c), capped(b, c))]
+
+    ratios = faster(out["with_ltm"], out["without_ltm"], cap)
     out["seeds_at_least_2x_faster_with_ltm"] = [s for s, r in zip(seeds, ratios) if r >= 2.0]
     out["seeds_slower_with_ltm"] = [s for s, r in zip(seeds, ratios) if r < 1.0]
+    fresh = faster(out["with_ltm_fresh_samples"], out["without_ltm_fresh_samples"], fresh_cap)
+    out["seeds_at_least_2x_faster_with_ltm_fresh_samples"] = [s for s, r in zip(seeds, fresh) if r >= 2.0]
+    out["seeds_slower_with_ltm_fresh_samples"] = [s for s, r in zip(seeds, fresh) if r < 1.0]
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     print(f"\nRecovery of the satisfaction model after returning to play ({len(seeds)} seeds; a seed that does "
           f"not recover counts as {cap}), on the play samples: median "
           f"{out['median_recovery_iterations_with_ltm']:.0f} iterations with the LTM's seeds, "
           f"{out['median_recovery_iterations_without_ltm']:.0f} without; at least 2x faster with the LTM on "
           f"{len(out['seeds_at_least_2x_faster_with_ltm'])}/{len(seeds)} seeds, slower on "
-          f"{len(out['seeds_slower_with_ltm'])}. On the STM: "
+          f"{len(out['seeds_slower_with_ltm'])}. On fresh play samples (within {fresh_cap - 1} iterations): "
+          f"{out['median_recovery_iterations_with_ltm_fresh_samples']:.0f} with, "
+          f"{out['median_recovery_iterations_without_ltm_fresh_samples']:.0f} without, 2x faster on "
+          f"{len(out['seeds_at_least_2x_faster_with_ltm_fresh_samples'])}/{len(seeds)}, slower on "
+          f"{len(out['seeds_slower_with_ltm_fresh_samples'])}. On the STM: "
           f"{out['median_recovery_iterations_with_ltm_stm_fitness']:.0f} with, "
           f"{out['median_recovery_iterations_without_ltm_stm_fitness']:.0f} without ({out['wall_s']} s)")
     if ns.json:

@@ -181,6 +181,44 @@ def test_a_per_context_stm_starts_over_when_the_motivation_changes(strategy):
                                    atol=1e-6)
 
 
+@pytest.mark.parametrize("strategy", ["fifo", "saliency", "coverage", "spread"])
+def test_a_resuming_stm_takes_a_motivation_up_where_it_left_it(strategy):
+    conf = StmConfig(capacity=5, strategy=strategy, per_context=True, resume_context=True)
+    stm = Stm(conf, 2)
+    rng = np.random.default_rng(4)
+    for t in range(8):
+        stm.add(rng.normal(size=2), 0.5, t, context="play")
+    play = stm.snapshot()
+    stm.add(np.array([0.3, -0.3]), -1.0, 8, context="energy")       # a motivation not met before: empty
+    assert stm.snapshot().targets[:, 0].tolist() == [-1.0]
+    stm.add(np.array([0.1, 0.1]), -1.0, 9, context="energy")
+    # The journal keeps the left motivation's samples: a restart between the two resumes too.
+    again = Stm(conf, 2)
+    again.restore(stm.state())
+    for s in (stm, again):
+        version = s.version
+        s.add(np.array([0.9, 0.9]), 0.7, 10, context="play")   # spread/saliency may not keep it
+        snap = s.snapshot()
+        assert s.version == version + 1 and s.context == "play"     # the content changed either way
+        old = {r.tobytes() for r in np.hstack([play.inputs, play.targets])}
+        rows = [r.tobytes() for r in np.hstack([snap.inputs, snap.targets])]
+        # Play's samples are back (one of them may have made room for the new sample).
+        assert sum(r in old for r in rows) >= min(len(old), conf.capacity - 1)
+        assert (snap.targets != -1.0).all()
+        s.add(np.array([0.2, 0.2]), -1.0, 11, context="energy")       # and energy's two come back
+        assert sorted(s.snapshot().targets[:, 0].tolist()) == [-1.0, -1.0, -1.0]
+        if strategy == "saliency":
+            n = s.size
+            joint = np.concatenate([s._x[:n], s._y[:n]], axis=1).astype(np.float64)
+            np.testing.assert_allclose(s._dist[:n, :n], np.sqrt(((joint[:, None] - joint[None]) ** 2).sum(-1)),
+                                       atol=1e-6)
+
+
+def test_resume_context_needs_per_context():
+    with pytest.raises(ValueError, match="resume_context: needs per_context"):
+        StmConfig(resume_context=True)
+
+
 def test_a_plain_stm_keeps_the_samples_of_every_motivation():
     stm = Stm(StmConfig(capacity=5), 1)
     stm.add(np.array([0.1]), 0.5, 0, context="play")

@@ -64,9 +64,18 @@ class StmConfig(Config):
     # of that motivation, which the evolvers are seeded with) are judged on the new
     # motivation's samples alone, not on a mix that any constant fits.
     per_context: bool = False
+    # With per_context: a motivation met before starts from the samples its STM held when
+    # the robot left it, not empty. A satisfaction STM that starts empty is judged on one,
+    # two, three samples after the return, which any network fits; the evolvers then
+    # prefer a model fitted to those few over the LTM's model of the motivation
+    # (bench/ltm_recovery.py: errors of 0.4-7.8 on the play samples in the first
+    # iterations back, against 0.0007 for the LTM's newest play model).
+    resume_context: bool = False
 
     def __post_init__(self) -> None:
         check_range("capacity", self.capacity, 1, 100_000)
+        if self.resume_context and not self.per_context:
+            raise ValueError("resume_context: needs per_context = true (an STM that holds one motivation)")
         check_range("huber_delta", self.huber_delta, 0.0, 2.0)
         check_choice("strategy", self.strategy, STRATEGIES)
         if self.strategy == "spread" and self.capacity > SPREAD_MAX_CAPACITY:
@@ -102,6 +111,7 @@ class Stm:
         self._next = 0          # FIFO ring position
         self.predictor: Predictor | None = None
         self.context = ""       # the motivation the newest stored sample was taken under
+        self._banks: dict[str, dict] = {}   # resume_context: each left motivation's samples
 
     def add(self, x: np.ndarray, y: float | np.ndarray, t: int, relevance: float = 1.0, context: str = "") -> bool:
         """Offer a sample seen at iteration ``t`` (``y``: one target per output); return
@@ -115,7 +125,19 @@ class Stm:
         if not (np.isfinite(x).all() and np.isfinite(y).all()):
             raise ValueError("sample: contains NaN or infinity")
         if self.config.per_context and self.size and context != self.context:
-            self.size, self._next = 0, 0   # another motivation: start over
+            self._switch_context(context)
+            self.context = context
+            if not self._store(x, y, t, relevance):
+                self.version += 1   # the sample was not kept, but the content changed
+                return False
+            return True
+        if not self._store(x, y, t, relevance):
+            return False
+        self.context = context
+        return True
+
+    def _store(self, x: np.ndarray, y: np.ndarray, t: int, relevance: float) -> bool:
+        """Put the sample in by the strategy; True when it was kept (a new version)."""
         if self.size < self.config.capacity:
             slot = self.size
             self.size += 1
@@ -137,8 +159,34 @@ class Stm:
         if self._dist is not None:
             self._update_distances(slot)
         self.version += 1
-        self.context = context
         return True
+
+    def _switch_context(self, context: str) -> None:
+        """Another motivation: start over, or (resume_context) from what it held when left."""
+        if self.config.resume_context:
+            self._banks[self.context] = self._content()
+        bank = self._banks.pop(context, None) if self.config.resume_context else None
+        if bank is None:
+            self.size, self._next = 0, 0
+        else:
+            self._load_content(bank)
+
+    def _content(self) -> dict:
+        n = self.size
+        return {"size": n, "next": self._next, "x": self._x[:n].tobytes(), "y": self._y[:n].tobytes(),
+                "time": self._time[:n].tobytes(), "relevance": self._relevance[:n].tobytes()}
+
+    def _load_content(self, c: dict) -> None:
+        n = min(int(c["size"]), self.config.capacity)
+        self._x[:n] = np.frombuffer(c["x"], np.float32).reshape(-1, self.n_inputs)[:n]
+        self._y[:n] = np.frombuffer(c["y"], np.float32).reshape(-1, self.n_outputs)[:n]
+        self._time[:n] = np.frombuffer(c["time"], np.int64)[:n]
+        self._relevance[:n] = np.frombuffer(c["relevance"], np.float32)[:n]
+        self.size = n
+        self._next = int(c["next"]) % self.config.capacity
+        if self._dist is not None:
+            for slot in range(n):
+                self._update_distances(slot)
 
     def _least_spread(self, x: np.ndarray) -> int | None:
         """The stored slot to overwrite with ``x``, or None when ``x`` itself adds least.
@@ -216,21 +264,16 @@ class Stm:
     # --- persistence -------------------------------------------------------------------
 
     def state(self) -> dict:
-        n = self.size
-        return {"version": self.version, "next": self._next, "size": n, "context": self.context,
-                "x": self._x[:n].tobytes(), "y": self._y[:n].tobytes(),
-                "time": self._time[:n].tobytes(), "relevance": self._relevance[:n].tobytes()}
+        return {"version": self.version, "context": self.context, **self._content(),
+                "banks": {c: dict(b) for c, b in self._banks.items()}}
 
     def restore(self, state: dict) -> None:
-        n = min(int(state["size"]), self.config.capacity)
-        x = np.frombuffer(state["x"], np.float32).reshape(-1, self.n_inputs)[:n]
-        self._x[:n] = x
-        self._y[:n] = np.frombuffer(state["y"], np.float32).reshape(-1, self.n_outputs)[:n]
-        self._time[:n] = np.frombuffer(state["time"], np.int64)[:n]
-        self._relevance[:n] = np.frombuffer(state["relevance"], np.float32)[:n]
-        self.size, self.version = n, int(state["version"])
+        self._load_content(state)
+        self.version = int(state["version"])
         self.context = str(state.get("context", ""))
-        self._next = int(state["next"]) % self.config.capacity
-        if self._dist is not None:
-            for slot in range(n):
-                self._update_distances(slot)
+        # Journals written before resume_context have no banks; an STM that does not resume
+        # ignores them.
+        banks = state.get("banks", {}) if self.config.resume_context else {}
+        for c, b in banks.items():
+            np.frombuffer(b["x"], np.float32).reshape(-1, self.n_inputs)   # the same shape, or ValueError
+        self._banks = {str(c): dict(b) for c, b in banks.items()}
