@@ -3,9 +3,17 @@
 The full experiment (deploy/full.toml: ball, dock, battery, satisfaction seeing both
 targets) in lockstep on the services' own code (mdb.lab), with the DMS's motivation
 scripted: the robot plays, is made to recharge, then plays again. Measured: how many
-iterations after the return to play the satisfaction model needs to be back, with the
-islands seeded from the LTM at each change of the STM's motivation (the evolver's
-`seed_on_motivation`, on by default) and without. Two measures of "back":
+iterations after the return to play the satisfaction model needs to be back, in three
+arms:
+
+- ``with_ltm``: as configured; the islands are seeded from the LTM at each change of the
+  STM's motivation (the evolver's ``seed_on_motivation``, on by default);
+- ``without_ltm``: the same without those seeds;
+- ``without_memory``: without the seeds and without any STM's ``resume_context`` (the
+  play samples kept across the recharge): the robot comes back to play remembering
+  nothing of it. Where no STM resumes, the same as ``without_ltm``.
+
+Three measures of "back":
 
 - on the play samples (the headline): the behaviour's current satisfaction model is
   scored on a fixed set of play samples, the satisfaction STM at the end of the first play
@@ -39,7 +47,21 @@ import numpy as np
 from benchlib import config_overrides, parse_seeds, write_json
 
 
-def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int],
+ARMS = ("with_ltm", "without_ltm", "without_memory")
+MEASURES = {"play_samples": "", "fresh_samples": "_fresh_samples", "stm": "_stm_fitness"}   # key suffixes
+
+
+def _forget_contexts(conf):
+    """The memory's configuration with no STM resuming a motivation."""
+    from mdb.lab import replace_config
+
+    def plain(stm):
+        return replace_config(stm, resume_context=False) if stm.resume_context else stm
+
+    return replace_config(conf, stm=plain(conf.stm), stm_models={m: plain(c) for m, c in conf.stm_models.items()})
+
+
+def recovery(config: str, seed: int, arm: str, phases: tuple[int, int, int],
              settings: list[str] | None = None) -> dict[str, int | None]:
     """Iterations after the return to play until the satisfaction model is back, by each
     measure (None: not within the phase)."""
@@ -58,7 +80,9 @@ def recovery(config: str, seed: int, ltm: bool, phases: tuple[int, int, int],
         if name == "dms":
             return replace_config(conf, motivation_schedule=schedule)
         if hasattr(conf, "seed_on_motivation"):
-            return replace_config(conf, seed_on_motivation=ltm)
+            return replace_config(conf, seed_on_motivation=arm == "with_ltm")
+        if arm == "without_memory" and hasattr(conf, "stm_models"):
+            return _forget_contexts(conf)
         return conf
 
     with InProcessRun(config, seed=seed, edit=edit) as run:
@@ -117,55 +141,45 @@ def main(argv: list[str] | None = None) -> int:
     phases = (50, 30, 30) if ns.quick else (80, 50, 60)
     config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
     t0 = time.perf_counter()
-    jobs = [(ns.config, seed, ltm, phases, ns.settings) for seed in seeds for ltm in (True, False)]
+    jobs = [(ns.config, seed, arm, phases, ns.settings) for seed in seeds for arm in ARMS]
     with ProcessPoolExecutor(max(1, ns.jobs), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(recovery, *zip(*jobs)))
-    # with_ltm / without_ltm: on the play samples; *_stm_fitness: on the STM (see above).
-    out = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases), "seeds": seeds,
-           "with_ltm": [], "without_ltm": [], "with_ltm_fresh_samples": [], "without_ltm_fresh_samples": [],
-           "with_ltm_stm_fitness": [], "without_ltm_stm_fitness": []}
-    for (_, seed, ltm, _, _), r in zip(jobs, results):
-        key = "with_ltm" if ltm else "without_ltm"
-        out[key].append(r["play_samples"])
-        out[f"{key}_fresh_samples"].append(r["fresh_samples"])
-        out[f"{key}_stm_fitness"].append(r["stm"])
+    out: dict = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases),
+                 "seeds": seeds, **{arm + suffix: [] for arm in ARMS for suffix in MEASURES.values()}}
+    for (_, seed, arm, _, _), r in zip(jobs, results):
+        for measure, suffix in MEASURES.items():
+            out[arm + suffix].append(r[measure])
         out["fresh_horizon_iterations"] = r["fresh_horizon"]
-        print(f"seed {seed} {'with' if ltm else 'without'} LTM seeds: back on the play samples after "
-              f"{r['play_samples']} iterations (on fresh play samples: {r['fresh_samples']}; on the STM: {r['stm']})")
-    cap = phases[2] + 1
-    fresh_cap = out.get("fresh_horizon_iterations", 0) + 1
+        print(f"seed {seed} {arm}: back on the play samples after {r['play_samples']} iterations "
+              f"(on fresh play samples: {r['fresh_samples']}; on the STM: {r['stm']})")
+    caps = {"": phases[2] + 1, "_fresh_samples": out["fresh_horizon_iterations"] + 1, "_stm_fitness": phases[2] + 1}
 
-    def capped(xs: list[int | None], c: int = cap) -> list[int]:
-        return [c if x is None else x for x in xs]
+    def capped(xs: list[int | None], suffix: str) -> list[int]:
+        return [caps[suffix] if x is None else x for x in xs]
 
-    for k in ("with_ltm", "without_ltm", "with_ltm_stm_fitness", "without_ltm_stm_fitness"):
-        out[f"median_recovery_iterations_{k}"] = float(np.median(capped(out[k])))
-    for k in ("with_ltm", "without_ltm"):
-        out[f"median_recovery_iterations_{k}_fresh_samples"] = float(np.median(capped(out[f"{k}_fresh_samples"],
-                                                                                       fresh_cap)))
-
-    def faster(a: list[int | None], b: list[int | None], c: int) -> list[float]:
-        return [y / x for x, y in zip(capped(a, c), capped(b, c))]
-
-    ratios = faster(out["with_ltm"], out["without_ltm"], cap)
-    out["seeds_at_least_2x_faster_with_ltm"] = [s for s, r in zip(seeds, ratios) if r >= 2.0]
-    out["seeds_slower_with_ltm"] = [s for s, r in zip(seeds, ratios) if r < 1.0]
-    fresh = faster(out["with_ltm_fresh_samples"], out["without_ltm_fresh_samples"], fresh_cap)
-    out["seeds_at_least_2x_faster_with_ltm_fresh_samples"] = [s for s, r in zip(seeds, fresh) if r >= 2.0]
-    out["seeds_slower_with_ltm_fresh_samples"] = [s for s, r in zip(seeds, fresh) if r < 1.0]
+    for arm in ARMS:
+        for suffix in MEASURES.values():
+            out[f"median_recovery_iterations_{arm}{suffix}"] = float(np.median(capped(out[arm + suffix], suffix)))
+    for base in ("without_ltm", "without_memory"):
+        for suffix in ("", "_fresh_samples"):
+            ratios = [b / a for a, b in zip(capped(out["with_ltm" + suffix], suffix), capped(out[base + suffix], suffix))]
+            tag = base.removeprefix("without_") + suffix
+            out[f"seeds_at_least_2x_faster_with_ltm_than_{tag}"] = [s for s, r in zip(seeds, ratios) if r >= 2.0]
+            out[f"seeds_slower_with_ltm_than_{tag}"] = [s for s, r in zip(seeds, ratios) if r < 1.0]
     out["wall_s"] = round(time.perf_counter() - t0, 1)
-    print(f"\nRecovery of the satisfaction model after returning to play ({len(seeds)} seeds; a seed that does "
-          f"not recover counts as {cap}), on the play samples: median "
-          f"{out['median_recovery_iterations_with_ltm']:.0f} iterations with the LTM's seeds, "
-          f"{out['median_recovery_iterations_without_ltm']:.0f} without; at least 2x faster with the LTM on "
-          f"{len(out['seeds_at_least_2x_faster_with_ltm'])}/{len(seeds)} seeds, slower on "
-          f"{len(out['seeds_slower_with_ltm'])}. On fresh play samples (within {fresh_cap - 1} iterations): "
-          f"{out['median_recovery_iterations_with_ltm_fresh_samples']:.0f} with, "
-          f"{out['median_recovery_iterations_without_ltm_fresh_samples']:.0f} without, 2x faster on "
-          f"{len(out['seeds_at_least_2x_faster_with_ltm_fresh_samples'])}/{len(seeds)}, slower on "
-          f"{len(out['seeds_slower_with_ltm_fresh_samples'])}. On the STM: "
-          f"{out['median_recovery_iterations_with_ltm_stm_fitness']:.0f} with, "
-          f"{out['median_recovery_iterations_without_ltm_stm_fitness']:.0f} without ({out['wall_s']} s)")
+    print(f"\nRecovery of the satisfaction model after returning to play ({len(seeds)} seeds; not back within "
+          f"the phase counts as {caps['']}, within the {caps['_fresh_samples'] - 1} iterations of the fresh "
+          f"measure as {caps['_fresh_samples']}); median iterations and seeds at least 2x faster with the LTM:")
+    print(f"{'arm':<16}{'play samples':>14}{'fresh samples':>15}{'STM':>6}{'2x (play)':>11}{'2x (fresh)':>12}")
+    for arm in ARMS:
+        m = [out[f"median_recovery_iterations_{arm}{suffix}"] for suffix in MEASURES.values()]
+        tag = arm.removeprefix("without_")
+        two = ("" if arm == "with_ltm" else
+               f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}'])}/{len(seeds)}",
+               "" if arm == "with_ltm" else
+               f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}_fresh_samples'])}/{len(seeds)}")
+        print(f"{arm:<16}{m[0]:>14.0f}{m[1]:>15.0f}{m[2]:>6.0f}{two[0]:>11}{two[1]:>12}")
+    print(f"({out['wall_s']} s)")
     if ns.json:
         write_json(ns.json, out)
     return 0

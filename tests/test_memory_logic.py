@@ -312,3 +312,34 @@ def test_a_snapshot_carries_the_loss_its_stm_asks_for(tmp_path):
     assert m.snapshot("w_ball_angle").huber_delta == 0.05
     (tmp_path / "plain").mkdir()
     assert _memory(tmp_path / "plain").snapshot("w_ball_angle").huber_delta == 0.0
+
+
+def test_a_resuming_satisfaction_stm_brings_play_back_after_a_restart_of_the_memory(tmp_path):
+    """Play, recharge, a restart of the memory, play again: the satisfaction STM takes play
+    up with the samples it held, from the journal."""
+    from services.memory.stm import StmConfig
+
+    resume = {"s_satisfaction": StmConfig(capacity=5, per_context=True, resume_context=True)}
+    m = _memory(tmp_path, stm_models=resume)
+
+    def iteration(memory, seq, value, motivation):
+        memory.add_perception(_perception(seq, d=1.0 + seq / 50))
+        memory.add_satisfaction(Satisfaction(seq=seq, value=value, motivation=motivation))
+        memory.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+
+    for seq in range(6):
+        iteration(m, seq, 0.5, "play")
+    play = m.snapshot("s_satisfaction")
+    for seq in range(6, 9):
+        iteration(m, seq, 0.1, "energy")
+    assert m.snapshot("s_satisfaction").motivation == "energy"
+    m.flush()
+    m.ltm.close()
+    again = _memory(tmp_path, stm_models=resume)
+    iteration(again, 9, 0.5, "play")   # pairs are not journaled: 9 -> 10 is the first one back
+    iteration(again, 10, 0.5, "play")
+    snap = again.snapshot("s_satisfaction")
+    assert snap.motivation == "play" and snap.version > play.version
+    old = {r.tobytes() for r in np.hstack([play.inputs.array(), play.targets.array()])}
+    rows = [r.tobytes() for r in np.hstack([snap.inputs.array(), snap.targets.array()])]
+    assert len(rows) == 5 and sum(r in old for r in rows) == 4   # play's newest samples and the new one
