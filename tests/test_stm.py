@@ -197,9 +197,11 @@ def test_a_resuming_stm_takes_a_motivation_up_where_it_left_it(strategy):
     again.restore(stm.state())
     for s in (stm, again):
         version = s.version
-        s.add(np.array([0.9, 0.9]), 0.7, 10, context="play")   # spread/saliency may not keep it
+        # Spread and saliency may not keep the sample, but the content changed either way:
+        # a new version, which the memory must announce (else a lockstep run stalls on it).
+        assert s.add(np.array([0.9, 0.9]), 0.7, 10, context="play")
         snap = s.snapshot()
-        assert s.version == version + 1 and s.context == "play"     # the content changed either way
+        assert s.version == version + 1 and s.context == "play"
         old = {r.tobytes() for r in np.hstack([play.inputs, play.targets])}
         rows = [r.tobytes() for r in np.hstack([snap.inputs, snap.targets])]
         # Play's samples are back (one of them may have made room for the new sample).

@@ -115,7 +115,8 @@ class Stm:
 
     def add(self, x: np.ndarray, y: float | np.ndarray, t: int, relevance: float = 1.0, context: str = "") -> bool:
         """Offer a sample seen at iteration ``t`` (``y``: one target per output); return
-        whether it was stored."""
+        whether the content changed (a new version to announce): the sample was stored, or
+        a per-context STM switched to another motivation's samples."""
         x = np.asarray(x, np.float32).reshape(-1)
         y = np.asarray(y, np.float32).reshape(-1)
         if x.shape[0] != self.n_inputs:
@@ -129,7 +130,6 @@ class Stm:
             self.context = context
             if not self._store(x, y, t, relevance):
                 self.version += 1   # the sample was not kept, but the content changed
-                return False
             return True
         if not self._store(x, y, t, relevance):
             return False
