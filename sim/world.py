@@ -49,6 +49,9 @@ class WorldConfig(Config):
     battery_drain_idle: float = 0.0005   # per second
     battery_drain_effort: float = 0.002  # per second at full gait effort
     battery_charge: float = 0.05         # per second while at the dock
+    # The robot charges within dock_radius + charge_margin of the dock's centre (its body's
+    # centre: the dock is a solid cylinder it cannot drive onto).
+    charge_margin: float = 0.25          # m
     battery_start: float = 1.0
     motor_force: float = 10.0
     floor_friction: float = 0.3         # times the feet's 1.0: a smooth floor (more grip makes the feet stick and turn less)
@@ -58,6 +61,7 @@ class WorldConfig(Config):
     def __post_init__(self) -> None:
         check_range("iteration_s", self.iteration_s, 1.0 / PHYSICS_HZ, 60.0)
         check_range("arena_size", self.arena_size, 1.0, 50.0)
+        check_range("charge_margin", self.charge_margin, 0.0, 5.0)
         check_range("camera_width", self.camera_width, 8, 1024)
         check_range("camera_height", self.camera_height, 8, 1024)
         check_range("camera_hfov_deg", self.camera_hfov_deg, 10.0, 170.0)
@@ -245,7 +249,7 @@ class World:
     def _at_dock(self) -> bool:
         x, y, _ = p.getBasePositionAndOrientation(self.robot, physicsClientId=self.client)[0]
         dx, dy = self.config.dock_xy
-        return math.hypot(x - dx, y - dy) < self.config.dock_radius + 0.25
+        return math.hypot(x - dx, y - dy) < self.config.dock_radius + self.config.charge_margin
 
     # --- the teacher ---------------------------------------------------------------------
 
