@@ -166,3 +166,20 @@ def test_dock_perceived_and_ball_out_of_view_is_invisible():
     assert dock.visible
     assert abs(math.degrees(dock.angle - w.truth.dock_bearing)) < 3.0
     assert abs(dock.distance - w.truth.dock_distance) / w.truth.dock_distance < 0.15
+
+
+@pytest.mark.parametrize("margin, charges", [(0.25, False), (0.5, True)])
+def test_the_charging_zone_reaches_charge_margin_beyond_the_dock(margin, charges):
+    with World(WorldConfig(battery_start=0.5, charge_margin=margin)) as w:
+        w.reset(seed=0)
+        dx, dy = w.config.dock_xy
+        # 0.5 m from the dock's centre: outside the default zone (0.12 + 0.25), inside a wider one.
+        p.resetBasePositionAndOrientation(w.robot, (dx + 0.5, dy, 0.16), (0, 0, 1, 0), physicsClientId=w.client)
+        w.step({"angular_speed": 0.0, "linear_speed": 0.0})
+        assert w.truth.at_dock is charges
+        assert (w.battery > 0.5) is charges
+
+
+def test_a_negative_charge_margin_is_refused():
+    with pytest.raises(ValueError, match="charge_margin"):
+        WorldConfig(charge_margin=-0.1)
