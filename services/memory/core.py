@@ -267,13 +267,13 @@ class Memory:
         errors = (mse(genome, snap.inputs, snap.targets, delta), mse(stored, snap.inputs, snap.targets, delta))
         return errors if all(np.isfinite(errors)) else None
 
-    def store(self, entry: Entry) -> int | None:
+    def store(self, entry: Entry) -> int:
         self.check_genome(entry.model, entry.genome, "LtmEntry")
         entry_id = self.ltm.store(entry)
-        self.counters["ltm_stored" if entry_id is not None else "ltm_refused"] += 1
+        self.counters["ltm_stored"] += 1
         return entry_id
 
-    def store_message(self, msg: LtmEntry) -> int | None:
+    def store_message(self, msg: LtmEntry) -> int:
         return self.store(Entry(model=msg.model, genome=msg.genome, fitness=msg.fitness,
                                 motivation=msg.motivation or self.motivation,
                                 fitness_history=tuple(msg.fitness_history),
