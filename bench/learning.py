@@ -51,12 +51,12 @@ def reference(config: str, placement_seed: int, n: int) -> dict:
 
 def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, settings=None) -> dict:
     """One seed: learn for ``iterations``, measuring competence at each checkpoint."""
-    from mdb.lab.evaluation import FreshData, frozen_controller, held_from
+    from mdb.lab.evaluation import FreshData, frozen_controller, held_from, shipped_controller
     from mdb.lab.inprocess import InProcessRun
     from sim.reference import oracle_catches, random_catches
 
     t0 = time.perf_counter()
-    curve, mse = {}, {}
+    curve, mse, driver = {}, {}, {}
     with InProcessRun(config, seed=seed, edit=config_overrides(settings)) as run:
         episodes, world = _episodes(config)
         b = run.behavior
@@ -65,8 +65,14 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, 
                 run.step()
                 if k in checkpoints:
                     models = {m: s.current for m, s in b.models.slots.items()}
-                    control = frozen_controller(models, b.division, b.selection.actions, b.selection.other_actions,
-                                                b.conf.actuator, seed)
+                    shipped = getattr(b, "shipped_message", None)   # selection = "evolved"
+                    if shipped is not None:  # what drives the robot: the shipped controller
+                        control = shipped_controller(shipped, episodes.robot, b.conf.actuator)
+                        driver[k] = "controller"
+                    else:
+                        control = frozen_controller(models, b.division, b.selection.actions,
+                                                    b.selection.other_actions, b.conf.actuator, seed)
+                        driver[k] = "imagination"
                     fresh = FreshData(b.division)
                     curve[k] = ref.competence(episodes, control, fresh)
                     mse[k] = fresh.mse(models)
@@ -82,6 +88,7 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, 
             "iterations_per_catch": {"learner": per_catch(learner), "oracle": per_catch(oracle),
                                      "random": per_catch(random)},
             "model_mse_fresh": mse.get(max(mse)) if mse else {}, "model_mse_fresh_by_k": mse,
+            "driven_by": driver,
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 

@@ -28,6 +28,7 @@ class Port:
     parameters: str = ""             # a queryable's selector parameters
     note: str = ""
     lockstep_only: bool = False      # declared only in lockstep runs
+    when: str = ""                   # declared only under this configuration (e.g. "evolved")
 
     @property
     def shape(self) -> str:
@@ -74,7 +75,8 @@ def rows(specs) -> list[dict[str, str]]:
             row = table.setdefault(port.shape, {"key": port.shape, "from": [], "to": [], "schema": "",
                                                 "kind": "", "parameters": "", "notes": []})
             generic = port in RUNTIME_PORTS and not isinstance(spec, Tool)
-            who = "every service" if generic else spec.name + (" (lockstep)" if port.lockstep_only else "")
+            who = "every service" if generic else \
+                spec.name + (" (lockstep)" if port.lockstep_only else "") + (f" ({port.when})" if port.when else "")
             (row["from"] if port.kind in OUTPUTS else row["to"]).append(who)
             if port.kind in ("answers", "asks"):
                 row["kind"] = "queryable"

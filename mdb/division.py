@@ -104,6 +104,15 @@ class Division:
     actions: tuple[str, ...]
     max_change: dict[str, float] = field(default_factory=dict)
 
+    def behaviors(self) -> dict[str, tuple[int, int]]:
+        """Each actuator's behaviour id in the LTM -> (inputs, outputs) of its controller:
+        a controller reads what the satisfaction model reads (normalized) and drives one
+        actuator."""
+        sat = next((s for s in self.models.values() if s.kind == "satisfaction"), None)
+        if sat is None:
+            return {}
+        return {behavior_id(a): (len(sat.inputs), 1) for a in self.actions}
+
     def normalize(self, name: str, value: float) -> float:
         lo, hi = self.ranges[name]
         return float(np.clip(2.0 * (value - lo) / (hi - lo) - 1.0, -1.0, 1.0))
@@ -113,6 +122,12 @@ class Division:
         lo, hi = self.ranges[name]
         out = lo + (value + 1.0) * (hi - lo) / 2.0
         return out if isinstance(out, np.ndarray) else float(out)
+
+
+def behavior_id(actuator: str) -> str:
+    """The LTM's name for the evolved behaviours that drive ``actuator`` (models are
+    ``w_``, ``i_`` and ``s_``)."""
+    return f"b_{actuator}"
 
 
 def _target_of(sensor: str, targets: list[str]) -> str | None:

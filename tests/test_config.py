@@ -126,6 +126,12 @@ def test_the_behaviours_exploration_and_model_window_are_checked(tmp_path):
         BehaviorConfig(model_window=-1)
     conf = BehaviorConfig(exploration_mode="novelty", model_window=60)
     assert conf.exploration.mode == "novelty"
+    path = _write(tmp_path, '[behavior]\nselection = "evolved"\nevolve_every = 0\n')
+    with pytest.raises(cfg.ConfigError, match="evolve_every"):
+        cfg.load(path, BehaviorConfig, "behavior")
+    path = _write(tmp_path, '[behavior]\nevolve_every_s = 0.5\n')   # the old timer is gone: said so
+    with pytest.raises(cfg.ConfigError, match="evolve_every_s"):
+        cfg.load(path, BehaviorConfig, "behavior")
 
 
 def test_the_division_is_one_table_shared_by_the_memory_and_the_behaviour(tmp_path):

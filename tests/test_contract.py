@@ -45,8 +45,10 @@ def test_each_service_declares_on_the_bus_exactly_its_ports(full_run, service):
         undeclared = [(k, key) for k, key in actual if not any(k == dk and _matches(key, sel) for dk, sel in declared)]
         assert not undeclared, f"{service} uses ports it does not declare: {undeclared}"
         optional = {p.selector for p in spec.ports if p.kind == "asks" and p.key.__name__ == "ltm"}
+        conditional = {(p.kind, p.selector) for p in spec.ports if p.when}   # full.toml selects directly
         unused = [(dk, sel) for dk, sel in declared
-                  if sel not in optional and not any(k == dk and _matches(key, sel) for k, key in actual)]
+                  if sel not in optional and (dk, sel) not in conditional
+                  and not any(k == dk and _matches(key, sel) for k, key in actual)]
         if service == "behavior":   # its behaviour network is published once one has evolved
             unused = [u for u in unused if "behavior/current" not in u[1]]
         assert not unused, f"{service} declares ports it never uses: {unused}"

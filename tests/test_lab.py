@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import msgspec
+import numpy as np
 import pytest
 
 from mdb.config import resolve_path
@@ -135,3 +136,58 @@ def test_the_behaviour_tallies_each_islands_bests_and_adoptions():
     # The status shows the tally as of the last decision.
     assert {m: set(w) for m, w in status.items()} == {m: set(w) for m, w in islands.items()}
     assert all(status[m][w]["bests"] <= islands[m][w]["bests"] for m in islands for w in islands[m])
+
+
+def _evolved(name, conf):
+    from mdb.lab.inprocess import replace_config
+
+    if name != "behavior":
+        return conf
+    return replace_config(conf, selection="evolved", explore_iterations=4, evolve_every=2, controller__store_after=3)
+
+
+def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministically():
+    """selection = "evolved" end to end: the behaviour decides directly while it explores,
+    then the controller it evolved inside its models drives through the gateway's reactive
+    executor, with no command and no timeout per iteration (in lockstep a missing command
+    would stall the lab); the same seed gives the same actions."""
+    runs = []
+    for _ in range(2):
+        with InProcessRun("deploy/paper.toml", seed=3, edit=_evolved) as run:
+            records = run.run(16)
+            summary = run.behavior.summary()
+            runs.append(([r.source for r in records], run.actions.summary()))
+    sources, actions = runs[0]
+    assert sources[:4] == ["command"] * 4            # exploring: direct decisions
+    assert summary["behaviors_shipped"] >= 1
+    driven = sources.index("behavior")
+    assert set(sources[driven:]) == {"behavior"}     # once shipped, the controller drives
+    assert summary["decisions"]["controller"] == len(sources) - driven
+    assert runs[1] == runs[0]
+
+
+def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_returns():
+    """The LTM of behaviours through the real memory: the controller driving when the
+    robot obtained its best mean satisfaction yet under play is stored; at the return to
+    play after another motivation it joins the controllers' population again."""
+    from mdb import keys
+    from mdb.messages import Satisfaction
+
+    with InProcessRun("deploy/paper.toml", seed=3, edit=_evolved) as run:
+        run.run(16)
+        b = run.behavior
+        memory = run.service("memory").memory
+        stored = memory.ltm.entries("b_angular_speed")
+        assert stored and all(e.motivation == "play" for e in stored)
+        assert b.summary()["behaviors_stored"] == len(stored)
+        assert [e.fitness for e in stored] == sorted(e.fitness for e in stored)   # newest first, each better
+        assert -stored[0].fitness == b.best_stored["play"]
+        say = run.runtimes["observer"].publisher(keys.satisfaction(run.deployment.robot))
+        say.put(Satisfaction(seq=10_000, value=0.0, motivation="energy"))
+        run.bus.run_until_idle()
+        assert b.summary()["behaviors_recalled"] == 0          # nothing stored under energy
+        say.put(Satisfaction(seq=10_001, value=0.0, motivation="play"))
+        run.bus.run_until_idle()
+        assert b.summary()["behaviors_recalled"] == min(len(stored), 3)
+        population = b.evolver.state.population
+        assert any(np.array_equal(row, stored[0].genome.vector()) for row in population)

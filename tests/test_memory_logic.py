@@ -343,3 +343,35 @@ def test_a_resuming_satisfaction_stm_brings_play_back_after_a_restart_of_the_mem
     old = {r.tobytes() for r in np.hstack([play.inputs.array(), play.targets.array()])}
     rows = [r.tobytes() for r in np.hstack([snap.inputs.array(), snap.targets.array()])]
     assert len(rows) == 5 and sum(r in old for r in rows) == 4   # play's newest samples and the new one
+
+
+def test_the_ltm_keeps_behaviours_by_motivation_and_best_obtained_satisfaction(tmp_path):
+    """Evolved controllers (behaviour id b_<actuator>) are stored with their context and
+    come back by motivation, the best obtained satisfaction first (stored as its negative);
+    a network of the wrong shape or an unknown behaviour is refused by name."""
+    from mdb.messages import LtmEntry
+
+    m = _memory(tmp_path)
+    assert m.division.behaviors() == {"b_angular_speed": (2, 1)}   # reads what s_satisfaction reads
+    layers = [2, 4, 1]
+
+    def controller(i):
+        return Genome.from_vector(layers, np.full(17, 0.1 * i, dtype=np.float32))
+
+    for i, (motivation, mean) in enumerate([("play", 0.4), ("energy", 0.9), ("play", 0.7), ("play", 0.5)]):
+        m.store_message(LtmEntry(model="b_angular_speed", genome=controller(i), fitness=-mean, motivation=motivation))
+    reply = m.ltm_best("b_angular_speed", 2, "play")
+    assert [e.fitness for e in reply.entries] == [-0.7, -0.5]
+    assert all(e.motivation == "play" for e in reply.entries)
+    assert reply.entries[0].genome.weights == controller(2).weights
+    assert [e.motivation for e in m.ltm_best("b_angular_speed", 5, "energy").entries] == \
+        ["energy", "play", "play", "play"]
+    with pytest.raises(MemoryInputError, match=r"does not fit behaviour b_angular_speed \(2 inputs -> 1 output\)"):
+        m.store_message(LtmEntry(model="b_angular_speed", genome=Genome.random([3, 4, 1], np.random.default_rng(0)),
+                                 fitness=0.0))
+    with pytest.raises(MemoryInputError, match="unknown model 'b_jump'.*behaviours \\['b_angular_speed'\\]"):
+        m.ltm_best("b_jump", 1)
+    with pytest.raises(MemoryInputError, match="unknown model 'b_angular_speed'"):   # bests are models'
+        m.on_model_best(ModelBest(model="b_angular_speed", worker="w", genome=controller(0), fitness=0.0,
+                                  generation=1, stm_version=1))
+    assert m.ltm.count("b_angular_speed") == 4

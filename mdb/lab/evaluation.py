@@ -26,13 +26,14 @@ from typing import Callable
 import numpy as np
 
 from mdb.division import Division
-from mdb.messages import Action, Perception
+from mdb.messages import Action, BehaviorCurrent, Perception
 from mdb.robot_config import RobotConfig
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
 from services.behavior.selection import NO_EXPLORATION, ActionSelection
 from services.memory.core import make_sample
 from services.memory.pairs import Pair
+from services.robot_gateway.executor import ReactiveExecutor
 from services.robot_gateway.link import RobotLink
 from sim.reference import oracle_action
 from sim.world import World, WorldConfig
@@ -109,6 +110,15 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
     selection = ActionSelection(Imagination(division, frozen, actuator), actions, other_actions,
                                 NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value
+
+
+def shipped_controller(behavior: BehaviorCurrent, robot: RobotConfig, actuator: str = "angular_speed") -> Controller:
+    """A controller the behaviour shipped, run by the gateway's own reactive executor (as
+    on the robot: no command, the controller drives)."""
+    executor = ReactiveExecutor(robot.actuator_ranges(), robot.actuator_defaults(), "behavior",
+                                set(robot.perception_ranges()))
+    executor.set_behavior(behavior)
+    return lambda world, p: executor.decide(p, None)[0][actuator]
 
 
 # --- episodes --------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mdb.config import Config
+from mdb.config import Config, check_range
 from mdb.division import Division
 from mdb.genome import Genome, forward, n_weights, unpack
 from services.behavior.models import CurrentModels
@@ -25,6 +25,23 @@ class ControllerConfig(Config):
     horizon: int = 5
     generations: int = 5          # per update of the models
     starts: int = 32              # imagined start states per evaluation
+    # Behaviours in the LTM: whenever the shipped controllers have driven `store_after`
+    # iterations in a row under one motivation with a higher mean satisfaction than this
+    # service has seen under it, the one driving now is stored (controllers follow each
+    # other quickly, each a descendant of the last, so the window spans several); at a
+    # change of motivation the `recall` best stored under the new one join the population.
+    ltm: bool = True
+    store_after: int = 10
+    recall: int = 3
+
+    def __post_init__(self) -> None:
+        check_range("hidden", self.hidden, 1, 1000)
+        check_range("population", self.population, 4, 10_000)
+        check_range("horizon", self.horizon, 1, 1000)
+        check_range("generations", self.generations, 1, 100_000)
+        check_range("starts", self.starts, 1, 100_000)
+        check_range("store_after", self.store_after, 1, 1_000_000)
+        check_range("recall", self.recall, 0, 1000)
 
 
 class ControllerEvolver:
@@ -35,6 +52,7 @@ class ControllerEvolver:
         self.algo = make(AlgorithmConfig(name="jade", population=config.population, bound=3.0))
         self.rng = np.random.default_rng(seed)
         self.state = None
+        self.pending: list[np.ndarray] = []     # LTM controllers for the first population
         specs = division.models.values()
         self.dynamics = [s for s in specs if s.kind in ("world", "internal") and set(s.outputs) <= set(inputs)]
         self.satisfaction = next(s for s in specs if s.kind == "satisfaction")
@@ -64,12 +82,30 @@ class ControllerEvolver:
         return all(self.models.get(m) is not None for m in needed) and \
             all(n in self.inputs for n in self.satisfaction.inputs)
 
+    def seed(self, genomes: list[Genome]) -> int:
+        """Put stored controllers (from the LTM) in place of the population's worst; they
+        are scored with the parents at the next round, on the models current then. The
+        number put in (those whose shape fits)."""
+        vectors = [g.vector().astype(np.float32) for g in genomes if list(g.layers) == self.layers]
+        vectors = vectors[:self.config.population]
+        if not vectors:
+            return 0
+        if self.state is None:
+            self.pending = vectors
+        else:
+            worst = np.argsort(self.state.fitness)[::-1][:len(vectors)]   # the engine minimizes
+            self.state.population[worst] = np.stack(vectors)
+        return len(vectors)
+
     def evolve(self, starts: np.ndarray) -> tuple[Genome, float]:
         """A few generations on the current models; the best (normalized genome, fitness)."""
         starts = starts[self.rng.choice(len(starts), min(self.config.starts, len(starts)), replace=False)]
         fitness = lambda pop: -self._rollout(pop, starts)  # noqa: E731 (the engine minimizes)
         if self.state is None:
             pop = self.rng.uniform(-1, 1, (self.config.population, n_weights(self.layers))).astype(np.float32)
+            if self.pending:
+                pop[:len(self.pending)] = np.stack(self.pending)
+                self.pending = []
             self.state = self.algo.init(pop, fitness(pop))
         else:  # the models changed: re-score the parents
             self.state.fitness = fitness(self.state.population)

@@ -14,6 +14,7 @@ so a decision never sees half an update and the same messages give the same mode
 from __future__ import annotations
 
 import json
+from collections import deque
 
 import numpy as np
 import rerun as rr
@@ -21,9 +22,10 @@ import rerun as rr
 from mdb import keys
 from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.digest import Digest
-from mdb.division import DivisionConfig, divide
+from mdb.division import DivisionConfig, behavior_id, divide
 from mdb.genome import forward
-from mdb.messages import BehaviorCurrent, Command, ModelBest, Perception, StmIngested, StmSnapshot, StmVersion
+from mdb.messages import (BehaviorCurrent, Command, LtmEntry, LtmReply, ModelBest, Perception, Satisfaction,
+                          StmIngested, StmSnapshot, StmVersion)
 from mdb.robot_config import load_robot
 from mdb.runtime import Runtime
 from mdb.contract import Port
@@ -36,7 +38,7 @@ from services.behavior.models import CurrentModels
 from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig, UndecidedConfig
 
 NAME = "behavior"
-DECISION_KINDS = ("imagined", "explore", "search", "no_model")
+DECISION_KINDS = ("imagined", "explore", "search", "no_model", "controller")
 
 
 class BehaviorConfig(Config):
@@ -54,7 +56,9 @@ class BehaviorConfig(Config):
     exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
     undecided: UndecidedConfig = UndecidedConfig()  # [behavior.undecided]: when the models cannot tell
     controller: ControllerConfig = ControllerConfig()
-    evolve_every_s: float = 0.5
+    # evolved: perceptions between two rounds of controller evolution (each round is
+    # `controller.generations` generations on the models current at that perception)
+    evolve_every: int = 5
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
 
@@ -65,6 +69,7 @@ class BehaviorConfig(Config):
         check_choice("exploration_mode", self.exploration_mode, list(EXPLORATION_MODES))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("stall_report_s", self.stall_report_s, 0.01)
+        check_range("evolve_every", self.evolve_every, 1, 100_000)
 
     @property
     def exploration(self) -> ExplorationConfig:
@@ -107,9 +112,10 @@ class Behavior:
             rt.subscribe(keys.stm_ingested(r), StmIngested, self._on_ingested)
             rt.subscribe_liveliness(keys.island(r, "*"), self._island_joined, self._island_left)
             rt.every(conf.stall_report_s, self._report_stall)
-        if conf.selection == "direct":
-            rt.subscribe(keys.perception(r), Perception, self._on_perception)
-        else:
+        # Evolved selection still decides directly (exploring, imagining) until the
+        # exploration schedule is over and a controller has been shipped.
+        rt.subscribe(keys.perception(r), Perception, self._on_perception)
+        if conf.selection == "evolved":
             self._setup_evolution()
         for model in self.division.models:  # the memory may already hold data
             rt.call_soon(self._fetch, model)
@@ -248,6 +254,13 @@ class Behavior:
 
     def _decide(self, p: Perception) -> None:
         self._apply_updates()
+        evolved = self.conf.selection == "evolved"
+        if evolved and self.shipped is not None:
+            # The gateway's reactive executor runs the shipped controller on this frame.
+            self.rt.count("decisions.controller")
+            self.digest.add([p.seq, None, "controller", self._scores()])
+            self._evolve_when_due()
+            return
         decision = self.selection.decide(p)
         value, why = decision.value, decision.why
         self.rt.count(f"decisions.{why}")
@@ -255,9 +268,10 @@ class Behavior:
         if n % 50 == 0:
             self.rt.log.info("%d decisions: %s", n,
                              {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS})
+        # The command before any controller this perception ships: on the iteration of the
+        # first shipment the gateway is still waiting for a command, and takes it.
         self.command_pub.put(Command(seq=p.seq, actuators={self.conf.actuator: value}, stamp=p.stamp, by=why))
-        self.digest.add([p.seq, value, why, {m: float(s.score) for m, s in sorted(self.models.slots.items())
-                                             if np.isfinite(s.score)}])
+        self.digest.add([p.seq, value, why, self._scores()])
         sat = None if decision.imagined is None else decision.imagined.satisfaction.copy()
 
         def log(rec: rr.RecordingStream) -> None:
@@ -269,6 +283,11 @@ class Behavior:
                 rec.log("behavior/predicted_satisfaction", rr.Scalars(float(sat.max())))
 
         self.tracer.submit(log)
+        if evolved:
+            self._evolve_when_due()
+
+    def _scores(self) -> dict[str, float]:
+        return {m: float(s.score) for m, s in sorted(self.models.slots.items()) if np.isfinite(s.score)}
 
     # --- behaviour evolution -----------------------------------------------------------
 
@@ -277,10 +296,20 @@ class Behavior:
         self.controller_inputs = list(sat.inputs)
         self.evolver = ControllerEvolver(self.division, self.models, self.conf.actuator, self.controller_inputs,
                                          self.conf.controller, self.rt.context.seed_for(NAME, "controllers"))
-        self.shipped = None
+        self.shipped = None                      # the shipped controller (normalized genome)
+        self.shipped_message: BehaviorCurrent | None = None
         self.version = 0
+        self.perceptions = 0
         self.behavior_pub = self.rt.publisher(keys.behavior_current(self.rt.robot))
-        self.rt.every(self.conf.evolve_every_s, self._evolve)
+        # The LTM of behaviours (see ControllerConfig): the satisfactions obtained while
+        # shipped controllers drove under the current motivation, and the best mean stored
+        # under each motivation.
+        self.behavior_id = behavior_id(self.conf.actuator)
+        self.motivation = ""
+        self.driving: deque[float] = deque(maxlen=self.conf.controller.store_after)
+        self.best_stored: dict[str, float] = {}
+        self.ltm_pub = self.rt.publisher(keys.ltm_store(self.rt.robot, self.behavior_id))
+        self.rt.subscribe(keys.satisfaction(self.rt.robot), Satisfaction, self._on_satisfaction)
 
     def _starts(self) -> np.ndarray | None:
         """Imagined start states: the STM inputs of a model that reads the controller's inputs."""
@@ -292,28 +321,91 @@ class Behavior:
                     return slot.x[:, cols]
         return None
 
+    def _evolve_when_due(self) -> None:
+        # Counted in perceptions, not seconds, so that a lockstep run evolves the same
+        # controllers on the same models whatever the machine's speed.
+        self.perceptions += 1
+        if self.perceptions % self.conf.evolve_every == 0:
+            self._evolve()
+
     def _evolve(self) -> None:
-        self._apply_updates()
+        """A round of controller evolution on the current models; the best is shipped when
+        it beats the shipped one there, once the exploration schedule is over (a controller
+        that drives would end the exploring decisions)."""
         starts = self._starts()
         if starts is None or not self.evolver.ready():
             return
         genome, fitness = self.evolver.evolve(starts)
-        shipped_now = self.evolver.score(self.shipped, starts) if self.shipped is not None else -np.inf
         self.rt.count("controller_generations", self.conf.controller.generations)
+        if self.selection.decisions < self.conf.explore_iterations:
+            return
+        shipped_now = self.evolver.score(self.shipped, starts) if self.shipped is not None else -np.inf
         if fitness > shipped_now:  # better on the current models: replace the reactive behaviour
             self.shipped = genome
             self.version += 1
-            self.behavior_pub.put(BehaviorCurrent(
+            self.shipped_message = BehaviorCurrent(
                 genome=self.evolver.export(genome), inputs=self.controller_inputs, outputs=[self.conf.actuator],
                 fitness=fitness, version=self.version, drives=True,
-                models={m: s.version for m, s in self.models.slots.items()}))
+                models={m: s.version for m, s in self.models.slots.items()})
+            self.behavior_pub.put(self.shipped_message)
             self.rt.count("behaviors_shipped")
             self.rt.set_status(behavior_version=self.version, behavior_fitness=fitness)
+
+    def _on_satisfaction(self, s: Satisfaction, key: str) -> None:
+        if s.motivation != self.motivation:
+            self.motivation = s.motivation
+            self.driving.clear()
+            self._recall(s.motivation)
+        if self.shipped is None:
+            return
+        self.driving.append(s.value)
+        if len(self.driving) == self.driving.maxlen:
+            self._store_if_best()
+
+    def _store_if_best(self) -> None:
+        """Store the driving controller if the last window of driven iterations obtained
+        the highest mean satisfaction yet under this motivation."""
+        mean = float(np.mean(self.driving))
+        if not self.conf.controller.ltm or mean <= self.best_stored.get(self.motivation, -np.inf):
+            return
+        self.best_stored[self.motivation] = mean
+        n = len(self.driving)
+        self.driving.clear()   # the next store needs a window of its own
+        # The normalized genome (the evolvers' search space), not the exported one: a
+        # recalled controller rejoins a population.
+        self.ltm_pub.put(LtmEntry(model=self.behavior_id, genome=self.shipped, fitness=-mean,
+                                  motivation=self.motivation,
+                                  stm_summary={"iterations": float(n), "mean_satisfaction": mean}))
+        self.rt.count("behaviors_stored")
+        self.rt.log.info("LTM: stored behaviour v%d for %r (mean satisfaction %.3f over %d iterations)",
+                         self.version, self.motivation, mean, n)
+
+    def _recall(self, motivation: str) -> None:
+        """The behaviours stored under ``motivation`` join the controllers' population."""
+        c = self.conf.controller
+        if not c.ltm or not c.recall:
+            return
+        selector = f"{keys.ltm(self.rt.robot, self.behavior_id)}?k={c.recall};motivation={motivation}"
+        genomes = []
+        for reply in self.rt.query(selector, LtmReply, self.conf.query_timeout_s):
+            for entry in reply.entries:
+                if entry.motivation != motivation:
+                    continue   # another motivation's behaviour: not what this one needs
+                if entry.genome.layers != self.evolver.layers:
+                    self.rt.reject(selector, f"LtmEntry {entry.entry_id}: layers {entry.genome.layers}, "
+                                             f"the controllers have {self.evolver.layers}")
+                    continue
+                genomes.append(entry.genome)
+        n = self.evolver.seed(genomes)
+        if n:
+            self.rt.count("behaviors_recalled", n)
+            self.rt.log.info("LTM: %d behaviour(s) of %r recalled into the controllers", n, motivation)
 
     # --- the run's record ------------------------------------------------------------
 
     def summary(self) -> dict:
         return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS},
+                **{k: self.rt.counter(k) for k in ("behaviors_shipped", "behaviors_stored", "behaviors_recalled")},
                 "digest": self.digest.summary(),
                 **self._models_record()}
 
@@ -337,6 +429,10 @@ PORTS = (
     Port("asks", keys.stm, "StmSnapshot"),
     Port("publishes", keys.command, "Command"),
     Port("publishes", keys.behavior_current, "BehaviorCurrent"),
+    Port("subscribes", keys.satisfaction, "Satisfaction", note="what a shipped controller obtains", when="evolved"),
+    Port("publishes", keys.ltm_store, "LtmEntry", note="a behaviour that earned its place", when="evolved"),
+    Port("asks", keys.ltm, "LtmReply", parameters="k=K;motivation=M",
+         note="the behaviours stored under a new motivation", when="evolved"),
 )
 
 SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="current models, action selection by imagination, behaviour evolution",

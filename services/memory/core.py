@@ -234,14 +234,27 @@ class Memory:
 
     # --- models, LTM ---------------------------------------------------------------------
 
+    def _shape(self, model: str) -> tuple[int, int]:
+        """(inputs, outputs) of a model's or a behaviour's network."""
+        if model in self.models:
+            spec = self.models[model]
+            return spec.n_inputs, spec.n_outputs
+        behaviors = self.division.behaviors()
+        if model not in behaviors:
+            raise MemoryInputError(f"unknown model {model!r}; models are {sorted(self.models)}, "
+                                   f"behaviours {sorted(behaviors)}")
+        return behaviors[model]
+
     def check_genome(self, model: str, genome: Genome, what: str) -> None:
-        spec = self._spec(model)
-        if genome.n_inputs != spec.n_inputs or genome.n_outputs != spec.n_outputs:
-            raise MemoryInputError(f"{what}: network {genome.layers} does not fit model {model} "
-                               f"({spec.n_inputs} inputs -> {spec.n_outputs} output{'s' if spec.n_outputs != 1 else ''})")
+        n_in, n_out = self._shape(model)
+        if genome.n_inputs != n_in or genome.n_outputs != n_out:
+            what_it_is = "model" if model in self.models else "behaviour"
+            raise MemoryInputError(f"{what}: network {genome.layers} does not fit {what_it_is} {model} "
+                                   f"({n_in} inputs -> {n_out} output{'s' if n_out != 1 else ''})")
 
     def on_model_best(self, best: ModelBest) -> bool:
         """Use an island's best for saliency's complexity, and store it if it earned it."""
+        self._spec(best.model)   # a model's, not a behaviour's
         self.check_genome(best.model, best.genome, "ModelBest")
         genome = best.genome
         self.stms[best.model].predictor = lambda x, g=genome: forward(g, x)
@@ -274,19 +287,25 @@ class Memory:
         return entry_id
 
     def store_message(self, msg: LtmEntry) -> int:
+        summary = msg.stm_summary or (self.stm_summary(msg.model) if msg.model in self.models else {})
         return self.store(Entry(model=msg.model, genome=msg.genome, fitness=msg.fitness,
                                 motivation=msg.motivation or self.motivation,
                                 fitness_history=tuple(msg.fitness_history),
-                                stm_summary=msg.stm_summary or self.stm_summary(msg.model),
-                                created=msg.stamp or time.time()))
+                                stm_summary=summary, created=msg.stamp or time.time()))
 
     def ltm_best(self, model: str, k: int, motivation: str = "") -> LtmReply:
         """The ``k`` stored models to seed ``model`` with: those stored under ``motivation``
-        first (when given), each group by its error on the current STM."""
-        self._spec(model)
-        snap = self.stms[model].snapshot()
-        entries = self.ltm.best(model, k, snap.inputs, snap.targets, motivation) if len(snap.inputs) else \
-            self.ltm.by_context(self.ltm.entries(model), motivation)[:k]
+        first (when given), each group by its error on the current STM. A behaviour has no
+        STM: its entries go by their stored fitness (lower is better: the behaviour
+        service stores minus the mean satisfaction the behaviour obtained)."""
+        self._shape(model)
+        if model not in self.models:
+            entries = sorted(self.ltm.entries(model), key=lambda e: e.fitness)
+            entries = self.ltm.by_context(entries, motivation)[:k]
+        else:
+            snap = self.stms[model].snapshot()
+            entries = self.ltm.best(model, k, snap.inputs, snap.targets, motivation) if len(snap.inputs) else \
+                self.ltm.by_context(self.ltm.entries(model), motivation)[:k]
         return LtmReply(model=model, entries=[
             LtmEntry(model=e.model, genome=e.genome, fitness=e.score if e.score is not None and np.isfinite(e.score)
                      else e.fitness, motivation=e.motivation, fitness_history=list(e.fitness_history),

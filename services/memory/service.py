@@ -177,12 +177,12 @@ PORTS = (
     Port("subscribes", keys.action, "Action"),
     Port("subscribes", keys.satisfaction, "Satisfaction"),
     Port("subscribes", keys.model_best, "ModelBest", note="genome, fitness, generation, the STM version it was scored on"),
-    Port("subscribes", keys.ltm_store, "LtmEntry", note="a model handed to the LTM to keep (no shipped service does)"),
+    Port("subscribes", keys.ltm_store, "LtmEntry", note="a model or behaviour (b_<actuator>) handed to the LTM: the behaviour service's evolved controllers"),
     Port("publishes", keys.stm_version, "StmVersion", note="new STM content"),
     Port("publishes", keys.stm_ingested, "StmIngested", note="the STM versions that include an iteration"),
     Port("answers", keys.stm, "StmSnapshot", parameters="max=N", note="version, inputs, targets (a column per output), motivation, huber_delta"),
     Port("answers", keys.ltm, "LtmReply", parameters="k=K;motivation=M",
-         note="the best K stored models: those stored under motivation M first, each group by its error on the current STM"),
+         note="the best K stored models: those stored under motivation M first, each group by its error on the current STM (behaviours: by stored fitness)"),
 )
 
 SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite", ports=PORTS,
