@@ -26,6 +26,11 @@ Three measures of "back":
   samples were taken count (60 - 20 = 40 of them in the full run). It matters once an
   STM resumes a motivation with its old samples (``resume_context``): the play samples
   above are then the very samples the models are fitted to on the return.
+- obtained (not a recovery time): the mean satisfaction the robot obtained over the first
+  20 iterations back on play. It measures the behaviours too: with `--set
+  behavior.selection="evolved"` the controllers drive, and ``with_ltm`` also stores them
+  and recalls play's into the population on the return (``[behavior.controller] ltm``,
+  off in the other arms).
 - on the STM (the evolver's reported fitness on its current STM): back when within 1.5x
   of its median before the first change. Just after the return the STM still holds the
   recharge phase's samples; where those are all alike (the dock out of view, satisfaction
@@ -49,6 +54,7 @@ from benchlib import config_overrides, parse_seeds, write_json
 
 ARMS = ("with_ltm", "without_ltm", "without_memory")
 MEASURES = {"play_samples": "", "fresh_samples": "_fresh_samples", "stm": "_stm_fitness"}   # key suffixes
+OBTAINED_OVER = 20   # iterations back on play over which the obtained satisfaction is averaged
 
 
 def _forget_contexts(conf):
@@ -83,6 +89,8 @@ def recovery(config: str, seed: int, arm: str, phases: tuple[int, int, int],
             return replace_config(conf, seed_on_motivation=arm == "with_ltm")
         if arm == "without_memory" and hasattr(conf, "stm_models"):
             return _forget_contexts(conf)
+        if hasattr(conf, "controller"):   # the behaviour: its LTM of evolved controllers
+            return replace_config(conf, controller__ltm=arm == "with_ltm")
         return conf
 
     with InProcessRun(config, seed=seed, edit=edit) as run:
@@ -103,10 +111,12 @@ def recovery(config: str, seed: int, arm: str, phases: tuple[int, int, int],
         for _ in range(energy):
             run.step()
         back: dict[str, int | None] = {"play_samples": None, "fresh_samples": None, "stm": None}
-        seconds = []
+        seconds, obtained = [], []
         for i in range(1, play2 + 1):
             record = run.step()
             seconds.append(models.get("s_satisfaction"))
+            if i <= OBTAINED_OVER and record.satisfaction is not None:
+                obtained.append(record.satisfaction)
             if back["stm"] is None and record.fitness.get("s_satisfaction", np.inf) <= stm_target:
                 back["stm"] = i
             if back["play_samples"] is None and on_play(models.get("s_satisfaction")) <= play_target:
@@ -123,6 +133,7 @@ def recovery(config: str, seed: int, arm: str, phases: tuple[int, int, int],
         back["fresh_samples"] = next((i for i, g in enumerate(seconds[:unseen], 1) if on_fresh(g) <= fresh_target),
                                      None)
         back["fresh_horizon"] = unseen
+        back["obtained"] = float(np.mean(obtained)) if obtained else None
         return back
 
 
@@ -146,12 +157,16 @@ def main(argv: list[str] | None = None) -> int:
         results = list(pool.map(recovery, *zip(*jobs)))
     out: dict = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases),
                  "seeds": seeds, **{arm + suffix: [] for arm in ARMS for suffix in MEASURES.values()}}
+    for arm in ARMS:
+        out[f"{arm}_obtained_satisfaction"] = []
     for (_, seed, arm, _, _), r in zip(jobs, results):
         for measure, suffix in MEASURES.items():
             out[arm + suffix].append(r[measure])
+        out[f"{arm}_obtained_satisfaction"].append(r["obtained"])
         out["fresh_horizon_iterations"] = r["fresh_horizon"]
         print(f"seed {seed} {arm}: back on the play samples after {r['play_samples']} iterations "
-              f"(on fresh play samples: {r['fresh_samples']}; on the STM: {r['stm']})")
+              f"(on fresh play samples: {r['fresh_samples']}; on the STM: {r['stm']}); "
+              f"satisfaction obtained over the first {OBTAINED_OVER} back: {r['obtained']}")
     caps = {"": phases[2] + 1, "_fresh_samples": out["fresh_horizon_iterations"] + 1, "_stm_fitness": phases[2] + 1}
 
     def capped(xs: list[int | None], suffix: str) -> list[int]:
@@ -160,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     for arm in ARMS:
         for suffix in MEASURES.values():
             out[f"median_recovery_iterations_{arm}{suffix}"] = float(np.median(capped(out[arm + suffix], suffix)))
+    for arm in ARMS:
+        values = [v for v in out[f"{arm}_obtained_satisfaction"] if v is not None]
+        out[f"median_obtained_satisfaction_{arm}"] = float(np.median(values)) if values else None
     for base in ("without_ltm", "without_memory"):
         for suffix in ("", "_fresh_samples"):
             ratios = [b / a for a, b in zip(capped(out["with_ltm" + suffix], suffix), capped(out[base + suffix], suffix))]
@@ -170,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nRecovery of the satisfaction model after returning to play ({len(seeds)} seeds; not back within "
           f"the phase counts as {caps['']}, within the {caps['_fresh_samples'] - 1} iterations of the fresh "
           f"measure as {caps['_fresh_samples']}); median iterations and seeds at least 2x faster with the LTM:")
-    print(f"{'arm':<16}{'play samples':>14}{'fresh samples':>15}{'STM':>6}{'2x (play)':>11}{'2x (fresh)':>12}")
+    print(f"{'arm':<16}{'play samples':>14}{'fresh samples':>15}{'STM':>6}{'2x (play)':>11}{'2x (fresh)':>12}"
+          f"{'obtained':>10}")
     for arm in ARMS:
         m = [out[f"median_recovery_iterations_{arm}{suffix}"] for suffix in MEASURES.values()]
         tag = arm.removeprefix("without_")
@@ -178,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
                f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}'])}/{len(seeds)}",
                "" if arm == "with_ltm" else
                f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}_fresh_samples'])}/{len(seeds)}")
-        print(f"{arm:<16}{m[0]:>14.0f}{m[1]:>15.0f}{m[2]:>6.0f}{two[0]:>11}{two[1]:>12}")
+        got = out[f"median_obtained_satisfaction_{arm}"]
+        print(f"{arm:<16}{m[0]:>14.0f}{m[1]:>15.0f}{m[2]:>6.0f}{two[0]:>11}{two[1]:>12}"
+              f"{'-' if got is None else f'{got:.3f}':>10}")
     print(f"({out['wall_s']} s)")
     if ns.json:
         write_json(ns.json, out)

@@ -25,10 +25,11 @@ ITERATIONS = 240
 SEED = 0
 
 
-def lockstep_run(tmp_path: Path, iterations: int, seed: int, rerun: str = "off") -> dict[str, dict]:
+def lockstep_run(tmp_path: Path, iterations: int, seed: int, rerun: str = "off",
+                 edits: dict[str, str] | None = None) -> dict[str, dict]:
     """``mdb up --lockstep --seed`` of the paper deployment; the run's summary files by name."""
     tmp_path.mkdir(parents=True, exist_ok=True)
-    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun)
+    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun, experiment_edits=edits)
     out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path), "--lockstep", "--seed", str(seed)],
                          cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -100,3 +101,24 @@ def test_the_robot_learns_to_catch_the_ball(tmp_path):
         recordings |= {r.recording_id for r in reader.recordings()}
     assert {"gateway", "sim", "memory", "evolver", "dms", "behavior"} <= entities
     assert len(recordings) == 1
+
+
+def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
+    """selection = "evolved" over the real bus and processes: the behaviour commands while
+    it explores, then ships controllers; the gateway's reactive executor drives the robot
+    with them, on the brain's go-ahead in lockstep, so the run repeats in one process."""
+    n = 40
+    run = lockstep_run(tmp_path, n, SEED, edits={
+        'selection = "direct"': 'selection = "evolved"\nevolve_every = 2',
+        "explore_iterations = 30": "explore_iterations = 4"})
+    sources = run["robot-summary"]["action_sources"]
+    behavior = run["behavior-summary"]
+    assert sum(sources.values()) == n
+    assert sources["command"] >= 4                       # the exploring decisions
+    assert sources["behavior"] >= n // 2                 # then the shipped controllers
+    assert behavior["decisions"]["controller"] == sources["behavior"]
+    assert behavior["behaviors_shipped"] >= 1
+    with InProcessRun(tmp_path / "deploy.toml", seed=SEED) as lab:
+        lab.run(n)
+        assert lab.actions.summary()["sha256"] == run["robot-summary"]["actions"]["sha256"]
+        assert lab.behavior.digest.summary()["sha256"] == behavior["digest"]["sha256"]

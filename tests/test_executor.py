@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from mdb.genome import Genome
+from mdb.genome import Genome, forward
 from mdb.messages import BehaviorCurrent, Command, Perception
 from services.robot_gateway.executor import ReactiveExecutor
 from services.robot_gateway.mailbox import ANSWERED, CommandMailbox
@@ -76,15 +76,15 @@ def test_mailbox_hands_over_the_right_seq_and_drops_stale_ones():
 
 def test_a_driving_controller_acts_at_once_without_waiting_for_a_command():
     """selection = "evolved": the shipped controller drives, so an iteration does not first
-    wait the command timeout. The link is in lockstep (it would wait for a command
-    forever): that act() returns at all shows that it did not wait."""
+    wait the command timeout. The timeout is a minute: that act() returns within the
+    join's 30 s at all shows that it did not wait."""
     from mdb.config import resolve_path
     from mdb.robot_config import load_robot
     from services.robot_gateway.link import RobotLink
     from sim.world import World, WorldConfig
 
     robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
-    link = RobotLink("aibo", robot, lambda p: None, lambda a: None, lockstep=True)
+    link = RobotLink("aibo", robot, lambda p: None, lambda a: None, command_timeout_s=60.0)
     g = Genome.from_vector([1, 1], np.array([1.0, 0.0]), activation="tanh", output_activation="linear")
     link.set_behavior(BehaviorCurrent(genome=g, inputs=["ball_angle"], outputs=["angular_speed"], fitness=0.0,
                                       drives=True))
@@ -106,6 +106,37 @@ def test_a_driving_controller_acts_at_once_without_waiting_for_a_command():
     assert result["first"][1] == "behavior"
     actuators, source = result["second"]
     assert source == "command" and actuators["angular_speed"] == 0.1  # a command already here still wins
+
+
+def test_in_lockstep_a_driving_controller_waits_for_the_brains_go_ahead():
+    """Lockstep keeps the brain's pace even while a shipped controller drives: the link
+    waits for the iteration's command, and one naming no actuator lets the controller act."""
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+    from services.robot_gateway.link import RobotLink
+    from sim.world import World, WorldConfig
+
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    waited = threading.Event()
+    perceived: list[Perception] = []
+    link = RobotLink("aibo", robot, perceived.append, lambda a: None, lockstep=True,
+                     on_wait=lambda seq, s: waited.set())
+    g = Genome.from_vector([1, 1], np.array([1.0, 0.0]), activation="tanh", output_activation="linear")
+    link.set_behavior(BehaviorCurrent(genome=g, inputs=["ball_angle"], outputs=["angular_speed"], fitness=0.0,
+                                      drives=True))
+    with World(WorldConfig()) as world:
+        f = world.reset(0)
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(r=link.iteration(f.seq, f.time, f.image, f.sensors)),
+                              daemon=True)
+    worker.start()
+    assert waited.wait(30) and "r" not in result           # it waits for the brain...
+    link.mailbox.put(Command(seq=f.seq, actuators={}, by="controller"))
+    worker.join(30)
+    actuators, source = result["r"]
+    assert source == "behavior"                             # ...and then the controller acts
+    expected = float(forward(g, np.array([perceived[0].sensors["ball_angle"]], np.float32))[0])
+    assert actuators["angular_speed"] == pytest.approx(expected, abs=1e-6)
 
 
 def _put_when_waiting(box: CommandMailbox, command: Command) -> threading.Thread:

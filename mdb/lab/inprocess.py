@@ -183,9 +183,7 @@ class InProcessRun:
         f = self.frame
         seq = f.seq
         self.link.sense(seq, f.time, f.image, f.sensors)
-        # Driven by a shipped controller, the gateway acts at once (as on the real bus),
-        # otherwise once the command came.
-        if not self.bus.run_until(lambda: self.link.mailbox.has(seq) or self.link.executor.driven):
+        if not self.bus.run_until(lambda: self.link.mailbox.has(seq)):
             waits = self.behavior.barrier.missing(seq) if self.behavior is not None else []
             raise BusStalled(f"iteration {seq}: no command came; the behaviour waits for: "
                              f"{'; '.join(waits) or 'nothing (no behaviour service?)'}")

@@ -260,6 +260,8 @@ class Behavior:
             self.rt.count("decisions.controller")
             self.digest.add([p.seq, None, "controller", self._scores()])
             self._evolve_when_due()
+            if self.lockstep:   # the go-ahead, after any new controller (same order on the bus)
+                self.command_pub.put(Command(seq=p.seq, actuators={}, stamp=p.stamp, by="controller"))
             return
         decision = self.selection.decide(p)
         value, why = decision.value, decision.why
@@ -300,7 +302,9 @@ class Behavior:
         self.shipped_message: BehaviorCurrent | None = None
         self.version = 0
         self.perceptions = 0
-        self.behavior_pub = self.rt.publisher(keys.behavior_current(self.rt.robot))
+        # Express like the commands, so that a controller is not held in a batch behind
+        # the command that follows it.
+        self.behavior_pub = self.rt.publisher(keys.behavior_current(self.rt.robot), express=True)
         # The LTM of behaviours (see ControllerConfig): the satisfactions obtained while
         # shipped controllers drove under the current motivation, and the best mean stored
         # under each motivation.

@@ -2,7 +2,7 @@
 deliberative side is doing.
 
 With a command for this iteration, it applies the command. Without one by the deadline
-it falls back to the configured policy: ``hold`` the last applied action, ``stop``, or
+(or with one that names no actuator) it falls back to the configured policy: ``hold`` the last applied action, ``stop``, or
 run the current ``behavior`` network (shipped by the behaviour service) on the
 perception; a ``behavior`` fallback with no network yet holds.
 """
@@ -45,8 +45,10 @@ class ReactiveExecutor:
         return self.behavior is not None and self.behavior.drives
 
     def decide(self, perception: Perception, command: Command | None) -> tuple[dict[str, float], str]:
-        """The actuator values to apply and where they came from."""
-        if command is not None:
+        """The actuator values to apply and where they came from. A command naming no
+        actuator leaves the choice to the executor (lockstep's go-ahead while a shipped
+        controller drives)."""
+        if command is not None and command.actuators:
             action, source = {**self.defaults, **command.actuators}, "command"
         elif self.fallback == "stop":
             action = {n: min(max(0.0, lo), hi) for n, (lo, hi) in self.ranges.items()}

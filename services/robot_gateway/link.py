@@ -41,7 +41,8 @@ class RobotLink:
 
     ``command_timeout_s``: how long :meth:`act` waits for the command before the executor
     decides (None: the robot file's ``command_timeout_ms``). With ``lockstep`` it waits
-    until the command comes, telling ``on_wait(seq, waited_s)`` now and then.
+    until the command comes, telling ``on_wait(seq, waited_s)`` now and then, even when a
+    shipped controller drives (the brain then sends a command naming no actuator).
     """
 
     def __init__(self, robot: str, config: RobotConfig,
@@ -125,8 +126,11 @@ class RobotLink:
             # thread publishes and traces once it wakes.
             answered.append(self._decide_and_send(seq, command, send))
 
-        # Driven by a shipped controller, take a command only if one is already here.
-        command = self.mailbox.take(seq, 0.0 if driven else self.timeout_s, abort=self._abort, on_wait=on_wait,
+        # Driven by a shipped controller, take a command only if one is already here; in
+        # lockstep still wait for the brain's go-ahead (a command naming no actuator), so
+        # the robot keeps the brain's pace and a run depends on its seed alone.
+        wait = 0.0 if driven and self.timeout_s is not None else self.timeout_s
+        command = self.mailbox.take(seq, wait, abort=self._abort, on_wait=on_wait,
                                     answer=answer if send is not None else None)
         if command is not ANSWERED:
             answered.append(self._decide_and_send(seq, command, send))

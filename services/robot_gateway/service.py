@@ -113,15 +113,13 @@ class Gateway:
             link.mailbox.put(cmd)
 
         def on_behavior(b: BehaviorCurrent, key: str) -> None:
-            try:
-                link.set_behavior(b)
-            except ValueError as exc:
-                rt.reject(key, str(exc))
-                return
+            link.set_behavior(b)  # ValueError: rejected, the installed one stays
             rt.log.info("robot %s: behaviour v%d installed (fitness %.4g)", robot, b.version, b.fitness)
 
         rt.subscribe(keys.command(robot), Command, on_command, inline=True)
-        rt.subscribe(keys.behavior_current(robot), BehaviorCurrent, on_behavior)
+        # Inline like the commands, so that a controller is installed before the command
+        # the behaviour published after it (lockstep's go-ahead) is taken.
+        rt.subscribe(keys.behavior_current(robot), BehaviorCurrent, on_behavior, inline=True)
 
     def _attach(self, robot: str) -> RobotLink:
         return self.links[robot].attach()
