@@ -262,6 +262,15 @@ class Behavior:
             self._evolve_when_due()
             if self.lockstep:   # the go-ahead, after any new controller (same order on the bus)
                 self.command_pub.put(Command(seq=p.seq, actuators={}, stamp=p.stamp, by="controller"))
+            version, fitness = self.version, self.shipped_message.fitness
+
+            def log_driven(rec: rr.RecordingStream) -> None:
+                rec.set_time("iteration", sequence=p.seq)
+                rec.log("behavior/decision", rr.TextLog("controller"))
+                rec.log("behavior/controller_version", rr.Scalars(version))
+                rec.log("behavior/controller_fitness", rr.Scalars(fitness))
+
+            self.tracer.submit(log_driven)
             return
         decision = self.selection.decide(p)
         value, why = decision.value, decision.why
