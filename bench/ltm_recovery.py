@@ -12,6 +12,8 @@ arms:
 - ``without_memory``: without the seeds and without any STM's ``resume_context`` (the
   play samples kept across the recharge): the robot comes back to play remembering
   nothing of it. Where no STM resumes, the same as ``without_ltm``.
+- ``without_behavior_ltm`` (only with ``--arms``): the models' seeds as in ``with_ltm``,
+  but no evolved behaviour stored or recalled.
 
 Three measures of "back":
 
@@ -53,6 +55,9 @@ from benchlib import config_overrides, parse_seeds, write_json
 
 
 ARMS = ("with_ltm", "without_ltm", "without_memory")
+# On request (--arms): the models' LTM seeds without the LTM of evolved behaviours, to
+# tell the two apart under `behavior.selection = "evolved"`.
+EXTRA_ARMS = ("without_behavior_ltm",)
 MEASURES = {"play_samples": "", "fresh_samples": "_fresh_samples", "stm": "_stm_fitness"}   # key suffixes
 OBTAINED_OVER = 20   # iterations back on play over which the obtained satisfaction is averaged
 
@@ -86,7 +91,7 @@ def recovery(config: str, seed: int, arm: str, phases: tuple[int, int, int],
         if name == "dms":
             return replace_config(conf, motivation_schedule=schedule)
         if hasattr(conf, "seed_on_motivation"):
-            return replace_config(conf, seed_on_motivation=arm == "with_ltm")
+            return replace_config(conf, seed_on_motivation=arm in ("with_ltm", "without_behavior_ltm"))
         if arm == "without_memory" and hasattr(conf, "stm_models"):
             return _forget_contexts(conf)
         if hasattr(conf, "controller"):   # the behaviour: its LTM of evolved controllers
@@ -145,19 +150,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", metavar="PROCESS.FIELD=VALUE", dest="settings",
                     help="override a setting of every process whose name starts with PROCESS (TOML value), "
                          "e.g. memory.stm_models.s_satisfaction.per_context=true")
+    ap.add_argument("--arms", help=f"comma-separated arms (default {','.join(ARMS)}; also {','.join(EXTRA_ARMS)})")
     ap.add_argument("--jobs", type=int, default=2, help="processes running seeds side by side")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds) if ns.seeds else ([0, 1] if ns.quick else list(range(6)))
     phases = (50, 30, 30) if ns.quick else (80, 50, 60)
     config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
+    arms = tuple(ns.arms.split(",")) if ns.arms else ARMS
+    unknown = [a for a in arms if a not in (*ARMS, *EXTRA_ARMS)]
+    if unknown:
+        raise SystemExit(f"--arms: unknown {unknown}; expected some of {list((*ARMS, *EXTRA_ARMS))}")
     t0 = time.perf_counter()
-    jobs = [(ns.config, seed, arm, phases, ns.settings) for seed in seeds for arm in ARMS]
+    jobs = [(ns.config, seed, arm, phases, ns.settings) for seed in seeds for arm in arms]
     with ProcessPoolExecutor(max(1, ns.jobs), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(recovery, *zip(*jobs)))
     out: dict = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases),
-                 "seeds": seeds, **{arm + suffix: [] for arm in ARMS for suffix in MEASURES.values()}}
-    for arm in ARMS:
+                 "seeds": seeds, **{arm + suffix: [] for arm in arms for suffix in MEASURES.values()}}
+    for arm in arms:
         out[f"{arm}_obtained_satisfaction"] = []
     for (_, seed, arm, _, _), r in zip(jobs, results):
         for measure, suffix in MEASURES.items():
@@ -172,13 +182,13 @@ def main(argv: list[str] | None = None) -> int:
     def capped(xs: list[int | None], suffix: str) -> list[int]:
         return [caps[suffix] if x is None else x for x in xs]
 
-    for arm in ARMS:
+    for arm in arms:
         for suffix in MEASURES.values():
             out[f"median_recovery_iterations_{arm}{suffix}"] = float(np.median(capped(out[arm + suffix], suffix)))
-    for arm in ARMS:
+    for arm in arms:
         values = [v for v in out[f"{arm}_obtained_satisfaction"] if v is not None]
         out[f"median_obtained_satisfaction_{arm}"] = float(np.median(values)) if values else None
-    for base in ("without_ltm", "without_memory"):
+    for base in [a for a in arms if a != "with_ltm" and "with_ltm" in arms]:
         for suffix in ("", "_fresh_samples"):
             ratios = [b / a for a, b in zip(capped(out["with_ltm" + suffix], suffix), capped(out[base + suffix], suffix))]
             tag = base.removeprefix("without_") + suffix
@@ -188,17 +198,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nRecovery of the satisfaction model after returning to play ({len(seeds)} seeds; not back within "
           f"the phase counts as {caps['']}, within the {caps['_fresh_samples'] - 1} iterations of the fresh "
           f"measure as {caps['_fresh_samples']}); median iterations and seeds at least 2x faster with the LTM:")
-    print(f"{'arm':<16}{'play samples':>14}{'fresh samples':>15}{'STM':>6}{'2x (play)':>11}{'2x (fresh)':>12}"
+    print(f"{'arm':<22}{'play samples':>14}{'fresh samples':>15}{'STM':>6}{'2x (play)':>11}{'2x (fresh)':>12}"
           f"{'obtained':>10}")
-    for arm in ARMS:
+    for arm in arms:
         m = [out[f"median_recovery_iterations_{arm}{suffix}"] for suffix in MEASURES.values()]
         tag = arm.removeprefix("without_")
-        two = ("" if arm == "with_ltm" else
-               f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}'])}/{len(seeds)}",
-               "" if arm == "with_ltm" else
-               f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}_fresh_samples'])}/{len(seeds)}")
+        compared = arm != "with_ltm" and "with_ltm" in arms
+        two = (f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}'])}/{len(seeds)}" if compared else "",
+               f"{len(out[f'seeds_at_least_2x_faster_with_ltm_than_{tag}_fresh_samples'])}/{len(seeds)}"
+               if compared else "")
         got = out[f"median_obtained_satisfaction_{arm}"]
-        print(f"{arm:<16}{m[0]:>14.0f}{m[1]:>15.0f}{m[2]:>6.0f}{two[0]:>11}{two[1]:>12}"
+        print(f"{arm:<22}{m[0]:>14.0f}{m[1]:>15.0f}{m[2]:>6.0f}{two[0]:>11}{two[1]:>12}"
               f"{'-' if got is None else f'{got:.3f}':>10}")
     print(f"({out['wall_s']} s)")
     if ns.json:
