@@ -39,7 +39,7 @@ Three measures of "back":
   0) any model fits them, and a model that knows nothing of play is "back" at once.
 
     python bench/ltm_recovery.py [--quick] [--seeds A-B] [--config FILE] [--set PROCESS.FIELD=VALUE ...]
-                                 [--json PATH] [--jobs N]
+                                 [--phases P,E,P] [--arms A,B] [--json PATH] [--jobs N]
 """
 
 from __future__ import annotations
@@ -150,12 +150,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", metavar="PROCESS.FIELD=VALUE", dest="settings",
                     help="override a setting of every process whose name starts with PROCESS (TOML value), "
                          "e.g. memory.stm_models.s_satisfaction.per_context=true")
+    ap.add_argument("--phases", help="iterations of play, energy, play (default 80,50,60; --quick 50,30,30)")
     ap.add_argument("--arms", help=f"comma-separated arms (default {','.join(ARMS)}; also {','.join(EXTRA_ARMS)})")
     ap.add_argument("--jobs", type=int, default=2, help="processes running seeds side by side")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds) if ns.seeds else ([0, 1] if ns.quick else list(range(6)))
     phases = (50, 30, 30) if ns.quick else (80, 50, 60)
+    if ns.phases:
+        try:
+            phases = tuple(int(p) for p in ns.phases.split(","))
+        except ValueError:
+            raise SystemExit(f"--phases {ns.phases!r}: expected three integers, e.g. 150,50,60") from None
+        if len(phases) != 3 or min(phases) < 20:
+            raise SystemExit(f"--phases {ns.phases!r}: expected three phases of at least 20 iterations")
     config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
     arms = tuple(ns.arms.split(",")) if ns.arms else ARMS
     unknown = [a for a in arms if a not in (*ARMS, *EXTRA_ARMS)]

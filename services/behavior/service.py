@@ -325,14 +325,17 @@ class Behavior:
         self.rt.subscribe(keys.satisfaction(self.rt.robot), Satisfaction, self._on_satisfaction)
 
     def _starts(self) -> np.ndarray | None:
-        """Imagined start states: the STM inputs of a model that reads the controller's inputs."""
+        """Imagined start states: the STM inputs of a world model that reads every input of
+        the controller, or else (several sensor groups, e.g. ball and dock, each its own
+        models) the satisfaction model's, whose inputs are the controller's."""
         for spec in self.evolver.dynamics:
             slot = self.models.slots[spec.id]
             if len(slot.x):
                 cols = [spec.inputs.index(n) for n in self.controller_inputs if n in spec.inputs]
                 if len(cols) == len(self.controller_inputs):
                     return slot.x[:, cols]
-        return None
+        slot = self.models.slots[self.evolver.satisfaction.id]
+        return slot.x if len(slot.x) else None
 
     def _evolve_when_due(self) -> None:
         # Counted in perceptions, not seconds, so that a lockstep run evolves the same
