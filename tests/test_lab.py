@@ -191,3 +191,23 @@ def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_ret
         assert b.summary()["behaviors_recalled"] == min(len(stored), 3)
         population = b.evolver.state.population
         assert any(np.array_equal(row, stored[0].genome.vector()) for row in population)
+
+
+def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modelled_apart():
+    """In the full experiment ball and dock are separate world models, none reading every
+    input of a controller (ball and dock distance and angle, ...): the imagined start states
+    come from the satisfaction model's STM, whose inputs are the controller's."""
+    from mdb.lab.inprocess import replace_config
+
+    def evolved(name, conf):
+        return replace_config(conf, selection="evolved") if name == "behavior" else conf
+
+    with InProcessRun("deploy/full.toml", seed=0, edit=evolved) as run:
+        run.run(12)
+        b = run.behavior
+        assert all(not set(b.controller_inputs) <= set(s.inputs) for s in b.evolver.dynamics)
+        starts = b._starts()
+        slot = b.models.slots["s_satisfaction"]
+        assert {"ball_distance", "ball_angle", "dock_distance", "dock_angle"} <= set(b.controller_inputs)
+        assert len(slot.x) and starts.shape == (len(slot.x), len(b.controller_inputs))
+        assert np.array_equal(starts, slot.x)
