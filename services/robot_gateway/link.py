@@ -128,7 +128,7 @@ class RobotLink:
 
         # Driven by a shipped controller, take a command only if one is already here; in
         # lockstep still wait for the brain's go-ahead (a command naming no actuator), so
-        # the robot keeps the brain's pace and a run depends on its seed alone.
+        # the robot keeps the brain's pace.
         wait = 0.0 if driven and self.timeout_s is not None else self.timeout_s
         command = self.mailbox.take(seq, wait, abort=self._abort, on_wait=on_wait,
                                     answer=answer if send is not None else None)
