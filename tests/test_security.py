@@ -130,11 +130,15 @@ def test_a_role_cannot_announce_another_service_or_answer_its_queries(secure_rou
 
     with session_as(secure_router, "observer") as observer, session_as(secure_router, "evolver") as evolver, \
             session_as(secure_router, "memory") as memory:
-        watch = observer.liveliness().declare_subscriber(keys.alive("aibo", "*", "*"), on_token)
+        # history=True: the subscriber's interest and the tokens race to the router; with
+        # history the subscriber is told of tokens the router already holds, so the positive
+        # control arrives whichever comes first (without it, CI once missed the token).
+        watch = observer.liveliness().declare_subscriber(keys.alive("aibo", "*", "*"), on_token, history=True)
         fake = evolver.liveliness().declare_token(keys.alive("aibo", "robot_gateway", "fake"))
         fake_stm = evolver.declare_queryable(keys.stm("aibo", "w"), lambda q: q.reply(keys.stm("aibo", "w"), b"forged"))
         own = evolver.liveliness().declare_token(keys.alive("aibo", "evolver", "e1"))   # a positive control
-        assert seen.wait(10) and joined == [keys.alive("aibo", "evolver", "e1")]
+        assert seen.wait(30), "the evolver's own liveliness token never reached the observer"
+        assert set(joined) == {keys.alive("aibo", "evolver", "e1")}
         # No forged snapshot reaches the querier; the memory's own answer does.
         assert [r.ok for r in observer.get(keys.stm("aibo", "w"), timeout=2) if r.ok is not None] == []
         real = memory.declare_queryable(keys.stm("aibo", "w"), lambda q: q.reply(keys.stm("aibo", "w"), b"real"))
