@@ -78,9 +78,9 @@ def test_a_connection_that_never_says_hello_is_closed_after_the_handshake_timeou
 
 def _settled(server: srv.GatewayServer) -> bool:
     # The count drops when the serving thread has finished; the peer may see the close first.
-    for t in list(server._threads)[1:]:
-        t.join(5)
-    return server.open_connections == (0, 0)
+    # (Joining the server's thread list raced with the accept thread adding to it: CI once
+    # found the count at 1 after the join.) The bound only ends a broken test.
+    return server.wait_open_connections(0, 0, timeout_s=60)
 
 
 def test_connections_beyond_the_caps_are_refused_with_busy(serve):

@@ -61,6 +61,7 @@ class GatewayServer:
         self._ranges = config.raw_ranges()
         self._connected: set[str] = set()
         self._lock = threading.Lock()
+        self._served = threading.Condition(self._lock)   # notified when a connection count changes
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._sock = socket.create_server(
@@ -106,16 +107,18 @@ class GatewayServer:
                 _send_error(conn, refusal)
                 conn.close()
                 continue
+            t = threading.Thread(target=self._serve, args=(conn, name), name=f"robot-{peer[1]}", daemon=True)
+            # Listed before it starts, so that close() joins every thread that ever served.
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
             try:
-                t = threading.Thread(target=self._serve, args=(conn, name), name=f"robot-{peer[1]}", daemon=True)
                 t.start()
             except Exception as exc:  # RuntimeError: can't start new thread
+                self._threads.remove(t)
                 self._unreserve(welcomed=False)
                 _send_error(conn, proto.ProtocolError(proto.BUSY, "the gateway cannot serve another connection now"))
                 conn.close()
                 self._accept_failed(exc, backoff)
                 continue
-            self._threads = [x for x in self._threads if x.is_alive()] + [t]
 
     def _accept_failed(self, exc: Exception, wait_s: float) -> None:
         log.warning("accepting a robot connection failed (%s); trying again in %.2f s", exc, wait_s)
@@ -143,10 +146,19 @@ class GatewayServer:
             self._open -= 1
             if not welcomed:
                 self._handshaking -= 1
+            self._served.notify_all()
 
     def _welcomed(self) -> None:
         with self._lock:
             self._handshaking -= 1
+            self._served.notify_all()
+
+    def wait_open_connections(self, served: int, handshaking: int = 0, timeout_s: float | None = None) -> bool:
+        """Wait until ``open_connections`` is ``(served, handshaking)``; False on timeout.
+        A connection counts until its serving thread has finished with it, which can be
+        after the peer has seen the socket close."""
+        with self._served:
+            return self._served.wait_for(lambda: (self._open, self._handshaking) == (served, handshaking), timeout_s)
 
     @property
     def open_connections(self) -> tuple[int, int]:
