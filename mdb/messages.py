@@ -116,11 +116,17 @@ class Command(Message):
     actuators: dict[str, float]
     stamp: float = 0.0
     by: str = ""
+    # A go-ahead (no actuators, lockstep with a shipped controller driving): the version of
+    # the controller it goes ahead with; the gateway acts once that version is installed
+    # (0: whatever is installed). Commands and controllers travel on different keys, and
+    # nothing orders deliveries across keys.
+    behavior_version: int = 0
 
     def __post_init__(self) -> None:
         _non_negative("seq", self.seq)
         _finite("stamp", self.stamp)
         _finite_map("actuators", self.actuators)
+        _non_negative("behavior_version", self.behavior_version)
 
 
 class BehaviorCurrent(Message):

@@ -107,8 +107,10 @@ def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
     """selection = "evolved" over the real bus and processes: the behaviour commands while
     it explores, then ships controllers; the gateway's reactive executor drives the robot
     with them, on the brain's go-ahead in lockstep (without it the robot ran ahead of its
-    brain: 36 iterations acted against 15 decisions). Not asserted: that the run repeats
-    in one process; two such runs over the bus have diverged (README, "Acting")."""
+    brain: 36 iterations acted against 15 decisions). The go-ahead names its controller's
+    version: before it did, a go-ahead that overtook its controller (another key, another
+    callback thread) let the previous one act, and two runs diverged at iteration 7. Now
+    the run over the bus and the same deployment in one process act alike."""
     n = 40
     run = lockstep_run(tmp_path, n, SEED, edits={
         'selection = "direct"': 'selection = "evolved"\nevolve_every = 2',
@@ -120,3 +122,7 @@ def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
     assert sources["behavior"] >= n // 2                 # then the shipped controllers
     assert behavior["decisions"]["controller"] == sources["behavior"]
     assert behavior["behaviors_shipped"] >= 1
+    with InProcessRun(tmp_path / "deploy.toml", seed=SEED) as lab:
+        lab.run(n)
+        assert lab.actions.summary()["sha256"] == run["robot-summary"]["actions"]["sha256"]
+        assert lab.behavior.digest.summary()["sha256"] == behavior["digest"]["sha256"]

@@ -208,3 +208,58 @@ def test_the_link_sends_a_timely_command_from_the_bus_thread_before_publishing_i
     actuators, source = link.iteration(f.seq + 1, f.time, f.image, f.sensors, send=send)
     assert events[0][:2] == ("sent", source) and events[0][3] is threading.current_thread()
     assert source != "command" and link.snapshot()["commanded"] == 1
+
+
+def test_a_go_ahead_that_overtakes_its_controller_waits_for_it():
+    """Commands and controllers come on two keys, on two callback threads: a go-ahead
+    naming controller v2 that arrives while v1 is installed is held until v2 arrives (or
+    is refused), so the same decisions give the same actions whatever the bus's timing."""
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+    from services.robot_gateway.link import RobotLink
+    from sim.world import World, WorldConfig
+
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    perceived: list[Perception] = []
+    link = RobotLink("aibo", robot, perceived.append, lambda a: None, lockstep=True)
+
+    def controller(gain: float, version: int, inputs=("ball_angle",)) -> BehaviorCurrent:
+        g = Genome.from_vector([1, 1], np.array([gain, 0.0]), activation="tanh", output_activation="linear")
+        return BehaviorCurrent(genome=g, inputs=list(inputs), outputs=["angular_speed"], fitness=0.0,
+                               drives=True, version=version)
+
+    link.set_behavior(controller(1.0, 1))
+    with World(WorldConfig()) as world:
+        frames = [world.reset(0)]
+        frames.append(world.step({"angular_speed": 0.0}))
+    results: list[tuple[dict, str]] = []
+
+    def iterate(f) -> threading.Thread:
+        t = threading.Thread(target=lambda: results.append(link.iteration(f.seq, f.time, f.image, f.sensors)),
+                             daemon=True)
+        t.start()
+        return t
+
+    worker = iterate(frames[0])
+    link.put_command(Command(seq=frames[0].seq, actuators={}, by="controller", behavior_version=2))
+    assert not link.mailbox.has(frames[0].seq) and not results     # held: v2 is not here yet
+    link.set_behavior(controller(-1.0, 2))
+    worker.join(30)
+    angle = perceived[0].sensors["ball_angle"]
+    expected = float(forward(controller(-1.0, 2).genome, np.array([angle], np.float32))[0])
+    assert results[0][1] == "behavior" and results[0][0]["angular_speed"] == pytest.approx(expected, abs=1e-6)
+
+    # A controller that is refused still lets its go-ahead go on, with the one installed.
+    worker = iterate(frames[1])
+    link.put_command(Command(seq=frames[1].seq, actuators={}, by="controller", behavior_version=3))
+    with pytest.raises(ValueError, match="unknown inputs"):
+        link.set_behavior(controller(5.0, 3, inputs=("no_such_sensor",)))
+    worker.join(30)
+    angle = perceived[1].sensors["ball_angle"]
+    expected = float(forward(controller(-1.0, 2).genome, np.array([angle], np.float32))[0])
+    assert results[1][0]["angular_speed"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_a_go_ahead_naming_a_negative_controller_version_is_refused():
+    with pytest.raises(ValueError, match="behavior_version"):
+        Command(seq=1, actuators={}, behavior_version=-1)

@@ -183,11 +183,15 @@ def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_ret
         assert [e.fitness for e in stored] == sorted(e.fitness for e in stored)   # newest first, each better
         assert -stored[0].fitness == b.best_stored["play"]
         say = run.runtimes["observer"].publisher(keys.satisfaction(run.deployment.robot))
+        say.put(Satisfaction(seq=10_001, value=0.0, motivation="play"))   # out of order
         say.put(Satisfaction(seq=10_000, value=0.0, motivation="energy"))
         run.bus.run_until_idle()
+        # Taken at a decision, in seq order, not as they arrive.
+        assert b.motivation == "play" and sorted(b.satisfactions)[-2:] == [10_000, 10_001]
+        b._take_satisfactions(10_000)
+        assert b.motivation == "energy"
         assert b.summary()["behaviors_recalled"] == 0          # nothing stored under energy
-        say.put(Satisfaction(seq=10_001, value=0.0, motivation="play"))
-        run.bus.run_until_idle()
+        b._take_satisfactions(10_001)
         assert b.summary()["behaviors_recalled"] == min(len(stored), 3)
         population = b.evolver.state.population
         assert any(np.array_equal(row, stored[0].genome.vector()) for row in population)

@@ -7,6 +7,8 @@ In a lockstep run the robot's next iteration waits until
 2. the behaviour holds each model's snapshot of that version;
 3. every live island of every model with data has published its best scored on that
    version (its configured generations are done);
+4. with evolved selection, the behaviour itself holds the satisfaction of ``seq`` (what
+   the shipped controllers obtained decides what goes to the LTM, in ``seq`` order);
 
 and then the behaviour commands, which the gateway waits for. Everything is decided by
 ``seq`` and STM versions seen on the bus, never by time; what is still missing is named,
@@ -23,8 +25,10 @@ KEEP = 64  # ingested iterations remembered (only the newest matters in lockstep
 
 
 class LockstepBarrier:
-    def __init__(self, models: list[str]) -> None:
+    def __init__(self, models: list[str], needs_satisfaction: bool = False) -> None:
         self.models = list(models)
+        self.needs_satisfaction = needs_satisfaction
+        self.satisfied: set[int] = set()
         self.islands: dict[str, set[str]] = defaultdict(set)
         self.best_version: dict[tuple[str, str], int] = {}
         self.snapshot_version: dict[str, int] = {}
@@ -44,6 +48,11 @@ class LockstepBarrier:
         for seq in sorted(self.ingested)[:-KEEP]:
             del self.ingested[seq]
 
+    def on_satisfaction(self, seq: int) -> None:
+        self.satisfied.add(seq)
+        if len(self.satisfied) > KEEP:
+            self.satisfied = set(sorted(self.satisfied)[-KEEP:])
+
     def on_best(self, model: str, worker: str, stm_version: int) -> None:
         key = (model, worker)
         self.best_version[key] = max(stm_version, self.best_version.get(key, -1))
@@ -60,6 +69,8 @@ class LockstepBarrier:
             return [f"memory: iteration {seq} not yet taken in (its satisfaction from the dms, "
                     "or its perception or the action before it)"]
         out = []
+        if self.needs_satisfaction and seq not in self.satisfied:
+            out.append(f"dms: satisfaction of iteration {seq} not yet received")
         for model in self.models:
             version = ingested.versions.get(model)
             if version is None or ingested.sizes.get(model, 1) == 0:

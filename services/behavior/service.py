@@ -39,6 +39,7 @@ from services.behavior.selection import EXPLORATION_MODES, ActionSelection, Expl
 
 NAME = "behavior"
 DECISION_KINDS = ("imagined", "explore", "search", "no_model", "controller")
+SATISFACTIONS_HELD = 1024   # evolved: satisfactions received and not yet taken at a decision
 
 
 class BehaviorConfig(Config):
@@ -94,7 +95,7 @@ class Behavior:
                                          np.random.default_rng(rt.context.seed_for(NAME, rt.instance)),
                                          conf.undecided)
         self.lockstep = rt.context.lockstep
-        self.barrier = LockstepBarrier(sorted(self.division.models))
+        self.barrier = LockstepBarrier(sorted(self.division.models), needs_satisfaction=conf.selection == "evolved")
         self.pending_bests: dict[str, dict[str, ModelBest]] = {m: {} for m in self.division.models}
         # Per model and island: bests received and adopted, so a user sees which islands
         # (e.g. one started later on another host) actually feed the current models.
@@ -255,13 +256,17 @@ class Behavior:
     def _decide(self, p: Perception) -> None:
         self._apply_updates()
         evolved = self.conf.selection == "evolved"
+        if evolved:
+            self._take_satisfactions(p.seq)
         if evolved and self.shipped is not None:
             # The gateway's reactive executor runs the shipped controller on this frame.
             self.rt.count("decisions.controller")
             self.digest.add([p.seq, None, "controller", self._scores()])
+            self.rt.log.debug("decision %s", self.digest.last[-1])
             self._evolve_when_due()
-            if self.lockstep:   # the go-ahead, after any new controller (same order on the bus)
-                self.command_pub.put(Command(seq=p.seq, actuators={}, stamp=p.stamp, by="controller"))
+            if self.lockstep:   # the go-ahead, naming the controller the gateway must have installed
+                self.command_pub.put(Command(seq=p.seq, actuators={}, stamp=p.stamp, by="controller",
+                                             behavior_version=self.version))
             version, fitness = self.version, self.shipped_message.fitness
 
             def log_driven(rec: rr.RecordingStream) -> None:
@@ -283,6 +288,7 @@ class Behavior:
         # first shipment the gateway is still waiting for a command, and takes it.
         self.command_pub.put(Command(seq=p.seq, actuators={self.conf.actuator: value}, stamp=p.stamp, by=why))
         self.digest.add([p.seq, value, why, self._scores()])
+        self.rt.log.debug("decision %s", self.digest.last[-1])
         sat = None if decision.imagined is None else decision.imagined.satisfaction.copy()
 
         def log(rec: rr.RecordingStream) -> None:
@@ -322,6 +328,10 @@ class Behavior:
         self.driving: deque[float] = deque(maxlen=self.conf.controller.store_after)
         self.best_stored: dict[str, float] = {}
         self.ltm_pub = self.rt.publisher(keys.ltm_store(self.rt.robot, self.behavior_id))
+        # Satisfactions are taken in seq order at the decisions (the lockstep barrier waits
+        # for each), not as they arrive: which controller a satisfaction is credited to,
+        # and so what the LTM keeps and recalls, must not depend on the bus's timing.
+        self.satisfactions: dict[int, Satisfaction] = {}
         self.rt.subscribe(keys.satisfaction(self.rt.robot), Satisfaction, self._on_satisfaction)
 
     def _starts(self) -> np.ndarray | None:
@@ -368,6 +378,19 @@ class Behavior:
             self.rt.set_status(behavior_version=self.version, behavior_fitness=fitness)
 
     def _on_satisfaction(self, s: Satisfaction, key: str) -> None:
+        self.satisfactions[s.seq] = s
+        while len(self.satisfactions) > SATISFACTIONS_HELD:   # a DMS far ahead of the robot
+            del self.satisfactions[min(self.satisfactions)]
+        if self.lockstep:
+            self.barrier.on_satisfaction(s.seq)
+            self._try_decide()
+
+    def _take_satisfactions(self, seq: int) -> None:
+        """The satisfactions up to ``seq``, in order: what the controllers obtained."""
+        for n in sorted(k for k in self.satisfactions if k <= seq):
+            self._credit(self.satisfactions.pop(n))
+
+    def _credit(self, s: Satisfaction) -> None:
         if s.motivation != self.motivation:
             self.motivation = s.motivation
             self.driving.clear()

@@ -11,17 +11,21 @@ callback; the in-process lab runs them around its own bus.
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from mdb.messages import Action, Command, Perception
+from mdb.messages import Action, BehaviorCurrent, Command, Perception
 from mdb.robot_config import RobotConfig
 from services.robot_gateway.executor import ReactiveExecutor
 from services.robot_gateway.mailbox import ANSWERED, CommandMailbox
 from services.robot_gateway.perception import Camera, TargetReading, perceive
+
+log = logging.getLogger("mdb.gateway.link")
+HELD_MAX = 64   # go-aheads held for controllers that never came: the oldest are forgotten
 
 Send = Callable[[dict[str, float], str], None]
 Trace = Callable[[str, np.ndarray, dict[str, TargetReading], Perception, Action], None]
@@ -66,6 +70,8 @@ class RobotLink:
         self._sensed: tuple[Perception, np.ndarray, dict[str, TargetReading]] | None = None
         self.stats = LinkStats()
         self._lock = threading.Lock()
+        self._installed_version = 0          # of the last controller that arrived
+        self._held: list[Command] = []       # go-aheads waiting for their controller
 
     def attach(self) -> "RobotLink":
         with self._lock:
@@ -76,11 +82,31 @@ class RobotLink:
         with self._lock:
             self.stats.connected = False
 
-    def set_behavior(self, behavior) -> None:
-        """Install a shipped behaviour network (from the bus thread; the executor reads it
-        on the connection thread)."""
+    def put_command(self, command: Command) -> None:
+        """A command from the bus (its callback thread): checked (``ValueError`` names what
+        is wrong), then handed to the waiting iteration. A go-ahead for a controller not
+        yet installed is held until it is (see :meth:`set_behavior`)."""
+        self.executor.check_command(command)
         with self._lock:
-            self.executor.set_behavior(behavior)
+            if not command.actuators and command.behavior_version > self._installed_version:
+                self._held.append(command)
+                return
+        self.mailbox.put(command)
+
+    def set_behavior(self, behavior: BehaviorCurrent) -> None:
+        """Install a shipped behaviour network (from the bus thread; the executor reads it
+        on the connection thread); ``ValueError`` if it does not fit the robot. Either way
+        its version has arrived: go-aheads held for it go on."""
+        try:
+            with self._lock:
+                self.executor.set_behavior(behavior)
+        finally:
+            with self._lock:
+                self._installed_version = behavior.version
+                ready = [c for c in self._held if c.behavior_version <= behavior.version]
+                self._held = [c for c in self._held if c.behavior_version > behavior.version][-HELD_MAX:]
+            for command in ready:
+                self.mailbox.put(command)
 
     def snapshot(self) -> dict:
         """The link's statistics, consistent with each other, for status."""
@@ -135,6 +161,7 @@ class RobotLink:
         if command is not ANSWERED:
             answered.append(self._decide_and_send(seq, command, send))
         actuators, source = answered[0]
+        log.debug("act %d: %s by %s", seq, actuators, source)
         self._publish(seq, actuators, source)
         return actuators, source
 

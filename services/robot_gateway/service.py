@@ -109,16 +109,15 @@ class Gateway:
         self.links[robot] = link
 
         def on_command(cmd: Command, key: str) -> None:
-            link.executor.check_command(cmd)  # ValueError: rejected, the executor falls back
-            link.mailbox.put(cmd)
+            link.put_command(cmd)  # ValueError: rejected, the executor falls back
 
         def on_behavior(b: BehaviorCurrent, key: str) -> None:
             link.set_behavior(b)  # ValueError: rejected, the installed one stays
             rt.log.info("robot %s: behaviour v%d installed (fitness %.4g)", robot, b.version, b.fitness)
 
         rt.subscribe(keys.command(robot), Command, on_command, inline=True)
-        # Inline like the commands, so that a controller is installed before the command
-        # the behaviour published after it (lockstep's go-ahead) is taken.
+        # Inline like the commands: a go-ahead waits for its controller's version, which
+        # another callback thread installs (nothing orders deliveries across two keys).
         rt.subscribe(keys.behavior_current(robot), BehaviorCurrent, on_behavior, inline=True)
 
     def _attach(self, robot: str) -> RobotLink:
