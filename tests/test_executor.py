@@ -260,6 +260,19 @@ def test_a_go_ahead_that_overtakes_its_controller_waits_for_it():
     assert results[1][0]["angular_speed"] == pytest.approx(expected, abs=1e-6)
 
 
+def test_go_aheads_for_a_controller_that_never_comes_are_held_in_bounded_number():
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+    from services.robot_gateway.link import HELD_MAX, RobotLink
+
+    link = RobotLink("aibo", load_robot(resolve_path("deploy/robots/aibo.toml")), lambda p: None, lambda a: None,
+                     lockstep=True)
+    for seq in range(3 * HELD_MAX):
+        link.put_command(Command(seq=seq, actuators={}, by="controller", behavior_version=10**6))
+    assert len(link._held) == HELD_MAX and link._held[-1].seq == 3 * HELD_MAX - 1
+    assert not link.mailbox.has(3 * HELD_MAX - 1)
+
+
 def test_a_go_ahead_naming_a_negative_controller_version_is_refused():
     with pytest.raises(ValueError, match="behavior_version"):
         Command(seq=1, actuators={}, behavior_version=-1)

@@ -89,7 +89,7 @@ class RobotLink:
         self.executor.check_command(command)
         with self._lock:
             if not command.actuators and command.behavior_version > self._installed_version:
-                self._held.append(command)
+                self._held = [*self._held, command][-HELD_MAX:]
                 return
         self.mailbox.put(command)
 
