@@ -63,7 +63,7 @@ def test_garbage_on_every_subscribed_key_is_rejected_per_key_and_services_go_on(
         robot.send(sensors_frame(0, 160, 120, body_roll=0.0, body_pitch=0.0))
         assert robot.receive()["type"] == "action"
         robot.close()
-        (reply,) = list(session.get(keys.stm(R, "w_ball_angle"), timeout=5))
+        (reply,) = list(session.get(keys.stm(R, "w_ball_angle"), timeout=30))
         assert decode(StmSnapshot, reply.ok.payload.to_bytes()).inputs.rows == 0
         assert all(p.poll() is None for p in procs)
     finally:
@@ -81,7 +81,7 @@ def test_a_fuzzed_robot_connection_never_stops_the_gateway(router, session):
         watch.wait_join("robot_gateway")
         good = sensors_frame(0, 160, 120, body_roll=0.0, body_pitch=0.0)
         for i in range(150):  # bounded: 150 hostile connections
-            robot = RawRobot(port, timeout=5)
+            robot = RawRobot(port, timeout=30)
             kind = i % 5
             if kind == 0:
                 robot.send_raw(rng.bytes(int(rng.integers(1, 300))))

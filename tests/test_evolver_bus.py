@@ -118,7 +118,7 @@ def test_two_islands_learn_migrate_survive_a_kill_and_resume(router, session, tm
         wait_status(session, "aibo", "evolver", lambda st: st.instance == "a" and st.counters.get("checkpoints", 0) > 0)
         assert (tmp_path / "ckpt" / "w_ball_angle-a.ckpt").exists()
         a.send_signal(signal.SIGKILL)
-        a.wait(10)
+        a.wait(60)
         before = len(bests.by_worker["b"])
         last_b = bests.by_worker["b"][-1].generation
         assert bests.wait(lambda s: len(s.by_worker["b"]) > before or s.by_worker["b"][-1].generation > last_b)

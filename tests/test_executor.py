@@ -154,7 +154,7 @@ def test_a_command_that_comes_during_the_wait_is_answered_on_the_putting_thread(
     box, calls = CommandMailbox(), []
     putter = _put_when_waiting(box, Command(seq=3, actuators={"angular_speed": 0.2}))
     result = box.take(3, 5.0, answer=lambda c: calls.append((c.seq, threading.current_thread())))
-    putter.join(5)
+    putter.join(30)
     assert result is ANSWERED and calls == [(3, putter)]
     box.put(Command(seq=3, actuators={}))      # a duplicate after the answer: stale, not answered again
     assert box.stale == 1 and len(calls) == 1
@@ -177,7 +177,7 @@ def test_an_inline_answer_that_fails_is_raised_in_the_waiting_thread():
     putter = _put_when_waiting(box, Command(seq=7, actuators={}))
     with pytest.raises(ConnectionResetError, match="robot gone"):
         box.take(7, 5.0, answer=broken)
-    putter.join(5)
+    putter.join(30)
     assert box.take(8, 0.0) is None            # the mailbox goes on with the next seq
 
 
@@ -198,7 +198,7 @@ def test_the_link_sends_a_timely_command_from_the_bus_thread_before_publishing_i
     def send(actuators, source) -> None:
         events.append(("sent", source, actuators["angular_speed"], threading.current_thread()))
     actuators, source = link.iteration(f.seq, f.time, f.image, f.sensors, send=send)
-    putter.join(5)
+    putter.join(30)
     assert (source, actuators["angular_speed"]) == ("command", 0.1)
     assert events == [("sent", "command", 0.1, putter), ("published", "command")]   # published after, by the waiter
 

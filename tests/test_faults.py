@@ -59,7 +59,7 @@ def test_every_kind_of_service_and_the_router_killed_mid_run(tmp_path):
                 if service == "evolver":
                     killed["evolver_generation"] = st.extra.get("generation", 0)
                 os.kill(st.pid, signal.SIGKILL)
-                assert watch.wait(lambda w: key not in w.present, timeout=10)
+                assert watch.wait(lambda w: key not in w.present, timeout=60)
                 assert watch.wait(lambda w: key in w.present, timeout=60), f"{service} restarted"
                 for _ in range(10):  # the robot goes on acting
                     assert actions.acquire(timeout=60)

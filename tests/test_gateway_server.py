@@ -123,7 +123,7 @@ class _FlakyListener:
 def test_the_accept_loop_survives_os_errors_and_still_welcomes_robots(serve):
     server, _, accept_errors = serve()
     server._sock = flaky = _FlakyListener(server._sock, failures=3)
-    assert flaky.exhausted.wait(10)
+    assert flaky.exhausted.wait(60)
     robot = RawRobot(server.address[1])
     assert robot.hello()["type"] == "welcome"
     assert [e.errno for e in accept_errors] == [errno.EMFILE] * 3

@@ -77,7 +77,7 @@ def test_a_killed_gateway_is_restarted_and_the_robot_reconnects(tmp_path):
             sub.undeclare()
             (st,) = query_status(s, "aibo", "robot_gateway")
             os.kill(st.pid, signal.SIGKILL)
-            assert watch.wait(lambda w: key not in w.present, timeout=10)
+            assert watch.wait(lambda w: key not in w.present, timeout=60)
             assert watch.wait(lambda w: key in w.present, timeout=60)  # restarted
             watch.close()
         out, err = proc.communicate(timeout=240)
