@@ -104,7 +104,7 @@ class RobotLink:
             with self._lock:
                 self._installed_version = behavior.version
                 ready = [c for c in self._held if c.behavior_version <= behavior.version]
-                self._held = [c for c in self._held if c.behavior_version > behavior.version][-HELD_MAX:]
+                self._held = [c for c in self._held if c.behavior_version > behavior.version]
             for command in ready:
                 self.mailbox.put(command)
 
