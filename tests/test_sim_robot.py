@@ -71,3 +71,38 @@ def test_a_gateway_that_drops_the_robot_at_once_is_retried_with_back_off():
         server.close()
     assert pauses[:6] == [0.1, 0.2, 0.4, 0.8, 1.0, 1.0]
     assert len(link.seqs) == 7 and set(link.seqs) == {0}   # the same frame, resent each time
+
+
+class _StoppingLink(_RecordingLink):
+    """Asks the robot to stop (as a signal would) once it has acted ``after`` times."""
+
+    def __init__(self, after: int) -> None:
+        super().__init__()
+        self.after, self.robot = after, None
+
+    def iteration(self, seq, stamp, image, sensors, send=None):
+        if len(self.seqs) + 1 == self.after:
+            self.robot.stop.set()
+        return super().iteration(seq, stamp, image, sensors, send)
+
+
+def test_the_oracle_comparison_follows_a_run_that_ended_but_not_one_that_was_stopped():
+    """A stopped robot ends at once: the launcher kills what has not stopped within its
+    stop timeout, and the oracle's drive through the run could outlast it and lose the
+    summary. A run that reaches its iterations is compared with the oracle."""
+    link = _StoppingLink(after=3)
+    server = srv.GatewayServer(load_robot(resolve_path("deploy/robots/aibo.toml")), lambda r: link,
+                               lambda who, e: None, port=0).start()
+    try:
+        summaries = {}
+        for name, iterations in (("stopped", 0), ("ended", 2)):
+            robot = SimRobot(SimConfig(port=server.address[1], iterations=iterations, seed=0, oracle_reference=True))
+            link.robot, link.seqs = robot, []
+            try:
+                summaries[name] = robot.run()
+            finally:
+                robot.close()
+    finally:
+        server.close()
+    assert summaries["stopped"]["iterations"] == 3 and "oracle_catches" not in summaries["stopped"]
+    assert summaries["ended"]["iterations"] == 2 and isinstance(summaries["ended"]["oracle_catches"], list)
