@@ -13,7 +13,8 @@ import pytest
 from mdb import keys
 from mdb.genome import Genome
 from mdb.messages import Action, BehaviorCurrent, Command, Perception, decode, encode
-from tests.helpers.bus import AliveWatch, Inbox, free_port, publisher, spawn, terminate, wait_status
+from tests.helpers.bus import (AliveWatch, Inbox, free_port, publisher, query_status, spawn, terminate,
+                               wait_status)
 from tests.helpers.robot_client import RawRobot, sensors_frame
 
 pytestmark = pytest.mark.integration
@@ -121,30 +122,42 @@ def test_iteration_without_command_acts_on_time_with_the_fallback(session, gatew
     robot.close()
 
 
-def test_commands_from_the_bus_are_applied(session, gateway):
-    _, port = gateway
-    pub = publisher(session, keys.command("aibo"))
+def test_commands_from_the_bus_are_applied(router, session, tmp_path):
+    # A deadline far above any scheduling delay: what is tested is that commands are applied,
+    # not how fast a busy machine runs the test's callback (that is bench/loop_latency.py's).
+    watch = AliveWatch(session, keys.alive("aibo"))
+    gw_proc, port = start_gateway(router, tmp_path, "--command-timeout-ms", "3000")
+    try:
+        watch.wait_join("robot_gateway")
+        # Commands may only flow once the gateway's command subscriber sees our publisher.
+        pub = publisher(session, keys.command("aibo"))
 
-    def on_perception(sample) -> None:  # a steering controller on the bus
-        p = decode(Perception, sample.payload.to_bytes())
-        pub.put(encode(Command(seq=p.seq, actuators={"angular_speed": 0.01 * p.seq})))
+        def on_perception(sample) -> None:  # a steering controller on the bus
+            p = decode(Perception, sample.payload.to_bytes())
+            pub.put(encode(Command(seq=p.seq, actuators={"angular_speed": 0.01 * p.seq})))
 
-    sub = session.declare_subscriber(keys.perception("aibo"), on_perception)
-    gw_proc = gateway[0]
-    # Commands may only flow once the gateway's command subscriber sees our publisher.
-    robot = RawRobot(port)
-    robot.hello()
-    sources = []
-    for seq in range(20):
-        robot.send(sensors_frame(seq, W, H))
-        reply = robot.receive()
-        sources.append(reply["source"])
-        if reply["source"] == "command":
+        sub = session.declare_subscriber(keys.perception("aibo"), on_perception)
+        robot = RawRobot(port)
+        robot.hello()
+        # Our perception subscription may reach the gateway after its first publications:
+        # frames, each an exchange, until the first command is applied; from then on, all are.
+        seq, reply = 0, {"source": None}
+        while reply["source"] != "command":
+            assert seq < 40, "no command from the bus was ever applied"
+            robot.send(sensors_frame(seq, W, H))
+            reply = robot.receive()
+            seq += 1
+        for seq in range(seq, seq + 20):
+            robot.send(sensors_frame(seq, W, H))
+            reply = robot.receive()
+            assert reply["source"] == "command", (seq, reply)
             assert reply["actuators"]["angular_speed"] == pytest.approx(0.01 * seq)
-    assert sources.count("command") >= 18, sources
-    robot.close()
-    sub.undeclare()
-    assert gw_proc.poll() is None
+        robot.close()
+        sub.undeclare()
+        assert gw_proc.poll() is None
+    finally:
+        terminate(gw_proc)
+        watch.close()
 
 
 def _error_of(robot: RawRobot) -> dict | None:
@@ -248,10 +261,17 @@ def test_bad_commands_are_rejected_and_the_executor_falls_back(session, gateway)
     sub = session.declare_subscriber(keys.perception("aibo"), on_perception)
     robot = RawRobot(port)
     robot.hello()
-    robot.send(sensors_frame(0, W, H))
-    assert robot.receive()["source"] == "hold"
-    st = wait_status(session, "aibo", "robot_gateway",
-                     lambda s: s.rejected.get(keys.command("aibo"), 0) >= 2)
+    # Our perception subscription may reach the gateway after its first publications (CI
+    # lost the only frame so): frames, each an exchange, until both bad commands are counted.
+    st = None
+    for seq in range(40):
+        robot.send(sensors_frame(seq, W, H))
+        assert robot.receive()["source"] == "hold"
+        st = next((s for s in query_status(session, "aibo", "robot_gateway")
+                   if s.rejected.get(keys.command("aibo"), 0) >= 2), None)
+        if st is not None:
+            break
+    assert st is not None, "the gateway never counted the bad commands"
     assert "outside the range" in st.last_error or "Command" in st.last_error
     robot.close()
     sub.undeclare()
@@ -282,8 +302,6 @@ def test_behaviour_network_drives_the_reactive_executor(router, session, tmp_pat
 
 
 def test_robot_status_is_current_and_consistent_when_asked(session, gateway):
-    from tests.helpers.bus import query_status
-
     _, port = gateway
     robot = RawRobot(port)
     assert robot.hello()["type"] == "welcome"
