@@ -128,3 +128,12 @@ def test_an_event_skill_ends_at_its_max_iterations_or_once_it_is_blocked():
 def test_bad_skill_modes_are_rejected_by_name(fields, match):
     with pytest.raises(ValueError, match=match):
         SkillConfig(name="chase_ball", motivation="play", target="ball", **fields)
+
+
+@pytest.mark.parametrize("in_view, expected", [(True, {"ball": 1, "dock": 0}), (False, {"ball": 0, "dock": 0})])
+def test_the_q_state_holds_the_targets_view_only_when_configured(in_view, expected):
+    dms = Dms(DmsConfig(state_in_view=in_view))
+    seen_ball = perception(1, ball=(1.0, 0.2), dock=None)
+    assert dms.state(seen_ball, "play") == expected
+    # The motivation is always part of it: energy is motivation 1, states 2 and 3.
+    assert dms.state(seen_ball, "energy") == {t: v + 2 for t, v in expected.items()}

@@ -120,6 +120,10 @@ class DmsConfig(Config):
     catch_angle: float = 0.5          # rad
     rest_below: float = 0.2
     decision_every: int = 10          # iterations a chosen skill runs before the next choice
+    # The Q state of each target: the dominant motivation and whether the target is in view
+    # (True), or the dominant motivation alone (False: half the states, each learned from
+    # twice the choices; seed 001's "state reduction").
+    state_in_view: bool = True
     max_distance: float = 3.0         # m: satisfaction 0 this far or farther
     max_angle: float = 1.5708         # rad: satisfaction 0 at this bearing or more
     q: QConfig = QConfig()
@@ -269,9 +273,12 @@ class Dms:
     # --- skills ---------------------------------------------------------------------
 
     def state(self, p: Perception, motivation: str) -> dict[str, int]:
-        """Per target: the dominant motivation and whether the target is in view."""
+        """Per target: the dominant motivation and (``state_in_view``) whether the target is
+        in view, as ``2 * motivation + in_view``; without the view the odd states go unused,
+        so that tables and their store keep one layout."""
         m = self.config.motivations.index(motivation)
-        return {t: 2 * m + (1 if p.visible.get(t, False) else 0) for t in self.targets}
+        seen = self.config.state_in_view
+        return {t: 2 * m + (1 if seen and p.visible.get(t, False) else 0) for t in self.targets}
 
     def _blocked(self, p: Perception) -> set[str]:
         return {name for name, limits in self._blocks.items()

@@ -49,7 +49,8 @@ class DmsRecord:
         rows = []
         for state, motivation in sorted(self.visited.items()):
             s = dict(state)
-            rows.append({"motivation": motivation, "in_view": {t: bool(v % 2) for t, v in s.items()},
+            in_view = {t: bool(v % 2) for t, v in s.items()} if dms.config.state_in_view else {}
+            rows.append({"motivation": motivation, "in_view": in_view,
                          "greedy": dms.greedy(s), "oracle": dms.oracle(motivation)})
         return rows
 
