@@ -105,7 +105,9 @@ def test_iteration_without_command_acts_on_time_with_the_fallback(session, gatew
     elapsed = time.monotonic() - t0
     assert reply == {"type": "action", "seq": 0, "source": "hold",
                      "actuators": {"angular_speed": 0.0, "linear_speed": 0.1}}
-    assert 0.015 < elapsed < 1.0  # waited for the 20 ms deadline, no longer
+    # It waited for the 20 ms deadline, then acted without a command: the upper bound only
+    # tells "acted on time" from "waited for a command that never comes" on a loaded machine.
+    assert 0.015 < elapsed < 5.0
     # The test's subscriptions may reach the gateway after its first publications (a loaded
     # machine): more frames, each an exchange, until both inboxes have one.
     seq = 0

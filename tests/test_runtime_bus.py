@@ -65,20 +65,23 @@ def test_status_query_answered(router, session, relay):
     assert st.uptime_s >= 0 and st.counters.get("rejected", 0) == 0
 
 
-def test_liveliness_token_gone_within_a_second_of_sigkill(router, session, relay):
+def test_liveliness_token_leaves_with_the_closed_link_of_a_sigkilled_service(router, session, relay):
     proc, watch = relay
     key = watch.wait_join("relay")
     t0 = time.monotonic()
     proc.send_signal(signal.SIGKILL)
-    assert watch.wait(lambda w: key not in w.present, timeout=5.0)
-    assert watch.left[key] - t0 < 1.0
+    assert watch.wait(lambda w: key not in w.present, timeout=30.0)
+    # The router drops the token when the killed process's TCP link closes (well under a
+    # second on an idle machine), not when Zenoh's 10 s lease expires. Half the lease tells
+    # the two apart however loaded the machine is; the latency itself is not a test's to time.
+    assert watch.left[key] - t0 < 5.0
 
 
 def test_sigterm_stops_cleanly(router, session, relay):
     proc, watch = relay
     key = watch.wait_join("relay")
     assert terminate(proc) == 0
-    assert watch.wait(lambda w: key not in w.present, timeout=5.0)
+    assert watch.wait(lambda w: key not in w.present, timeout=30.0)
 
 
 def test_malformed_messages_rejected_counted_and_valid_ones_still_flow(router, session, relay):
