@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
                          "battery_end": {p: by[p]["battery_end"] for p in POLICIES},
                          "skills_per_motivation": by["q"]["skills_per_motivation"],
                          "greedy_policy": by["q"]["greedy_policy"],
+                         "skill_rewards": {p: by[p]["skill_rewards"] for p in POLICIES},
                          "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
     result = {"config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations, **summarize(per_seed),
               "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed}
@@ -117,7 +118,23 @@ def summarize(per_seed: list[dict]) -> dict:
               "median_wellbeing_second_half": {p: _median([r["wellbeing_second_half"][p] for r in per_seed])
                                                for p in POLICIES},
               "median_skill_switches_per_100": {p: _median([r["skill_switches_per_100"][p] for r in per_seed])
-                                                for p in POLICIES}}
+                                                for p in POLICIES},
+              "skill_rewards": {p: pooled_rewards([r["skill_rewards"][p] for r in per_seed]) for p in POLICIES}}
+
+
+def pooled_rewards(per_seed: list[dict]) -> dict:
+    """Each (motivation, skill)'s runs, mean reward and mean length over every seed's runs."""
+    pooled: dict[str, dict[str, dict]] = {}
+    for rewards in per_seed:
+        for motivation, skills in rewards.items():
+            for skill, r in skills.items():
+                acc = pooled.setdefault(motivation, {}).setdefault(skill, {"runs": 0, "reward": 0.0, "iterations": 0.0})
+                acc["runs"] += r["runs"]
+                acc["reward"] += r["mean_reward"] * r["runs"]
+                acc["iterations"] += r["mean_iterations"] * r["runs"]
+    return {m: {s: {"runs": a["runs"], "mean_reward": a["reward"] / a["runs"],
+                    "mean_iterations": a["iterations"] / a["runs"]} for s, a in sorted(skills.items())}
+            for m, skills in sorted(pooled.items())}
 
 
 def report(result: dict) -> None:
@@ -138,6 +155,11 @@ def report(result: dict) -> None:
           f"{fmt(result['median_policy_agreement'], '.2f')}; flat-battery iterations (all seeds) "
           + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
           + f" ({result.get('wall_s', '-')} s)")
+    print("reward (change of wellbeing) per ended skill run, all seeds: runs, mean reward, mean length")
+    for policy, rewards in result["skill_rewards"].items():
+        print(f"  {policy:>6}: " + "; ".join(
+            f"{m}/{s} {r['runs']} {r['mean_reward']:+.3f} {r['mean_iterations']:.0f}it"
+            for m, skills in rewards.items() for s, r in skills.items()))
     valid = result["seeds_where_oracle_beats_random"]
     if len(valid) < len(per_seed):
         print(f"WARNING: the oracle policy beats random choice by >= {MIN_SPAN} wellbeing on "

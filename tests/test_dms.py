@@ -137,3 +137,24 @@ def test_the_q_state_holds_the_targets_view_only_when_configured(in_view, expect
     assert dms.state(seen_ball, "play") == expected
     # The motivation is always part of it: energy is motivation 1, states 2 and 3.
     assert dms.state(seen_ball, "energy") == {t: v + 2 for t, v in expected.items()}
+
+
+def test_every_ended_skill_run_is_tallied_with_its_reward_under_any_policy():
+    from services.dms.record import DmsRecord
+
+    dms = Dms(DmsConfig(policy="oracle", decision_every=2), seed=3)
+    record = DmsRecord()
+    wellbeing_at_choice = []
+    for seq in range(1, 8):
+        before = dms.active
+        skill, _ = dms.step(perception(seq, battery=0.9))
+        if dms.active is not before:
+            wellbeing_at_choice.append(dms.wellbeing())
+        record.add(dms, dms.dominant(), skill.name, dms.state(perception(seq), dms.dominant()), 0.9)
+    (key, (runs, total, ran)), = dms.outcomes.items()
+    assert key == ("play", "chase_ball") and runs == len(wellbeing_at_choice) - 1 and ran == 2 * runs
+    # The reward of a run is the change of wellbeing from its choice to the next one.
+    changes = [b - a for a, b in zip(wellbeing_at_choice, wellbeing_at_choice[1:])]
+    assert total == pytest.approx(sum(changes)) and total < 0   # play grows while nothing is caught
+    tallied = record.summary(dms)["skill_rewards"]["play"]["chase_ball"]
+    assert tallied == {"runs": runs, "mean_reward": pytest.approx(total / runs), "mean_iterations": 2.0}

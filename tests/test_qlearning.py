@@ -118,3 +118,33 @@ def test_alpha_holds_high_then_decays_to_the_minimum_where_q_values_stop_changin
         lifelong.update("ball", 0, s, s, 1.0)
     before = float(lifelong.q["ball"][0, 0])
     assert not lifelong.exploiting and lifelong.update("ball", 0, s, s, 9.0) > before  # still learning at alpha_min
+
+
+@pytest.mark.parametrize("sweeps, preferred", [(0, "stay"), (5, "go")])
+def test_replay_carries_a_delayed_reward_back_within_a_few_choices(sweeps, preferred):
+    """State 0: "stay" pays a little at once; "go" pays nothing but leads to state 1, where
+    the next choice pays much (a recharge that pays off only once the battery is full). Seen
+    once each, the single update of seed 001 prefers staying; replaying the stored
+    transitions carries state 1's value back to "go"."""
+    ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=0.5, alpha_decay=1.0, initial_q=0.0,
+                                 replay_sweeps=sweeps), {"dock": 2}, {"dock": 2})
+    stay, go = 0, 1
+    for action, s, s2, r in [(stay, 0, 0, 0.05), (go, 0, 1, 0.0), (go, 1, 0, 1.0), (stay, 0, 0, 0.05)]:
+        ql.update("dock", action, {"dock": s}, {"dock": s2}, r)
+    assert ql.greedy({"dock": 0}) == ("dock", {"stay": stay, "go": go}[preferred])
+    assert len(ql.transitions) == (4 if sweeps else 0)
+
+
+def test_replay_keeps_the_newest_transitions_and_stops_when_exploiting():
+    c = QConfig(alpha_start=0.5, alpha_min=0.4, alpha_hold_updates=0, alpha_decay=0.5, replay_sweeps=1,
+                replay_capacity=3)
+    ql = ObjectQLearning(c, {"dock": 1}, {"dock": 1})
+    ql.update("dock", 0, {"dock": 0}, {"dock": 0}, 0.1)    # alpha 0.5 -> 0.4: the minimum
+    frozen = ql.q["dock"].copy()
+    for r in (0.2, 0.3, 0.4, 0.5):
+        ql.update("dock", 0, {"dock": 0}, {"dock": 0}, r)   # exploiting: nothing changes, nothing stored
+    assert (ql.q["dock"] == frozen).all() and len(ql.transitions) == 1
+    ql2 = ObjectQLearning(QConfig(alpha_decay=1.0, replay_sweeps=1, replay_capacity=3), {"dock": 1}, {"dock": 1})
+    for r in (0.1, 0.2, 0.3, 0.4, 0.5):
+        ql2.update("dock", 0, {"dock": 0}, {"dock": 0}, r)
+    assert [t[4] for t in ql2.transitions] == [0.3, 0.4, 0.5]

@@ -220,6 +220,9 @@ class Dms:
     motivation_changes: int = 0
     motivation_at_choice: str = ""    # the dominant motivation when the active skill was chosen
     catches: int = 0
+    # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
+    # iterations]: what each skill earned, under every policy (the Q update's reward).
+    outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         c = self.config
@@ -311,11 +314,16 @@ class Dms:
         if not (due or interrupted or (self.active and self.active.skill.name in blocked)):
             return self.active.skill, False
         state = self.state(p, motivation)
-        if self.active is not None and self.config.policy == "q":
+        if self.active is not None:
             reward = self.wellbeing() - self.active.wellbeing
-            target = self.active.skill.target
-            self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
-                          reward)
+            tally = self.outcomes.setdefault((self.motivation_at_choice, self.active.skill.name), [0, 0.0, 0])
+            tally[0] += 1
+            tally[1] += reward
+            tally[2] += self.iteration - self.active.iteration
+            if self.config.policy == "q":
+                target = self.active.skill.target
+                self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
+                              reward)
         skill = self._choose(state, motivation, blocked)
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation

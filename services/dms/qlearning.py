@@ -36,6 +36,12 @@ class QConfig(Config):
     temperature_min: float = 0.02
     temperature_decay: float = 0.999
     initial_q: float = 1.0
+    # Experience replay (Lin 1992; Dyna-style): after each update, every stored transition is
+    # applied again this many times with the current alpha, so that a value learned in one
+    # state reaches the states that lead to it within the few choices a run has (a skill
+    # runs tens of iterations: about 35 choices in 1,000). 0: seed 001's single update.
+    replay_sweeps: int = 0
+    replay_capacity: int = 200    # the newest transitions kept for replay
 
     def __post_init__(self) -> None:
         check_range("gamma", self.gamma, 0.0, 1.0)
@@ -44,6 +50,8 @@ class QConfig(Config):
         check_range("alpha_hold_updates", self.alpha_hold_updates, 0)
         check_range("alpha_decay", self.alpha_decay, 0.0, 1.0)
         check_range("temperature", self.temperature, 1e-6)
+        check_range("replay_sweeps", self.replay_sweeps, 0)
+        check_range("replay_capacity", self.replay_capacity, 1)
 
 
 @dataclass
@@ -57,6 +65,8 @@ class ObjectQLearning:
     alpha: float = 0.0
     temperature: float = 0.0
     updates: int = 0
+    # (target, action, state, next state, reward) of the newest updates, for replay.
+    transitions: list[tuple[str, int, dict[str, int], dict[str, int], float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for target in self.n_states:
@@ -70,6 +80,27 @@ class ObjectQLearning:
         """Algorithm 3.1 for one executed (target, action); returns the new Q value."""
         if not math.isfinite(reward):
             raise ValueError(f"reward: must be finite, got {reward}")
+        c = self.config
+        if self.exploiting:
+            new_q = self.q[target][state[target], action]
+        else:
+            new_q = self._apply(target, action, state, next_state, reward)
+            if c.replay_sweeps:
+                self.transitions.append((target, action, dict(state), dict(next_state), float(reward)))
+                del self.transitions[:-c.replay_capacity]
+                for _ in range(c.replay_sweeps):
+                    for t in self.transitions:
+                        self._apply(*t)
+                new_q = self.q[target][state[target], action]
+        self.updates += 1
+        if self.updates > c.alpha_hold_updates:
+            self.alpha = max(c.alpha_min, self.alpha * c.alpha_decay)
+        self.temperature = max(self.config.temperature_min, self.temperature * self.config.temperature_decay)
+        return float(new_q)
+
+    def _apply(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
+               reward: float) -> float:
+        """Equation 3.9 with the collateral effects, at the current alpha."""
         collateral = 0.0
         for other, table in self.q.items():
             if other == target:
@@ -77,16 +108,8 @@ class ObjectQLearning:
             collateral += table[next_state[other]].max() - table[state[other]].max()
         value = self.q[target][next_state[target]].max() + collateral
         q = self.q[target][state[target], action]
-        c = self.config
-        if self.exploiting:
-            new_q = q
-        else:
-            new_q = (1 - self.alpha) * q + self.alpha * (reward + c.gamma * value)
-            self.q[target][state[target], action] = new_q
-        self.updates += 1
-        if self.updates > c.alpha_hold_updates:
-            self.alpha = max(c.alpha_min, self.alpha * c.alpha_decay)
-        self.temperature = max(self.config.temperature_min, self.temperature * self.config.temperature_decay)
+        new_q = (1 - self.alpha) * q + self.alpha * (reward + self.config.gamma * value)
+        self.q[target][state[target], action] = new_q
         return float(new_q)
 
     @property

@@ -60,6 +60,10 @@ class DmsRecord:
         for (motivation, skill), n in sorted(self.skill_iterations.items()):
             per_motivation.setdefault(motivation, {})[skill] = n
         agreement = sum(r["greedy"] == r["oracle"] for r in policy) / len(policy) if policy else None
+        rewards: dict[str, dict[str, dict]] = {}
+        for (motivation, skill), (n, total, ran) in sorted(dms.outcomes.items()):
+            rewards.setdefault(motivation, {})[skill] = {"runs": int(n), "mean_reward": total / n,
+                                                         "mean_iterations": ran / n}
         return {"iterations": self.iterations, "skills_per_motivation": per_motivation,
                 "wellbeing": {"first_third": self.mean_wellbeing(0, 1 / 3),
                               "last_third": self.mean_wellbeing(2 / 3, 1),
@@ -67,7 +71,10 @@ class DmsRecord:
                 "flat_battery_iterations": self.flat_battery,
                 "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
-                "greedy_policy": policy, "policy_agreement": agreement}
+                "greedy_policy": policy, "policy_agreement": agreement,
+                # The reward (change of wellbeing) of each skill run that ended, by the
+                # motivation it was chosen under: what Q-learning learns from.
+                "skill_rewards": rewards}
 
 
 def report(summary: dict) -> list[str]:
