@@ -18,6 +18,7 @@ stands for the robot's computer.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -72,16 +73,19 @@ def run(iterations: int, islands: int = 1, population: int = 20, generations: in
         start_n = end_n = None
         try:
             opts = BusOptions(zenoh_config=DEFAULT_CLIENT_CONFIG, connect=[f"tcp/127.0.0.1:{zport}"])
-            session = None
-            for _ in range(200):   # the launcher's router is starting
-                try:
-                    session = open_session(opts)
-                    break
-                except BusError:
-                    time.sleep(0.1)
-            if session is None:
-                raise SystemExit("the deployment's router did not come up")
-            with session as s:
+            with contextlib.ExitStack() as stack:
+                s = None
+                # The launcher's router is starting. open_session connects when entered, so
+                # the retry wraps the entering (a bare call would only build the manager).
+                for _ in range(200):
+                    try:
+                        s = stack.enter_context(open_session(opts))
+                        break
+                    except BusError:
+                        time.sleep(0.1)
+                if s is None:
+                    raise SystemExit("the deployment's router did not come up")
+
                 def on_action(sample):
                     try:
                         source = decode(Action, sample.payload.to_bytes()).source
