@@ -201,14 +201,15 @@ class SimRobot:
             if self.conn is not None:
                 self.conn.close()
         summary = self.summary(time.perf_counter() - started)
-        if c.oracle_reference and summary["iterations"] and self.stop.is_set():
-            # Asked to stop: the launcher kills what has not stopped within its stop
-            # timeout, and driving the oracle through the run again can take longer on a
-            # busy machine, so the summary would be lost with it (seen in CI-like load).
-            log.info("stopped: no oracle comparison for this run")
-        elif c.oracle_reference and summary["iterations"]:
-            log.info("driving the same seeded world with the oracle, for comparison")
-            summary["oracle_catches"] = oracle_catches(c.world, self.seed, summary["iterations"])
+        if c.oracle_reference and summary["iterations"]:
+            if self.stop.is_set():
+                # Asked to stop: the launcher kills what has not stopped within its stop
+                # timeout, and driving the oracle through the run again can take longer on
+                # a busy machine, so the summary would be lost with it (seen in CI-like load).
+                log.info("stopped: no oracle comparison for this run")
+            else:
+                log.info("driving the same seeded world with the oracle, for comparison")
+                summary["oracle_catches"] = oracle_catches(c.world, self.seed, summary["iterations"])
         summary["learned"] = run_summary.learned(summary["iterations"], summary["catch_iterations"],
                                                  summary.get("oracle_catches"))
         summary["report"] = run_summary.report(summary)
