@@ -130,6 +130,11 @@ def behavior_id(actuator: str) -> str:
     return f"b_{actuator}"
 
 
+def is_behavior_id(model: str) -> bool:
+    """Whether ``model`` names evolved behaviours (``b_<actuator>``), not a model."""
+    return model.startswith("b_")
+
+
 def _target_of(sensor: str, targets: list[str]) -> str | None:
     for t in targets:
         if sensor in (f"{t}_distance", f"{t}_angle"):

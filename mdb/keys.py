@@ -113,6 +113,12 @@ def model_migrants(robot: str, model: str, worker: str) -> str:
     )
 
 
+def behavior_context(robot: str, behavior: str) -> str:
+    """Where the behaviour service publishes (and answers with) the current models that
+    the controller islands of ``behavior`` (an id ``b_<actuator>``) evolve in."""
+    return f"{robot_root(robot)}/models/{_seg(behavior, 'behavior')}/context"
+
+
 def island(robot: str, model: str, worker: str = "*") -> str:
     """Liveliness token of an evolver island: siblings of one model find each other here."""
     return f"{robot_root(robot)}/models/{_seg(model, 'model')}/islands/{_seg(worker, 'worker')}"
@@ -174,6 +180,11 @@ def parse_model_migrants(key: str) -> tuple[str, str]:
     """``mdb/<robot>/models/<model>/migrants/<worker>`` -> (model, worker)."""
     _, model, worker = _parse(key, f"{ROOT}/<robot>/models/<model>/migrants/<worker>")
     return model, worker
+
+
+def parse_behavior_context(key: str) -> str:
+    """``mdb/<robot>/models/<behavior>/context`` -> behavior."""
+    return _parse(key, f"{ROOT}/<robot>/models/<behavior>/context")[1]
 
 
 def parse_island(key: str) -> tuple[str, str]:

@@ -317,6 +317,62 @@ class Migrants(Message):
                 raise ValueError(f"fitness[{i}]: NaN")
 
 
+class ContextModel(msgspec.Struct, kw_only=True, frozen=True):
+    """One current model of a :class:`BehaviorContext`, with the names of what it reads
+    and predicts."""
+
+    model: str
+    genome: Genome
+    inputs: list[str]
+    outputs: list[str]
+    stm_version: int = 0
+
+
+class BehaviorContext(Message):
+    """What controller islands evolve behaviours in: the behaviour service's current world,
+    internal and satisfaction models, and imagined start states from the STM (normalized,
+    one column per controller input). ``round`` numbers the contexts; an island's best
+    (``ModelBest`` of the behaviour id) carries the round it was scored on as its
+    ``stm_version``."""
+
+    behavior: str
+    round: int
+    actuator: str
+    inputs: list[str]
+    dynamics: list[ContextModel]
+    satisfaction: ContextModel
+    starts: Matrix
+    horizon: int = 5
+    motivation: str = ""
+
+    def __post_init__(self) -> None:
+        _non_negative("round", self.round)
+        if not 1 <= self.horizon <= 1000:
+            raise ValueError(f"horizon: must be in 1..1000, got {self.horizon}")
+        if not self.inputs:
+            raise ValueError("inputs: a controller needs at least one input")
+        if len(set(self.inputs)) != len(self.inputs):
+            raise ValueError(f"inputs: names repeat in {self.inputs}")
+        if self.starts.cols != len(self.inputs) or self.starts.rows == 0:
+            raise ValueError(f"starts: {self.starts.rows}x{self.starts.cols}, expected at least one row of "
+                             f"{len(self.inputs)} columns (one per input)")
+        for where, m in [*((f"dynamics[{i}]", m) for i, m in enumerate(self.dynamics)),
+                         ("satisfaction", self.satisfaction)]:
+            if (m.genome.n_inputs, m.genome.n_outputs) != (len(m.inputs), len(m.outputs)):
+                raise ValueError(f"{where} ({m.model}): network {m.genome.layers} for {len(m.inputs)} inputs -> "
+                                 f"{len(m.outputs)} outputs")
+            readable = set(self.inputs) | ({self.actuator} if where != "satisfaction" else set())
+            if not set(m.inputs) <= readable:
+                raise ValueError(f"{where} ({m.model}): reads {sorted(set(m.inputs) - readable)}, neither "
+                                 "inputs nor the actuator")
+            if where != "satisfaction" and not set(m.outputs) <= set(self.inputs):
+                raise ValueError(f"{where} ({m.model}): predicts {sorted(set(m.outputs) - set(self.inputs))}, "
+                                 "which are not inputs")
+        if len(self.satisfaction.outputs) != 1:
+            raise ValueError(f"satisfaction ({self.satisfaction.model}): {len(self.satisfaction.outputs)} outputs, "
+                             "expected 1")
+
+
 # --- runtime ----------------------------------------------------------------------------
 
 

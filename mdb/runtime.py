@@ -285,12 +285,12 @@ class Runtime:
         of :meth:`queryable` is never asked for."""
         return self._transport.answers_inline
 
-    def queryable(self, key: str, handler: Callable[[Request], Message],
+    def queryable(self, key: str, handler: Callable[[Request], Message | None],
                   ready: Callable[[Request], bytes | None] | None = None) -> None:
         """Answer queries on ``key`` with ``handler(request)``'s message, on the work loop.
 
         ``request.key`` is the key asked for, ``request.parameters`` the selector's
-        parameters. A :class:`QueryError` becomes an error reply (``ErrorReply``), counted
+        parameters; a handler that returns None sends no reply (nothing to answer yet). A :class:`QueryError` becomes an error reply (``ErrorReply``), counted
         as rejected.
 
         ``ready(request)``, when given, runs in the bus's own thread first and may return an
@@ -303,7 +303,8 @@ class Runtime:
             request = query.request
             try:
                 reply = handler(request)
-                query.reply(request.key, encode(reply))
+                if reply is not None:   # None: nothing to answer yet (the query gets no reply)
+                    query.reply(request.key, encode(reply))
                 self.count("queries")
             except QueryError as exc:
                 where = f"{key}?{';'.join(f'{k}={v}' for k, v in request.parameters.items())}"

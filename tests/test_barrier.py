@@ -41,3 +41,23 @@ def test_evolved_selection_also_waits_for_the_satisfaction_of_the_iteration():
     direct.on_ingested(_ingested(3, 7))
     direct.on_snapshot("w", 7)
     assert direct.missing(3) == []
+
+
+def test_evolved_selection_waits_for_every_live_controller_island_on_the_newest_context():
+    b = LockstepBarrier(["w"], needs_satisfaction=True, behavior="b_turn")
+    b.on_ingested(_ingested(3, 7))
+    b.on_snapshot("w", 7)
+    b.on_satisfaction(3)
+    b.island_joined("b_turn", "c1")
+    assert b.missing(3) == []                 # no context sent yet: nothing to wait for
+    b.on_round(1)
+    assert b.missing(3) == ["evolver b_turn/c1: no controller on context 1 yet"]
+    b.on_best("b_turn", "c1", 1)
+    assert b.missing(3) == []
+    b.island_joined("b_turn", "c2")           # a second island, on another machine
+    b.on_round(2)
+    assert b.missing(3) == ["evolver b_turn/c1: no controller on context 2 yet",
+                            "evolver b_turn/c2: no controller on context 2 yet"]
+    b.on_best("b_turn", "c1", 2)
+    b.island_left("b_turn", "c2")             # one that stops is not waited for
+    assert b.missing(3) == []

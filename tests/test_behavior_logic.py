@@ -1,5 +1,5 @@
-"""Coherent current models, action selection by imagination, and evolved controllers,
-with hand-made models whose right answer is known."""
+"""Coherent current models and action selection by imagination, with hand-made models
+whose right answer is known (evolved controllers: tests/test_controllers.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ from mdb.division import DivisionConfig, divide
 from mdb.genome import Genome, forward
 from mdb.messages import Perception
 from mdb.robot_config import load_robot
-from services.behavior.controllers import ControllerConfig, ControllerEvolver
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
 from services.behavior.selection import NO_EXPLORATION, ActionSelection, ExplorationConfig, UndecidedConfig
@@ -131,24 +130,6 @@ def test_novelty_exploration_goes_where_the_satisfaction_model_has_no_samples():
     assert young.novelty(young.imagine(perception(0.2), ACTIONS, {})) is None   # falls back to random
     with pytest.raises(ValueError, match="mode"):
         ExplorationConfig(mode="curious")
-
-
-def test_evolved_controller_turns_toward_the_ball_and_exports_to_raw_units():
-    models = perfect_models()
-    evo = ControllerEvolver(DIVISION, models, "angular_speed", ["ball_distance", "ball_angle"],
-                            ControllerConfig(generations=15, population=16, horizon=4), seed=1)
-    rng = np.random.default_rng(0)
-    starts = np.column_stack([rng.uniform(-0.9, -0.4, 64), rng.uniform(-0.15, 0.15, 64)]).astype(np.float32)
-    assert evo.ready()
-    for _ in range(6):
-        genome, fitness = evo.evolve(starts)
-    raw = evo.export(genome)
-    left, right = forward(raw, np.array([1.0, 0.3])), forward(raw, np.array([1.0, -0.3]))
-    assert left[0] > 0.05 and right[0] < -0.05                      # turns toward the ball
-    x_raw = np.array([1.2, 0.1])
-    x_n = np.array([DIVISION.normalize("ball_distance", 1.2), DIVISION.normalize("ball_angle", 0.1)])
-    assert forward(raw, x_raw)[0] == pytest.approx(forward(genome, x_n)[0] * 0.25, abs=1e-5)
-    assert evo.score(genome, starts) == pytest.approx(fitness, abs=0.05)
 
 
 def test_with_a_huber_snapshot_a_model_that_ignores_one_outlier_beats_one_that_bends_to_it():

@@ -26,10 +26,10 @@ SEED = 0
 
 
 def lockstep_run(tmp_path: Path, iterations: int, seed: int, rerun: str = "off",
-                 edits: dict[str, str] | None = None) -> dict[str, dict]:
-    """``mdb up --lockstep --seed`` of the paper deployment; the run's summary files by name."""
+                 edits: dict[str, str] | None = None, deployment: str = "deploy/paper.toml") -> dict[str, dict]:
+    """``mdb up --lockstep --seed`` of a paper deployment; the run's summary files by name."""
     tmp_path.mkdir(parents=True, exist_ok=True)
-    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun, experiment_edits=edits)
+    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun, experiment_edits=edits, deployment=deployment)
     out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path), "--lockstep", "--seed", str(seed)],
                          cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -112,8 +112,8 @@ def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
     callback thread) let the previous one act, and two runs diverged at iteration 7. Now
     the run over the bus and the same deployment in one process act alike."""
     n = 40
-    run = lockstep_run(tmp_path, n, SEED, edits={
-        'selection = "direct"': 'selection = "evolved"\nevolve_every = 2',
+    run = lockstep_run(tmp_path, n, SEED, deployment="deploy/evolved.toml", edits={
+        'selection = "direct"': 'selection = "direct"\nevolve_every = 2',   # evolved by the behaviour's command line
         "explore_iterations = 30": "explore_iterations = 4"})
     sources = run["robot-summary"]["action_sources"]
     behavior = run["behavior-summary"]
@@ -122,6 +122,9 @@ def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
     assert sources["behavior"] >= n // 2                 # then the shipped controllers
     assert behavior["decisions"]["controller"] == sources["behavior"]
     assert behavior["behaviors_shipped"] >= 1
+    # The controllers came from the controller island, a process of its own on the bus.
+    assert behavior["islands"]["b_angular_speed"]["evolver-behavior"]["adopted"] == behavior["behaviors_shipped"]
+    assert behavior["contexts"] >= n // 2 // 2
     with InProcessRun(tmp_path / "deploy.toml", seed=SEED) as lab:
         lab.run(n)
         assert lab.actions.summary()["sha256"] == run["robot-summary"]["actions"]["sha256"]

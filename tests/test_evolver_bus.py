@@ -209,3 +209,94 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
         watch.close()
         q1.undeclare()
         q2.undeclare()
+
+
+CONTROLLER_TOML = """
+[evolver]
+model = "b_angular_speed"
+checkpoint_dir = "{ckpt}"
+[evolver.behaviors]
+generations = 20
+[evolver.behaviors.island]
+migrate_every = 5
+"""
+
+
+def test_controller_islands_evolve_in_the_contexts_they_are_sent_exchange_migrants_and_reject_bad_ones(
+        router, session, tmp_path):
+    """Two controller islands (evolvers of a behaviour id) with the test playing the
+    behaviour service: an island that starts after the first context asks for it, each
+    evolves its generations on every context and publishes its best with the context's
+    round, the two exchange migrants, and contexts that are not theirs or do not fit are
+    rejected while evolution goes on."""
+    from services.behavior.controllers import ControllerConfig, Controllers
+    from tests.test_behavior_logic import DIVISION, perfect_models
+
+    behavior = "b_angular_speed"
+    controllers = Controllers(DIVISION, perfect_models(), "angular_speed", ControllerConfig())
+    starts = np.random.default_rng(0).uniform(-0.9, 0.9, (40, 2)).astype(np.float32)
+    key = keys.behavior_context("aibo", behavior)
+    first = controllers.context(1, starts, "play")
+
+    def on_context(query):   # the behaviour's newest context, for islands that start later
+        query.reply(key, encode(first), encoding=MSGPACK)
+        query.drop()
+
+    q = session.declare_queryable(key, on_context)
+    (tmp_path / "c.toml").write_text(CONTROLLER_TOML.format(ckpt=tmp_path / "ckpt"))
+    bests: dict[str, list[ModelBest]] = {}
+    migrants: dict[str, int] = {}
+    cv = threading.Condition()
+
+    def on_best(sample):
+        b = decode(ModelBest, sample.payload.to_bytes())
+        with cv:
+            bests.setdefault(b.worker, []).append(b)
+            cv.notify_all()
+
+    def on_migrants(sample):
+        m = decode(Migrants, sample.payload.to_bytes())
+        with cv:
+            migrants[m.worker] = migrants.get(m.worker, 0) + len(m.genomes)
+            cv.notify_all()
+
+    def rounds_done(r: int) -> bool:
+        with cv:
+            return cv.wait_for(lambda: all(any(b.stm_version == r for b in bests.get(w, [])) for w in "ab"), 60)
+
+    subs = [session.declare_subscriber(keys.model_best("aibo", behavior, "*"), on_best),
+            session.declare_subscriber(keys.model_migrants("aibo", behavior, "*"), on_migrants)]
+    watch = AliveWatch(session, keys.alive("aibo"))
+    procs = [spawn(["run", "evolver", "--config", str(tmp_path / "c.toml"), "--instance", w], router) for w in "ab"]
+    try:
+        assert rounds_done(1)                      # fetched by query: no context had been published
+        pub = publisher(session, key)
+        for r in (2, 3):
+            pub.put(encode(controllers.context(r, starts, "play")))
+            assert rounds_done(r)
+        with cv:
+            assert cv.wait_for(lambda: migrants.get("a", 0) and migrants.get("b", 0), 60)
+        assert all(b.genome.layers == [2, 4, 1] and b.model == behavior for w in "ab" for b in bests[w])
+        other = msgspec.structs.replace(controllers.context(4, starts), behavior="b_other")
+        pub.put(encode(other))
+        pub.put(b"\x93not a context")
+        from mdb.genome import Genome
+        from mdb.messages import BehaviorContext, ContextModel, Matrix
+        three = ["ball_distance", "ball_angle", "battery"]    # another robot's controllers: 3 inputs
+        pub.put(encode(BehaviorContext(
+            behavior=behavior, round=4, actuator="angular_speed", inputs=three, dynamics=[],
+            satisfaction=ContextModel(model="s", genome=Genome.from_vector([3, 1], np.zeros(4)), inputs=three,
+                                      outputs=["satisfaction"]),
+            starts=Matrix.of(np.zeros((2, 3))))))
+        st = wait_status(session, "aibo", "evolver", lambda st: st.rejected.get(key, 0) >= 3)
+        assert "b_other" in st.last_error or "BehaviorContext" in st.last_error
+        pub.put(encode(controllers.context(5, starts, "play")))
+        assert rounds_done(5)                      # and it goes on
+        assert all(p.poll() is None for p in procs)
+    finally:
+        for p in procs:
+            terminate(p)
+        watch.close()
+        for s in subs:
+            s.undeclare()
+        q.undeclare()

@@ -147,16 +147,22 @@ def _evolved(name, conf):
 
 
 def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministically():
-    """selection = "evolved" end to end: the behaviour decides directly while it explores,
-    then the controller it evolved inside its models drives through the gateway's reactive
-    executor, with no command and no timeout per iteration (in lockstep a missing command
-    would stall the lab); the same seed gives the same actions."""
+    """selection = "evolved" end to end (deploy/evolved.toml): the behaviour decides
+    directly while it explores, then the controller its controller island evolved inside
+    the behaviour's models drives through the gateway's reactive executor, with no command
+    and no timeout per iteration (in lockstep a missing command would stall the lab); the
+    same seed gives the same actions."""
     runs = []
     for _ in range(2):
-        with InProcessRun("deploy/paper.toml", seed=3, edit=_evolved) as run:
+        with InProcessRun("deploy/evolved.toml", seed=3, edit=_evolved) as run:
             records = run.run(16)
             summary = run.behavior.summary()
             runs.append(([r.source for r in records], run.actions.summary()))
+            island = run.runtimes["evolver-behavior"]
+            # Every context the behaviour sent was evolved on, and what was shipped came from the island.
+            assert island.counter("contexts") == summary["contexts"] >= 1
+            assert island.counter("bests") == summary["islands"]["b_angular_speed"]["evolver-behavior"]["bests"]
+            assert summary["islands"]["b_angular_speed"]["evolver-behavior"]["adopted"] == summary["behaviors_shipped"]
     sources, actions = runs[0]
     assert sources[:4] == ["command"] * 4            # exploring: direct decisions
     assert summary["behaviors_shipped"] >= 1
@@ -168,12 +174,15 @@ def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministica
 
 def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_returns():
     """The LTM of behaviours through the real memory: the controller driving when the
-    robot obtained its best mean satisfaction yet under play is stored; at the return to
-    play after another motivation it joins the controllers' population again."""
+    robot obtained its best mean satisfaction yet under play is stored; when a context of
+    play comes after one of another motivation, the controller island recalls it into its
+    population."""
+    import msgspec
+
     from mdb import keys
     from mdb.messages import Satisfaction
 
-    with InProcessRun("deploy/paper.toml", seed=3, edit=_evolved) as run:
+    with InProcessRun("deploy/evolved.toml", seed=3, edit=_evolved) as run:
         run.run(16)
         b = run.behavior
         memory = run.service("memory").memory
@@ -190,11 +199,24 @@ def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_ret
         assert b.motivation == "play" and sorted(b.satisfactions)[-2:] == [10_000, 10_001]
         b._take_satisfactions(10_000)
         assert b.motivation == "energy"
-        assert b.summary()["behaviors_recalled"] == 0          # nothing stored under energy
-        b._take_satisfactions(10_001)
-        assert b.summary()["behaviors_recalled"] == min(len(stored), 3)
-        population = b.evolver.state.population
+        evolver = run.service("evolver-behavior")
+        rt = run.runtimes["evolver-behavior"]
+        key = keys.behavior_context(run.deployment.robot, "b_angular_speed")
+        recalled = rt.counter("ltm_seeded.motivation")
+        for motivation, more in (("energy", 0), ("play", min(len(stored), 3))):   # nothing stored under energy
+            b._send_context()
+            assert b.context.motivation == motivation
+            run.bus.run_until_idle()
+            assert evolver.context == motivation
+            assert rt.counter("ltm_seeded.motivation") == recalled + more
+            b._take_satisfactions(10_001)
+        population = evolver.island.state.population
         assert any(np.array_equal(row, stored[0].genome.vector()) for row in population)
+        # A context of another behaviour on this island's key is rejected, not evolved on.
+        wrong = msgspec.structs.replace(b.context, behavior="b_other", round=b.context.round + 1)
+        run.runtimes["observer"].publisher(key).put(wrong)
+        run.bus.run_until_idle()
+        assert rt.status().rejected.get(key) == 1 and evolver.island.stm_version == b.context.round
 
 
 def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modelled_apart():
@@ -209,8 +231,8 @@ def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modell
     with InProcessRun("deploy/full.toml", seed=0, edit=evolved) as run:
         run.run(12)
         b = run.behavior
-        assert all(not set(b.controller_inputs) <= set(s.inputs) for s in b.evolver.dynamics)
-        starts = b._starts()
+        assert all(not set(b.controller_inputs) <= set(s.inputs) for s in b.controllers.dynamics)
+        starts = b.controllers.starts()
         slot = b.models.slots["s_satisfaction"]
         assert {"ball_distance", "ball_angle", "dock_distance", "dock_angle"} <= set(b.controller_inputs)
         assert len(slot.x) and starts.shape == (len(slot.x), len(b.controller_inputs))

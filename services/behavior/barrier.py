@@ -8,7 +8,9 @@ In a lockstep run the robot's next iteration waits until
 3. every live island of every model with data has published its best scored on that
    version (its configured generations are done);
 4. with evolved selection, the behaviour itself holds the satisfaction of ``seq`` (what
-   the shipped controllers obtained decides what goes to the LTM, in ``seq`` order);
+   the shipped controllers obtained decides what goes to the LTM, in ``seq`` order), and
+   every live controller island has published its best on the newest context the
+   behaviour sent (its round);
 
 and then the behaviour commands, which the gateway waits for. Everything is decided by
 ``seq`` and STM versions seen on the bus, never by time; what is still missing is named,
@@ -25,9 +27,12 @@ KEEP = 64  # ingested iterations remembered (only the newest matters in lockstep
 
 
 class LockstepBarrier:
-    def __init__(self, models: list[str], needs_satisfaction: bool = False) -> None:
+    def __init__(self, models: list[str], needs_satisfaction: bool = False, behavior: str = "") -> None:
+        """``behavior``: the behaviour id whose controller islands must answer each context."""
         self.models = list(models)
         self.needs_satisfaction = needs_satisfaction
+        self.behavior = behavior
+        self.round = 0            # the newest context sent to the controller islands
         self.satisfied: set[int] = set()
         self.islands: dict[str, set[str]] = defaultdict(set)
         self.best_version: dict[tuple[str, str], int] = {}
@@ -57,6 +62,9 @@ class LockstepBarrier:
         key = (model, worker)
         self.best_version[key] = max(stm_version, self.best_version.get(key, -1))
 
+    def on_round(self, round_: int) -> None:
+        self.round = max(round_, self.round)
+
     def on_snapshot(self, model: str, version: int) -> None:
         self.snapshot_version[model] = max(version, self.snapshot_version.get(model, -1))
 
@@ -80,4 +88,8 @@ class LockstepBarrier:
             for worker in sorted(self.islands.get(model, ())):
                 if self.best_version.get((model, worker), -1) < version:
                     out.append(f"evolver {model}/{worker}: no best on STM v{version} yet")
+        if self.behavior and self.round:
+            for worker in sorted(self.islands.get(self.behavior, ())):
+                if self.best_version.get((self.behavior, worker), -1) < self.round:
+                    out.append(f"evolver {self.behavior}/{worker}: no controller on context {self.round} yet")
         return out

@@ -1,11 +1,11 @@
-"""Behaviour evolution: ANN controllers (perception -> action) evolved inside the current
-models, by multi-step rollouts, with the evolvers' ask/tell engine.
+"""The behaviour service's side of behaviour evolution (pure logic, no bus).
 
-A controller reads the normalized sensors of its inputs and gives a normalized action in
-[-1, 1]. Its fitness is the mean satisfaction the models predict over ``horizon`` imagined
-steps from start states taken from the STM. The exported genome takes raw sensor values
-and gives the actuator's value in its own units (the normalization is folded into the
-first and last layers), so the gateway's reactive executor runs it as is.
+The controllers themselves evolve on controller islands (evolvers of the behaviour id
+``b_<actuator>``, :mod:`services.evolver.behaviors`), as many as are started, anywhere on
+the LAN. This builds what they evolve in, a :class:`~mdb.messages.BehaviorContext` of the
+models current here, and judges what they send back: each candidate is re-scored on the
+models current when it arrives (the coherence protocol of the models, applied to
+behaviours), and it replaces the shipped controller only if it is better there.
 """
 
 from __future__ import annotations
@@ -13,120 +13,88 @@ from __future__ import annotations
 import numpy as np
 
 from mdb.config import Config, check_range
-from mdb.division import Division
-from mdb.genome import Genome, forward, n_weights, unpack
+from mdb.controllers import ImaginedModel, ImaginedWorld, export, rollout
+from mdb.division import Division, behavior_id
+from mdb.genome import Genome
+from mdb.messages import BehaviorContext, ContextModel, Matrix
 from services.behavior.models import CurrentModels
-from mdb.evolution.algorithms import AlgorithmConfig, make
 
 
 class ControllerConfig(Config):
-    hidden: int = 4
-    population: int = 20
+    # Imagined steps a controller is judged over (sent to the islands with each context).
     horizon: int = 5
-    generations: int = 5          # per update of the models
-    starts: int = 32              # imagined start states per evaluation
     # Behaviours in the LTM: whenever the shipped controllers have driven `store_after`
     # iterations in a row under one motivation with a higher mean satisfaction than this
     # service has seen under it, the one driving now is stored (controllers follow each
-    # other quickly, each a descendant of the last, so the window spans several); at a
-    # change of motivation the `recall` best stored under the new one join the population.
+    # other quickly, each a descendant of the last, so the window spans several). The
+    # controller islands recall them at a change of motivation (`[evolver] ltm_seeds`).
     ltm: bool = True
     store_after: int = 10
-    recall: int = 3
 
     def __post_init__(self) -> None:
-        check_range("hidden", self.hidden, 1, 1000)
-        check_range("population", self.population, 4, 10_000)
         check_range("horizon", self.horizon, 1, 1000)
-        check_range("generations", self.generations, 1, 100_000)
-        check_range("starts", self.starts, 1, 100_000)
         check_range("store_after", self.store_after, 1, 1_000_000)
-        check_range("recall", self.recall, 0, 1000)
 
 
-class ControllerEvolver:
-    def __init__(self, division: Division, models: CurrentModels, actuator: str, inputs: list[str],
-                 config: ControllerConfig, seed: int = 0) -> None:
-        self.division, self.models, self.actuator, self.inputs, self.config = division, models, actuator, inputs, config
-        self.layers = [len(inputs), config.hidden, 1]
-        self.algo = make(AlgorithmConfig(name="jade", population=config.population, bound=3.0))
-        self.rng = np.random.default_rng(seed)
-        self.state = None
-        self.pending: list[np.ndarray] = []     # LTM controllers for the first population
+class Controllers:
+    def __init__(self, division: Division, models: CurrentModels, actuator: str, config: ControllerConfig) -> None:
+        self.division, self.models, self.actuator, self.config = division, models, actuator, config
+        self.behavior = behavior_id(actuator)
         specs = division.models.values()
-        self.dynamics = [s for s in specs if s.kind in ("world", "internal") and set(s.outputs) <= set(inputs)]
         self.satisfaction = next(s for s in specs if s.kind == "satisfaction")
-
-    def _rollout(self, population: np.ndarray, starts: np.ndarray) -> np.ndarray:
-        """Mean predicted satisfaction (normalized) of each controller over the horizon."""
-        p, s = len(population), len(starts)
-        z = np.tile(starts, (p, 1))                       # (P*S, n_in), normalized
-        total = np.zeros(p * s)
-        for _ in range(self.config.horizon):
-            actions = np.concatenate([
-                np.clip(forward(Genome.from_vector(self.layers, population[i]), z[i * s:(i + 1) * s])[:, 0], -1, 1)
-                for i in range(p)])
-            nxt = z.copy()
-            for spec in self.dynamics:
-                cols = [actions if n == self.actuator else z[:, self.inputs.index(n)] for n in spec.inputs]
-                y = np.clip(forward(self.models.get(spec.id), np.stack(cols, 1).astype(np.float32)), -1, 1)
-                for j, name in enumerate(spec.outputs):
-                    nxt[:, self.inputs.index(name)] = y[:, j]
-            z = nxt
-            x = np.stack([z[:, self.inputs.index(n)] for n in self.satisfaction.inputs], 1).astype(np.float32)
-            total += forward(self.models.get(self.satisfaction.id), x)[:, 0]
-        return (total / self.config.horizon).reshape(p, s).mean(1)
+        self.inputs = list(self.satisfaction.inputs)   # a controller reads what satisfaction reads
+        self.dynamics = [s for s in specs if s.kind in ("world", "internal") and set(s.outputs) <= set(self.inputs)]
 
     def ready(self) -> bool:
-        needed = [s.id for s in self.dynamics] + [self.satisfaction.id]
-        return all(self.models.get(m) is not None for m in needed) and \
-            all(n in self.inputs for n in self.satisfaction.inputs)
+        """Every model a controller is imagined with has a current network."""
+        return all(self.models.get(s.id) is not None for s in [*self.dynamics, self.satisfaction])
 
-    def seed(self, genomes: list[Genome]) -> int:
-        """Put stored controllers (from the LTM) in place of the population's worst; they
-        are scored with the parents at the next round, on the models current then. The
-        number put in (those whose shape fits)."""
-        vectors = [g.vector().astype(np.float32) for g in genomes if list(g.layers) == self.layers]
-        vectors = vectors[:self.config.population]
-        if not vectors:
-            return 0
-        if self.state is None:
-            self.pending = vectors
-        else:
-            worst = np.argsort(self.state.fitness)[::-1][:len(vectors)]   # the engine minimizes
-            self.state.population[worst] = np.stack(vectors)
-        return len(vectors)
+    def starts(self) -> np.ndarray | None:
+        """Imagined start states: the STM inputs of a world model that reads every input of
+        the controller, or else (several sensor groups, e.g. ball and dock, each its own
+        models) the satisfaction model's, whose inputs are the controller's."""
+        for spec in self.dynamics:
+            slot = self.models.slots[spec.id]
+            if len(slot.x):
+                cols = [spec.inputs.index(n) for n in self.inputs if n in spec.inputs]
+                if len(cols) == len(self.inputs):
+                    return slot.x[:, cols]
+        slot = self.models.slots[self.satisfaction.id]
+        return slot.x if len(slot.x) else None
 
-    def evolve(self, starts: np.ndarray) -> tuple[Genome, float]:
-        """A few generations on the current models; the best (normalized genome, fitness)."""
-        starts = starts[self.rng.choice(len(starts), min(self.config.starts, len(starts)), replace=False)]
-        fitness = lambda pop: -self._rollout(pop, starts)  # noqa: E731 (the engine minimizes)
-        if self.state is None:
-            pop = self.rng.uniform(-1, 1, (self.config.population, n_weights(self.layers))).astype(np.float32)
-            if self.pending:
-                pop[:len(self.pending)] = np.stack(self.pending)
-                self.pending = []
-            self.state = self.algo.init(pop, fitness(pop))
-        else:  # the models changed: re-score the parents
-            self.state.fitness = fitness(self.state.population)
-        for _ in range(self.config.generations):
-            trials, self.state = self.algo.ask(self.state, self.rng)
-            self.state = self.algo.tell(self.state, trials, fitness(trials))
-        i = self.state.best_index
-        return Genome.from_vector(self.layers, self.state.population[i]), -float(self.state.fitness[i])
+    def world(self) -> ImaginedWorld:
+        def model(spec) -> ImaginedModel:
+            return ImaginedModel(self.models.get(spec.id), tuple(spec.inputs), tuple(spec.outputs))
 
-    def score(self, genome: Genome, starts: np.ndarray) -> float:
-        return float(self._rollout(genome.vector()[None, :].astype(np.float32), starts)[0])
+        return ImaginedWorld(tuple(self.inputs), self.actuator, tuple(model(s) for s in self.dynamics),
+                             model(self.satisfaction))
+
+    def context(self, round_: int, starts: np.ndarray, motivation: str = "") -> BehaviorContext:
+        """What the islands evolve in: the current models (:meth:`ready` must hold)."""
+        def model(spec) -> ContextModel:
+            return ContextModel(model=spec.id, genome=self.models.get(spec.id), inputs=list(spec.inputs),
+                                outputs=list(spec.outputs), stm_version=max(self.models.slots[spec.id].version, 0))
+
+        return BehaviorContext(behavior=self.behavior, round=round_, actuator=self.actuator, inputs=self.inputs,
+                               dynamics=[model(s) for s in self.dynamics], satisfaction=model(self.satisfaction),
+                               starts=Matrix.of(starts), horizon=self.config.horizon, motivation=motivation)
+
+    def check(self, genome: Genome) -> None:
+        """Raise ``ValueError`` if ``genome`` cannot be a controller here."""
+        if genome.n_inputs != len(self.inputs) or genome.n_outputs != 1 or len(genome.layers) < 3:
+            raise ValueError(f"ModelBest: network {genome.layers} is not a controller of {self.behavior} "
+                             f"({len(self.inputs)} inputs, a hidden layer, 1 output)")
+        if (genome.activation, genome.output_activation) != ("tanh", "linear"):
+            raise ValueError(f"ModelBest: a controller is tanh with a linear output, got "
+                             f"{genome.activation}/{genome.output_activation}")
+
+    def score(self, genomes: list[Genome], starts: np.ndarray) -> np.ndarray:
+        """Mean imagined satisfaction of each controller on the models current now."""
+        world = self.world()
+        out = np.empty(len(genomes))
+        for i, g in enumerate(genomes):   # architectures may differ from island to island
+            out[i] = rollout(world, g.layers, g.vector()[None, :], starts, self.config.horizon)[0]
+        return out
 
     def export(self, genome: Genome) -> Genome:
-        """The same controller on raw sensors, giving the actuator's real value."""
-        (w1, b1), (w2, b2) = [(w.astype(np.float64), b.astype(np.float64)) for w, b in unpack(genome.layers, genome.vector())]
-        lo = np.array([self.division.ranges[n][0] for n in self.inputs])
-        hi = np.array([self.division.ranges[n][1] for n in self.inputs])
-        a, c = 2.0 / (hi - lo), -2.0 * lo / (hi - lo) - 1.0      # x_n = a x + c
-        w1r, b1r = a[:, None] * w1, b1 + c @ w1
-        alo, ahi = self.division.ranges[self.actuator]
-        scale, mid = (ahi - alo) / 2, (ahi + alo) / 2
-        w2r, b2r = w2 * scale, b2 * scale + mid
-        vec = np.concatenate([w1r.ravel(), b1r, w2r.ravel(), b2r]).astype(np.float32)
-        return Genome.from_vector(genome.layers, vec)
+        return export(genome, self.inputs, self.actuator, self.division.ranges)

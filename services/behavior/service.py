@@ -1,5 +1,8 @@
 """The behaviour process: the current models, action selection by imagination, and (when
-configured) behaviour evolution shipped to the gateway's reactive executor.
+configured) behaviour evolution shipped to the gateway's reactive executor: every
+``evolve_every`` perceptions it sends its current models to the controller islands
+(``BehaviorContext``), and ships the best controller they send back once it beats the
+shipped one on the models current then.
 
 Free-running, it answers each perception at once with the models it holds. In a lockstep
 run it answers a perception only once the barrier of :mod:`services.behavior.barrier`
@@ -22,17 +25,18 @@ import rerun as rr
 from mdb import keys
 from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.digest import Digest
-from mdb.division import DivisionConfig, behavior_id, divide
+from mdb.division import DivisionConfig, divide
 from mdb.genome import forward
-from mdb.messages import (BehaviorCurrent, Command, LtmEntry, LtmReply, ModelBest, Perception, Satisfaction,
-                          StmIngested, StmSnapshot, StmVersion)
+from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Perception,
+                          Satisfaction, StmIngested, StmSnapshot, StmVersion)
 from mdb.robot_config import load_robot
 from mdb.runtime import Runtime
+from mdb.transport import Request
 from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.behavior.barrier import LockstepBarrier
-from services.behavior.controllers import ControllerConfig, ControllerEvolver
+from services.behavior.controllers import ControllerConfig, Controllers
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
 from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig, UndecidedConfig
@@ -57,8 +61,8 @@ class BehaviorConfig(Config):
     exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
     undecided: UndecidedConfig = UndecidedConfig()  # [behavior.undecided]: when the models cannot tell
     controller: ControllerConfig = ControllerConfig()
-    # evolved: perceptions between two rounds of controller evolution (each round is
-    # `controller.generations` generations on the models current at that perception)
+    # evolved: perceptions between two contexts sent to the controller islands (each
+    # island then evolves its configured generations on the models current at that perception)
     evolve_every: int = 5
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
@@ -95,11 +99,16 @@ class Behavior:
                                          np.random.default_rng(rt.context.seed_for(NAME, rt.instance)),
                                          conf.undecided)
         self.lockstep = rt.context.lockstep
-        self.barrier = LockstepBarrier(sorted(self.division.models), needs_satisfaction=conf.selection == "evolved")
+        evolved = conf.selection == "evolved"
+        self.controllers = Controllers(self.division, self.models, conf.actuator, conf.controller) if evolved else None
+        self.barrier = LockstepBarrier(sorted(self.division.models), needs_satisfaction=evolved,
+                                       behavior=self.controllers.behavior if evolved else "")
         self.pending_bests: dict[str, dict[str, ModelBest]] = {m: {} for m in self.division.models}
         # Per model and island: bests received and adopted, so a user sees which islands
         # (e.g. one started later on another host) actually feed the current models.
         self.islands: dict[str, dict[str, dict[str, int]]] = {m: {} for m in self.division.models}
+        if evolved:
+            self.islands[self.controllers.behavior] = {}
         self.snapshots: dict[str, StmSnapshot] = {}
         self.waiting: Perception | None = None
         self.waiting_since = 0.0
@@ -113,6 +122,9 @@ class Behavior:
             rt.subscribe(keys.stm_ingested(r), StmIngested, self._on_ingested)
             rt.subscribe_liveliness(keys.island(r, "*"), self._island_joined, self._island_left)
             rt.every(conf.stall_report_s, self._report_stall)
+        elif evolved:   # which controller islands are up (the status shows them; none: a warning)
+            rt.subscribe_liveliness(keys.island(r, self.controllers.behavior), self._island_joined,
+                                    self._island_left)
         # Evolved selection still decides directly (exploring, imagining) until the
         # exploration schedule is over and a controller has been shipped.
         rt.subscribe(keys.perception(r), Perception, self._on_perception)
@@ -124,6 +136,9 @@ class Behavior:
     # --- models ---------------------------------------------------------------------
 
     def _on_best(self, best: ModelBest, key: str) -> None:
+        if self.controllers is not None and best.model == self.controllers.behavior:
+            self._on_controller(best, key)
+            return
         if best.model not in self.models.slots:
             return  # another division's model (e.g. an experiment with more targets)
         try:
@@ -216,7 +231,10 @@ class Behavior:
         self.barrier.island_joined(*keys.parse_island(key))
 
     def _island_left(self, key: str) -> None:
-        self.barrier.island_left(*keys.parse_island(key))
+        model, worker = keys.parse_island(key)
+        self.barrier.island_left(model, worker)
+        if self.controllers is not None and model == self.controllers.behavior:
+            self.pending_controllers.pop(worker, None)
         self._try_decide()
 
     def _report_stall(self) -> None:
@@ -231,6 +249,9 @@ class Behavior:
             for model in self.models.slots:
                 if any(m.startswith(f"memory: snapshot of {model} ") for m in missing):
                     self._fetch(model)  # a lost reply: ask again
+            if self.controllers is not None and self.context is not None and \
+                    any(m.startswith(f"evolver {self.controllers.behavior}/") for m in missing):
+                self.context_pub.put(self.context)   # an island that joined after it went out
 
     # --- direct action selection -----------------------------------------------------
 
@@ -263,7 +284,9 @@ class Behavior:
             self.rt.count("decisions.controller")
             self.digest.add([p.seq, None, "controller", self._scores()])
             self.rt.log.debug("decision %s", self.digest.last[-1])
-            self._evolve_when_due()
+            # A controller judged better now drives this very frame: the go-ahead names it,
+            # so the gateway acts with no other (it may hold a newer one than the go-ahead's).
+            self._after_decision()
             if self.lockstep:   # the go-ahead, naming the controller the gateway must have installed
                 self.command_pub.put(Command(seq=p.seq, actuators={}, stamp=p.stamp, by="controller",
                                              behavior_version=self.version))
@@ -301,7 +324,7 @@ class Behavior:
 
         self.tracer.submit(log)
         if evolved:
-            self._evolve_when_due()
+            self._after_decision()
 
     def _scores(self) -> dict[str, float]:
         return {m: float(s.score) for m, s in sorted(self.models.slots.items()) if np.isfinite(s.score)}
@@ -309,73 +332,106 @@ class Behavior:
     # --- behaviour evolution -----------------------------------------------------------
 
     def _setup_evolution(self) -> None:
-        sat = next(s for s in self.division.models.values() if s.kind == "satisfaction")
-        self.controller_inputs = list(sat.inputs)
-        self.evolver = ControllerEvolver(self.division, self.models, self.conf.actuator, self.controller_inputs,
-                                         self.conf.controller, self.rt.context.seed_for(NAME, "controllers"))
+        c = self.controllers
+        self.controller_inputs = c.inputs
         self.shipped = None                      # the shipped controller (normalized genome)
         self.shipped_message: BehaviorCurrent | None = None
         self.version = 0
         self.perceptions = 0
+        # The contexts sent to the controller islands; their bests not yet judged, by island.
+        self.round = 0
+        self.context: BehaviorContext | None = None
+        self.pending_controllers: dict[str, ModelBest] = {}
+        self.warned_no_island = False
+        r = self.rt.robot
+        self.context_pub = self.rt.publisher(keys.behavior_context(r, c.behavior))
+        # Islands that start later ask for the newest context instead of waiting for the next.
+        self.rt.queryable(keys.behavior_context(r, c.behavior), self._answer_context)
         # Express like the commands, so that a controller is not held in a batch behind
         # the command that follows it.
-        self.behavior_pub = self.rt.publisher(keys.behavior_current(self.rt.robot), express=True)
+        self.behavior_pub = self.rt.publisher(keys.behavior_current(r), express=True)
         # The LTM of behaviours (see ControllerConfig): the satisfactions obtained while
         # shipped controllers drove under the current motivation, and the best mean stored
         # under each motivation.
-        self.behavior_id = behavior_id(self.conf.actuator)
         self.motivation = ""
         self.driving: deque[float] = deque(maxlen=self.conf.controller.store_after)
         self.best_stored: dict[str, float] = {}
-        self.ltm_pub = self.rt.publisher(keys.ltm_store(self.rt.robot, self.behavior_id))
+        self.ltm_pub = self.rt.publisher(keys.ltm_store(r, c.behavior))
         # Satisfactions are taken in seq order at the decisions (the lockstep barrier waits
         # for each), not as they arrive: which controller a satisfaction is credited to,
-        # and so what the LTM keeps and recalls, must not depend on the bus's timing.
+        # and so what the LTM keeps, must not depend on the bus's timing.
         self.satisfactions: dict[int, Satisfaction] = {}
-        self.rt.subscribe(keys.satisfaction(self.rt.robot), Satisfaction, self._on_satisfaction)
+        self.rt.subscribe(keys.satisfaction(r), Satisfaction, self._on_satisfaction)
 
-    def _starts(self) -> np.ndarray | None:
-        """Imagined start states: the STM inputs of a world model that reads every input of
-        the controller, or else (several sensor groups, e.g. ball and dock, each its own
-        models) the satisfaction model's, whose inputs are the controller's."""
-        for spec in self.evolver.dynamics:
-            slot = self.models.slots[spec.id]
-            if len(slot.x):
-                cols = [spec.inputs.index(n) for n in self.controller_inputs if n in spec.inputs]
-                if len(cols) == len(self.controller_inputs):
-                    return slot.x[:, cols]
-        slot = self.models.slots[self.evolver.satisfaction.id]
-        return slot.x if len(slot.x) else None
+    def _answer_context(self, request: Request) -> BehaviorContext | None:
+        return self.context   # None before the models a controller needs are all current: no reply
 
-    def _evolve_when_due(self) -> None:
-        # Counted in perceptions, not seconds, so that a lockstep run evolves the same
-        # controllers on the same models whatever the machine's speed.
+    def _on_controller(self, best: ModelBest, key: str) -> None:
+        try:
+            self.controllers.check(best.genome)
+        except ValueError as exc:
+            self.rt.reject(key, str(exc))
+            return
+        self.pending_controllers[best.worker] = best
+        self._tally(best.model, best.worker, "bests")
+        self.barrier.on_best(best.model, best.worker, best.stm_version)
+        self._try_decide()
+
+    def _after_decision(self) -> None:
+        """Evolved selection, at each decision: judge the controllers the islands sent, then,
+        when due, send the next context.
+        Counted in perceptions, not seconds, so that a lockstep run evolves the same
+        controllers on the same models whatever the machine's speed."""
+        self._judge_controllers()
         self.perceptions += 1
         if self.perceptions % self.conf.evolve_every == 0:
-            self._evolve()
+            self._send_context()
 
-    def _evolve(self) -> None:
-        """A round of controller evolution on the current models; the best is shipped when
-        it beats the shipped one there, once the exploration schedule is over (a controller
-        that drives would end the exploring decisions)."""
-        starts = self._starts()
-        if starts is None or not self.evolver.ready():
+    def _send_context(self) -> None:
+        starts = self.controllers.starts()
+        if starts is None or not self.controllers.ready():
             return
-        genome, fitness = self.evolver.evolve(starts)
-        self.rt.count("controller_generations", self.conf.controller.generations)
-        if self.selection.decisions < self.conf.explore_iterations:
+        islands = sorted(self.barrier.islands.get(self.controllers.behavior, ()))
+        if not islands and not self.warned_no_island:
+            self.warned_no_island = True
+            self.rt.log.warning("selection = evolved, but no controller island is up (`mdb run evolver --model %s`): "
+                                "until one is, nothing evolves controllers and the robot stays on direct selection",
+                                self.controllers.behavior)
+        self.round += 1
+        self.context = self.controllers.context(self.round, starts, self.motivation)
+        self.context_pub.put(self.context)
+        self.barrier.on_round(self.round)
+        self.rt.count("contexts")
+        self.rt.set_status(context_round=self.round, controller_islands=islands)
+
+    def _judge_controllers(self) -> None:
+        """Ship the best controller received, if it beats the shipped one on the models
+        current now; none before the exploration schedule is over (a controller that
+        drives would end the exploring decisions)."""
+        pending = [self.pending_controllers[w] for w in sorted(self.pending_controllers)]
+        self.pending_controllers.clear()
+        starts = self.controllers.starts()
+        if not pending or starts is None or not self.controllers.ready() or \
+                self.selection.decisions < self.conf.explore_iterations:
             return
-        shipped_now = self.evolver.score(self.shipped, starts) if self.shipped is not None else -np.inf
-        if fitness > shipped_now:  # better on the current models: replace the reactive behaviour
-            self.shipped = genome
-            self.version += 1
-            self.shipped_message = BehaviorCurrent(
-                genome=self.evolver.export(genome), inputs=self.controller_inputs, outputs=[self.conf.actuator],
-                fitness=fitness, version=self.version, drives=True,
-                models={m: s.version for m, s in self.models.slots.items()})
-            self.behavior_pub.put(self.shipped_message)
-            self.rt.count("behaviors_shipped")
-            self.rt.set_status(behavior_version=self.version, behavior_fitness=fitness)
+        genomes = [b.genome for b in pending] + ([self.shipped] if self.shipped is not None else [])
+        scores = self.controllers.score(genomes, starts)
+        best = int(np.argmax(scores[:len(pending)]))
+        shipped_now = scores[-1] if self.shipped is not None else -np.inf
+        if not scores[best] > shipped_now:
+            return
+        genome, fitness = pending[best].genome, float(scores[best])
+        self.shipped = genome
+        self.version += 1
+        self.shipped_message = BehaviorCurrent(
+            genome=self.controllers.export(genome), inputs=self.controller_inputs, outputs=[self.conf.actuator],
+            fitness=fitness, version=self.version, drives=True,
+            models={m: s.version for m, s in self.models.slots.items()})
+        self.behavior_pub.put(self.shipped_message)
+        self.rt.count("behaviors_shipped")
+        self._tally(pending[best].model, pending[best].worker, "adopted")
+        self.rt.set_status(behavior_version=self.version, behavior_fitness=fitness,
+                           behavior_from=pending[best].worker)
 
     def _on_satisfaction(self, s: Satisfaction, key: str) -> None:
         self.satisfactions[s.seq] = s
@@ -394,7 +450,6 @@ class Behavior:
         if s.motivation != self.motivation:
             self.motivation = s.motivation
             self.driving.clear()
-            self._recall(s.motivation)
         if self.shipped is None:
             return
         self.driving.append(s.value)
@@ -412,39 +467,18 @@ class Behavior:
         self.driving.clear()   # the next store needs a window of its own
         # The normalized genome (the evolvers' search space), not the exported one: a
         # recalled controller rejoins a population.
-        self.ltm_pub.put(LtmEntry(model=self.behavior_id, genome=self.shipped, fitness=-mean,
+        self.ltm_pub.put(LtmEntry(model=self.controllers.behavior, genome=self.shipped, fitness=-mean,
                                   motivation=self.motivation,
                                   stm_summary={"iterations": float(n), "mean_satisfaction": mean}))
         self.rt.count("behaviors_stored")
         self.rt.log.info("LTM: stored behaviour v%d for %r (mean satisfaction %.3f over %d iterations)",
                          self.version, self.motivation, mean, n)
 
-    def _recall(self, motivation: str) -> None:
-        """The behaviours stored under ``motivation`` join the controllers' population."""
-        c = self.conf.controller
-        if not c.ltm or not c.recall:
-            return
-        selector = f"{keys.ltm(self.rt.robot, self.behavior_id)}?k={c.recall};motivation={motivation}"
-        genomes = []
-        for reply in self.rt.query(selector, LtmReply, self.conf.query_timeout_s):
-            for entry in reply.entries:
-                if entry.motivation != motivation:
-                    continue   # another motivation's behaviour: not what this one needs
-                if entry.genome.layers != self.evolver.layers:
-                    self.rt.reject(selector, f"LtmEntry {entry.entry_id}: layers {entry.genome.layers}, "
-                                             f"the controllers have {self.evolver.layers}")
-                    continue
-                genomes.append(entry.genome)
-        n = self.evolver.seed(genomes)
-        if n:
-            self.rt.count("behaviors_recalled", n)
-            self.rt.log.info("LTM: %d behaviour(s) of %r recalled into the controllers", n, motivation)
-
     # --- the run's record ------------------------------------------------------------
 
     def summary(self) -> dict:
         return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS},
-                **{k: self.rt.counter(k) for k in ("behaviors_shipped", "behaviors_stored", "behaviors_recalled")},
+                **{k: self.rt.counter(k) for k in ("behaviors_shipped", "behaviors_stored", "contexts")},
                 "digest": self.digest.summary(),
                 **self._models_record()}
 
@@ -465,13 +499,15 @@ PORTS = (
     Port("subscribes", keys.perception, "Perception"),
     Port("subscribes", keys.stm_ingested, "StmIngested", lockstep_only=True),
     Port("watches", keys.island, lockstep_only=True),
+    Port("watches", keys.island, note="its controller islands", when="evolved"),
     Port("asks", keys.stm, "StmSnapshot"),
     Port("publishes", keys.command, "Command"),
     Port("publishes", keys.behavior_current, "BehaviorCurrent"),
     Port("subscribes", keys.satisfaction, "Satisfaction", note="what a shipped controller obtains", when="evolved"),
     Port("publishes", keys.ltm_store, "LtmEntry", note="a behaviour that earned its place", when="evolved"),
-    Port("asks", keys.ltm, "LtmReply", parameters="k=K;motivation=M",
-         note="the behaviours stored under a new motivation", when="evolved"),
+    Port("publishes", keys.behavior_context, "BehaviorContext",
+         note="every evolve_every perceptions: the current models, start states, motivation", when="evolved"),
+    Port("answers", keys.behavior_context, "BehaviorContext", note="the newest context", when="evolved"),
 )
 
 SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="current models, action selection by imagination, behaviour evolution",

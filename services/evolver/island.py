@@ -57,11 +57,15 @@ class Step:
 
 
 class Island:
-    def __init__(self, config: IslandConfig, n_inputs: int, n_outputs: int = 1, device: str = "cpu") -> None:
+    def __init__(self, config: IslandConfig, n_inputs: int, n_outputs: int = 1, device: str = "cpu",
+                 net=None) -> None:
+        """``net``: what scores the population (``fitness(population)``, ``n_samples``);
+        by default the batched MLP on the STM that :meth:`set_stm` gives it."""
         self.config = config
         self.layers = [n_inputs, *config.hidden, n_outputs]
         self.n_weights = n_weights(self.layers)
-        self.net = BatchedMLP(self.layers, config.activation, config.output_activation, device)
+        self.net = net if net is not None else BatchedMLP(self.layers, config.activation, config.output_activation,
+                                                          device)
         self.algorithm = make(config.algorithm)
         self.rng = np.random.default_rng(config.seed)
         self.state: State | None = None
@@ -74,6 +78,10 @@ class Island:
     def set_stm(self, version: int, inputs: np.ndarray, targets: np.ndarray,
                 weights: np.ndarray | None = None, huber_delta: float = 0.0) -> None:
         self.net.set_data(inputs, targets, weights, huber_delta)
+        self._data_changed(version)
+
+    def _data_changed(self, version: int) -> None:
+        """The data the fitness is computed on changed: a first population, or stale parents."""
         self.stm_version = version
         if self.state is None:
             c = self.config

@@ -8,8 +8,14 @@ coordinator), seeds from the LTM when the data change sharply or the STM's conte
 motivation its samples were taken under) changes, and checkpoints so that a restarted
 worker resumes where it was.
 
+An evolver of a behaviour id (``b_<actuator>``) is a controller island: instead of an STM
+it takes the behaviour service's contexts (its current models and imagined start states,
+:class:`~mdb.messages.BehaviorContext`), evolves controllers inside them and publishes its
+best with the context's round; siblings exchange migrants and recall behaviours from the
+LTM at a change of motivation just as model islands do.
+
 In a lockstep run every island paces itself per version: the robot's next iteration
-waits for each island's best on the newest version (see the behaviour service).
+waits for each island's best on the newest version, or round (see the behaviour service).
 """
 
 from __future__ import annotations
@@ -23,11 +29,13 @@ import numpy as np
 
 from mdb import keys
 from mdb.config import Config, check_choice, check_range
-from mdb.messages import LtmReply, Migrants, ModelBest, StmSnapshot, StmVersion
+from mdb.division import is_behavior_id
+from mdb.messages import BehaviorContext, LtmReply, Migrants, ModelBest, StmSnapshot, StmVersion
 from mdb.runtime import Runtime
 from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
+from services.evolver.behaviors import BehaviorIslandConfig, ControllerIsland
 from services.evolver.island import Island, IslandConfig
 from mdb.evolution.population import configure_threads
 
@@ -58,6 +66,9 @@ class EvolverConfig(Config):
     # motivation's models score badly and are soon replaced. 0: only at the change.
     reseed_at_turnover: float = 0.5
     query_timeout_s: float = 5.0
+    # An evolver of a behaviour id: its island, generations per context and start states
+    # (``island_models`` can still name the behaviour id to override the island).
+    behaviors: BehaviorIslandConfig = BehaviorIslandConfig()
 
     def __post_init__(self) -> None:
         if not self.model:
@@ -73,8 +84,14 @@ class EvolverConfig(Config):
 
     @property
     def model_island(self) -> IslandConfig:
-        """The island configuration of this evolver's model."""
-        return self.island_models.get(self.model, self.island)
+        """The island configuration of this evolver's model (or behaviour)."""
+        default = self.behaviors.island if is_behavior_id(self.model) else self.island
+        return self.island_models.get(self.model, default)
+
+    @property
+    def generations(self) -> int:
+        """Generations per STM version, or per context for a behaviour."""
+        return self.behaviors.generations if is_behavior_id(self.model) else self.generations_per_version
 
 
 class Evolver:
@@ -107,9 +124,14 @@ class Evolver:
         rt.declare_token(keys.island(r, m, self.worker))
         self.tracer = Tracer(rt.recording(f"{NAME}-{m}-{self.worker}"))
         rt.subscribe_liveliness(keys.island(r, m), self._sibling_joined, self._sibling_left)
-        rt.subscribe(keys.stm_version(r, m), StmVersion, self._on_version)
         rt.subscribe(keys.model_migrants(r, m, "*"), Migrants, self._on_migrants)
-        rt.call_soon(self._fetch_stm)      # the memory may already hold data
+        self.behavior = is_behavior_id(m)
+        if self.behavior:
+            rt.subscribe(keys.behavior_context(r, m), BehaviorContext, self._on_context)
+            rt.call_soon(self._fetch_context)   # the behaviour may already have sent one
+        else:
+            rt.subscribe(keys.stm_version(r, m), StmVersion, self._on_version)
+            rt.call_soon(self._fetch_stm)      # the memory may already hold data
         rt.set_status(model=m, pace="continuous" if self.continuous else "per_version")
 
     # --- STM ------------------------------------------------------------------------
@@ -170,12 +192,50 @@ class Evolver:
             self.rt.log.info("the STM holds %d versions of motivation %r: seeding from the LTM again",
                              self.versions_in_context, snap.motivation)
             self._seed_from_ltm("turnover")
+        self._start_budget(resumed)
+
+    def _start_budget(self, resumed: bool) -> None:
         # A checkpoint of this very version resumes the generations it had left.
-        self.budget = self.resumed_budget if resumed else self.conf.generations_per_version
+        self.budget = self.resumed_budget if resumed else self.conf.generations
         if self.budget <= 0 and not self.continuous:
             self._publish()
             return
         self._schedule()
+
+    # --- behaviour contexts (controller islands) ----------------------------------------
+
+    def _fetch_context(self) -> None:
+        for ctx in self.rt.query(keys.behavior_context(self.rt.robot, self.conf.model), BehaviorContext,
+                                 self.conf.query_timeout_s):
+            self._on_context(ctx, keys.behavior_context(self.rt.robot, self.conf.model))
+            return
+
+    def _on_context(self, ctx: BehaviorContext, key: str) -> None:
+        if ctx.behavior != self.conf.model:
+            self.rt.reject(key, f"BehaviorContext: behaviour {ctx.behavior!r} on {self.conf.model}'s key")
+            return
+        if self.island is None:
+            self.island = ControllerIsland(self.island_config, len(ctx.inputs), self.conf.behaviors.starts)
+            self._restore()
+        elif len(ctx.inputs) != self.island.layers[0]:
+            self.rt.reject(key, f"BehaviorContext: {len(ctx.inputs)} inputs, the island's controllers read "
+                                f"{self.island.layers[0]}")
+            return
+        if ctx.round == self.island.stm_version and self.island.ready:
+            return   # this one again (the query and the publication both brought it)
+        resumed = ctx.round == self.island.stm_version
+        self.island.set_context(ctx)
+        self.rt.count("contexts")
+        first = self.context is None
+        changed = ctx.motivation != self.context
+        self.context = ctx.motivation
+        # Behaviours are recalled under their own motivation, also at the first context (an
+        # LTM kept from an earlier run holds what served then).
+        if changed and ctx.motivation and self.conf.seed_on_motivation:
+            self.rt.log.info("context motivation %r%s: recalling behaviours from the LTM", ctx.motivation,
+                             "" if first else " (changed)")
+            self._seed_from_ltm("motivation")
+        self._start_budget(resumed)
 
     # --- evolution ------------------------------------------------------------------
 
@@ -278,6 +338,8 @@ class Evolver:
         genomes = []
         for ltm in self.rt.query(selector, LtmReply, self.conf.query_timeout_s):
             for entry in ltm.entries:
+                if self.behavior and entry.motivation != self.context:
+                    continue   # another motivation's behaviour: not what this one needs
                 problem = self.island.incompatibility(entry.genome)
                 if problem:
                     self.rt.reject(selector, f"LtmEntry {entry.entry_id}: {problem}")
@@ -323,8 +385,11 @@ def setup(rt: Runtime, conf: EvolverConfig) -> Evolver:
 
 
 PORTS = (
-    Port("subscribes", keys.stm_version, "StmVersion"),
-    Port("asks", keys.stm, "StmSnapshot"),
+    Port("subscribes", keys.stm_version, "StmVersion", when="a model"),
+    Port("asks", keys.stm, "StmSnapshot", when="a model"),
+    Port("subscribes", keys.behavior_context, "BehaviorContext", when="a behaviour",
+         note="the current models and start states controllers evolve in"),
+    Port("asks", keys.behavior_context, "BehaviorContext", when="a behaviour"),
     Port("asks", keys.ltm, "LtmReply"),
     Port("publishes", keys.model_best, "ModelBest"),
     Port("publishes", keys.model_migrants, "Migrants", note="to the sibling islands of the model"),
@@ -333,5 +398,5 @@ PORTS = (
     Port("watches", keys.island),
 )
 
-SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="one island evolving one model from its STM", config=EvolverConfig,
+SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="one island evolving one model from its STM, or controllers inside the current models", config=EvolverConfig,
                    setup=setup, nice=10, sched="idle")

@@ -7,6 +7,7 @@ import math
 
 from mdb import keys
 from mdb.config import resolve_path
+from mdb.division import is_behavior_id
 from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion, encode
 from mdb.robot_config import load_robot
 from mdb.runtime import QueryError, Runtime, run_path
@@ -97,6 +98,8 @@ class MemoryService:
         return handler
 
     def _on_best(self, best: ModelBest, key: str) -> None:
+        if is_behavior_id(best.model):
+            return   # a controller island's: the behaviour service stores behaviours that served
         if (best.model, best.worker) != keys.parse_model_best(key):
             self.rt.reject(key, f"ModelBest: model {best.model!r} of worker {best.worker!r} on another's key")
             return

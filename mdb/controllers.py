@@ -1,0 +1,148 @@
+"""ANN controllers imagined inside the current models (pure logic, no bus).
+
+A controller reads the normalized sensors of its inputs and gives a normalized action in
+[-1, 1]. Its worth is the mean satisfaction the models predict over ``horizon`` imagined
+steps from start states taken from the STM: at each step the controller acts, the world
+and internal models whose outputs are among its inputs predict the next state, and the
+satisfaction model scores it. The behaviour service builds the :class:`ImaginedWorld` from
+the models it holds current and sends it to the controller islands (evolvers of a
+behaviour id), which evolve controllers on it; the behaviour re-scores what they send on
+the models current when it arrives, so both judge by this one function.
+
+The exported genome takes raw sensor values and gives the actuator's value in its own
+units (the normalization is folded into the first and last layers), so the gateway's
+reactive executor runs it as is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mdb.genome import ACTIVATIONS, Genome, unpack
+from mdb.messages import BehaviorContext
+
+
+@dataclass(frozen=True)
+class ImaginedModel:
+    genome: Genome
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ImaginedWorld:
+    """The models a controller is imagined in. ``inputs`` are the controller's inputs and
+    the imagined state; each dynamics model reads state variables and the ``actuator``
+    and predicts some of the state; the satisfaction model reads state variables."""
+
+    inputs: tuple[str, ...]
+    actuator: str
+    dynamics: tuple[ImaginedModel, ...]
+    satisfaction: ImaginedModel
+
+    @classmethod
+    def of(cls, context: BehaviorContext) -> "ImaginedWorld":
+        """The world of a context (which validated its shapes and names on decoding)."""
+        def model(m) -> ImaginedModel:
+            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs))
+
+        return cls(tuple(context.inputs), context.actuator, tuple(model(m) for m in context.dynamics),
+                   model(context.satisfaction))
+
+
+def _batched_forward(layers: list[int], population: np.ndarray, x: np.ndarray,
+                     activation: str = "tanh", output_activation: str = "linear") -> np.ndarray:
+    """Outputs of P networks (one weight vector per row of ``population``) for their own
+    inputs ``x`` of shape (P, S, n_in): one batched matmul per layer."""
+    p = len(population)
+    h, pos = x, 0
+    hidden, output = ACTIVATIONS[activation], ACTIVATIONS[output_activation]
+    for i, (a, b) in enumerate(zip(layers[:-1], layers[1:])):
+        w = population[:, pos:pos + a * b].reshape(p, a, b)
+        pos += a * b
+        bias = population[:, pos:pos + b].reshape(p, 1, b)
+        pos += b
+        h = np.matmul(h, w) + bias
+        h = output(h) if i == len(layers) - 2 else hidden(h)
+    return h
+
+
+def _model(m: ImaginedModel, x: np.ndarray) -> np.ndarray:
+    """One model's outputs for inputs of shape (..., n_in)."""
+    params = unpack(m.genome.layers, m.genome.vector())
+    hidden, output = ACTIVATIONS[m.genome.activation], ACTIVATIONS[m.genome.output_activation]
+    h = x
+    for i, (w, b) in enumerate(params):
+        h = h @ w + b
+        h = output(h) if i == len(params) - 1 else hidden(h)
+    return h
+
+
+def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, starts: np.ndarray,
+            horizon: int) -> np.ndarray:
+    """Mean predicted satisfaction (normalized) of each controller (row of ``population``,
+    weights of ``layers``) over ``horizon`` imagined steps from each start state."""
+    population = np.asarray(population, np.float32)
+    p, s = len(population), len(starts)
+    index = {n: i for i, n in enumerate(world.inputs)}
+    z = np.broadcast_to(np.asarray(starts, np.float32), (p, s, len(world.inputs))).copy()   # (P, S, n_in)
+    total = np.zeros((p, s))
+    sat = world.satisfaction
+    with np.errstate(all="ignore"):
+        for _ in range(horizon):
+            actions = np.clip(_batched_forward(layers, population, z)[..., 0], -1, 1)   # (P, S)
+            nxt = z.copy()
+            for m in world.dynamics:
+                x = np.stack([actions if n == world.actuator else z[..., index[n]] for n in m.inputs], -1)
+                y = np.clip(_model(m, x.astype(np.float32)), -1, 1)
+                for j, name in enumerate(m.outputs):
+                    nxt[..., index[name]] = y[..., j]
+            z = nxt
+            x = np.stack([z[..., index[n]] for n in sat.inputs], -1).astype(np.float32)
+            total += _model(sat, x)[..., 0]
+    value = (total / horizon).mean(1)
+    return np.where(np.isfinite(value), value, -np.inf)
+
+
+def export(genome: Genome, inputs: list[str], actuator: str,
+           ranges: dict[str, tuple[float, float]]) -> Genome:
+    """The same controller on raw sensors, giving the actuator's real value: the inputs'
+    normalization folded into the first layer, the actuator's range into the last."""
+    params = [(w.astype(np.float64), b.astype(np.float64)) for w, b in unpack(genome.layers, genome.vector())]
+    lo = np.array([ranges[n][0] for n in inputs])
+    hi = np.array([ranges[n][1] for n in inputs])
+    a, c = 2.0 / (hi - lo), -2.0 * lo / (hi - lo) - 1.0      # x_n = a x + c
+    w, b = params[0]
+    params[0] = (a[:, None] * w, b + c @ w)
+    alo, ahi = ranges[actuator]
+    scale, mid = (ahi - alo) / 2, (ahi + alo) / 2
+    w, b = params[-1]
+    params[-1] = (w * scale, b * scale + mid)
+    vec = np.concatenate([x for w, b in params for x in (w.ravel(), b)]).astype(np.float32)
+    return Genome.from_vector(genome.layers, vec, genome.activation, genome.output_activation)
+
+
+class ImaginedRollouts:
+    """The fitness of a controller island (what a model island's ``BatchedMLP`` is to its
+    STM): minus the rollout's mean satisfaction, on the world and start states of the
+    newest context (the engine minimizes)."""
+
+    def __init__(self, layers: list[int], activation: str = "tanh", output_activation: str = "linear") -> None:
+        if (activation, output_activation) != ("tanh", "linear") or len(layers) < 2:
+            raise ValueError(f"controllers: a tanh network with a linear output, got {activation}/{output_activation}")
+        self.layers = list(layers)
+        self.world: ImaginedWorld | None = None
+        self.starts = np.zeros((0, layers[0]), np.float32)
+        self.horizon = 1
+
+    def set_world(self, world: ImaginedWorld, starts: np.ndarray, horizon: int) -> None:
+        self.world, self.starts, self.horizon = world, np.asarray(starts, np.float32), horizon
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.starts) if self.world is not None else 0
+
+    def fitness(self, population: np.ndarray) -> np.ndarray:
+        return -rollout(self.world, self.layers, population, self.starts, self.horizon)

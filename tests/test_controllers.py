@@ -1,0 +1,140 @@
+"""Behaviour evolution as islands, pure logic: the behaviour's context of its current
+models, a controller island evolving inside it, the behaviour judging what comes back,
+the export to raw units, and the context's validation at the boundary."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from mdb.controllers import ImaginedWorld, rollout
+from mdb.genome import Genome, forward
+from mdb.messages import BehaviorContext, MessageError, decode, encode
+from services.behavior.controllers import ControllerConfig, Controllers
+from services.evolver.behaviors import ControllerIsland, ControllerIslandConfig
+from tests.test_behavior_logic import DIVISION, perfect_models
+
+
+def _starts(n: int = 64, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-0.9, -0.4, n), rng.uniform(-0.15, 0.15, n)]).astype(np.float32)
+
+
+def _controllers(horizon: int = 4) -> Controllers:
+    return Controllers(DIVISION, perfect_models(), "angular_speed", ControllerConfig(horizon=horizon))
+
+
+def _context(round_: int = 1, motivation: str = "play") -> BehaviorContext:
+    c = _controllers()
+    assert c.ready() and c.inputs == ["ball_distance", "ball_angle"]
+    # Through the wire, as the islands get it.
+    return decode(BehaviorContext, encode(c.context(round_, _starts(), motivation)))
+
+
+def test_a_controller_island_evolves_a_controller_that_turns_toward_the_ball():
+    island = ControllerIsland(ControllerIslandConfig(), 2, starts=32)
+    island.set_context(_context())
+    for _ in range(40):
+        island.step()
+    genome, fitness = island.best()
+    c = _controllers()
+    raw = c.export(genome)
+    left, right = forward(raw, np.array([1.0, 0.3])), forward(raw, np.array([1.0, -0.3]))
+    assert left[0] > 0.05 and right[0] < -0.05                      # turns toward the ball
+    x_raw = np.array([1.2, 0.1])
+    x_n = np.array([DIVISION.normalize("ball_distance", 1.2), DIVISION.normalize("ball_angle", 0.1)])
+    assert forward(raw, x_raw)[0] == pytest.approx(forward(genome, x_n)[0] * 0.25, abs=1e-5)
+    # The behaviour judges by the same rollout: on the island's own start states it finds
+    # the island's fitness; on all of them, about the same.
+    assert c.score([genome], island.net.starts)[0] == pytest.approx(-fitness, abs=1e-5)
+    assert c.score([genome], _starts())[0] == pytest.approx(-fitness, abs=0.05)
+    idle = Genome.from_vector(genome.layers, np.zeros_like(genome.vector()))
+    assert c.score([idle], _starts())[0] < c.score([genome], _starts())[0]
+
+
+def test_the_batched_rollout_is_each_controller_imagined_on_its_own():
+    world = ImaginedWorld.of(_context())
+    layers = [2, 4, 1]
+    population = np.random.default_rng(1).uniform(-2, 2, (5, 17)).astype(np.float32)
+    starts = _starts(7)
+    batched = rollout(world, layers, population, starts, 3)
+    for i, vector in enumerate(population):
+        g = Genome.from_vector(layers, vector)
+        z, total = starts.copy(), 0.0
+        for _ in range(3):
+            a = np.clip(forward(g, z)[:, 0], -1, 1)
+            d = np.clip(forward(world.dynamics[0].genome, np.column_stack([z[:, 0], z[:, 1], a])), -1, 1)[:, 0]
+            b = np.clip(forward(world.dynamics[1].genome, np.column_stack([z[:, 0], z[:, 1], a])), -1, 1)[:, 0]
+            z = np.column_stack([d, b]).astype(np.float32)
+            total = total + forward(world.satisfaction.genome, z)[:, 0]
+        assert batched[i] == pytest.approx(float(np.mean(total / 3)), abs=1e-5)
+
+
+def test_the_same_context_and_seed_give_the_same_controllers():
+    def run() -> np.ndarray:
+        island = ControllerIsland(ControllerIslandConfig(), 2)
+        island.set_context(_context(1))
+        for _ in range(5):
+            island.step()
+        island.set_context(_context(2))      # a new context: parents re-scored, evolution goes on
+        for _ in range(5):
+            island.step()
+        return island.state.population
+
+    assert np.array_equal(run(), run())
+
+
+def test_migrants_and_recalled_behaviours_join_a_controller_island():
+    a, b = ControllerIsland(ControllerIslandConfig(), 2), ControllerIsland(ControllerIslandConfig(seed=9), 2)
+    for island in (a, b):
+        island.set_context(_context())
+    for _ in range(20):
+        a.step()
+    genomes, _ = a.emigrants(2)
+    assert b.replace_worst(genomes) == 2
+    assert any(np.array_equal(row, genomes[0].vector()) for row in b.state.population)
+    assert b.best()[1] <= a.best()[1] + 1e-9          # the migrant is b's best now, or b found better
+    wrong = Genome.from_vector([2, 8, 1], np.zeros(33))
+    assert "architecture" in b.incompatibility(wrong)
+
+
+def test_the_behaviour_rejects_what_is_not_a_controller():
+    c = _controllers()
+    c.check(Genome.from_vector([2, 4, 1], np.zeros(17)))
+    for bad, why in ((Genome.from_vector([3, 4, 1], np.zeros(21)), "not a controller"),
+                     (Genome.from_vector([2, 1], np.zeros(3)), "not a controller"),
+                     (Genome.from_vector([2, 4, 1], np.zeros(17), activation="relu"), "tanh")):
+        with pytest.raises(ValueError, match=why):
+            c.check(bad)
+
+
+def _raw_context(**changes) -> bytes:
+    ctx = msgspec.msgpack.decode(encode(_controllers().context(1, _starts())))
+    ctx.update(changes)
+    return msgspec.msgpack.encode(ctx)
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"starts": {"rows": 2, "cols": 3, "data": bytes(24)}}, "starts"),          # not one column per input
+    ({"inputs": ["ball_distance", "ball_distance"]}, "inputs"),
+    ({"horizon": 0}, "horizon"),
+    ({"round": -1}, "round"),
+    ({"starts": {"rows": 1, "cols": 2, "data": np.array([np.nan, 0], "<f4").tobytes()}}, "NaN"),
+])
+def test_a_malformed_context_is_rejected_naming_what_is_wrong(change, field):
+    with pytest.raises(MessageError, match=field):
+        decode(BehaviorContext, _raw_context(**change))
+
+
+def test_a_context_whose_models_do_not_fit_their_names_is_rejected():
+    ctx = _controllers().context(1, _starts())
+    reads_nothing_known = msgspec.structs.replace(ctx.dynamics[0], inputs=["ball_distance", "dock_angle", "angular_speed"])
+    predicts_outside = msgspec.structs.replace(ctx.dynamics[1], outputs=["battery"])
+    too_few_names = msgspec.structs.replace(ctx.satisfaction, inputs=["ball_angle"])
+    for models, what in (([reads_nothing_known, ctx.dynamics[1]], "dock_angle"),
+                         ([ctx.dynamics[0], predicts_outside], "battery")):
+        with pytest.raises(ValueError, match=what):   # the sender cannot build it either
+            decode(BehaviorContext, encode(msgspec.structs.replace(ctx, dynamics=models)))
+    with pytest.raises(ValueError, match="satisfaction"):
+        decode(BehaviorContext, encode(msgspec.structs.replace(ctx, satisfaction=too_few_names)))
