@@ -5,8 +5,9 @@ in lockstep in one process (mdb.lab: the same service classes, configurations an
 `mdb up FILE --lockstep`, over the in-process bus). At each checkpoint k the models learned
 so far are frozen and drive the robot with the behaviour's own decision code (no
 exploration) on the evaluation placements; competence is the mean normalized score
-between random (0) and oracle (1) controllers (docs/experiment.md). With `--set
-behavior.selection="evolved"` a checkpoint judges what drives the robot then: the last
+between random (0) and oracle (1) controllers (docs/experiment.md). With evolved
+selection (`--config deploy/evolved.toml`: controller islands evolve the behaviours) a
+checkpoint judges what drives the robot then: the last
 shipped controller, run by the gateway's own executor, or before the first one the
 behaviour's direct decisions (`driven_by` per seed says which). Also per seed:
 iterations per catch of the learner, the oracle and a random controller over the run, and
