@@ -28,6 +28,7 @@ from mdb import keys
 from mdb.bus import BusOptions, open_session
 from mdb.config import resolve_path
 from mdb.deployment import Deployment, GoalConfig, HostConfig, ProcessConfig, service_of
+from mdb.division import is_behavior_id
 from mdb.messages import Action, MessageError, ModelBest, Motivation, Perception, decode
 from mdb.restart import RestartBudget
 from mdb.signals import on_stop_signals
@@ -60,7 +61,7 @@ class Child:
 class Progress:
     """What the progress line shows, from the bus: iterations and who decided them, the
     deployment's goal as the robot perceives it (e.g. catches of the ball), the DMS's
-    motivation, each model's latest error."""
+    motivation, each model's latest error and each controller island's imagined satisfaction."""
 
     def __init__(self, goal: GoalConfig | None = None) -> None:
         self.goal = goal or GoalConfig()
@@ -71,6 +72,7 @@ class Progress:
         self._near = False
         self.motivation = ""
         self.errors: dict[str, float] = {}
+        self.imagined: dict[str, float] = {}     # behaviour id -> its best controller's imagined satisfaction
         self._lock = threading.Lock()
 
     def on_action(self, sample) -> None:
@@ -112,16 +114,21 @@ class Progress:
         except MessageError:
             return
         with self._lock:
-            self.errors[b.model] = b.fitness
+            if is_behavior_id(b.model):   # a controller island: its fitness is minus a satisfaction
+                self.imagined[b.model] = -b.fitness
+            else:
+                self.errors[b.model] = b.fitness
 
     def line(self, elapsed: float) -> str:
         with self._lock:
             src = ",".join(f"{k}={v}" for k, v in sorted(self.sources.items()))
             errs = " ".join(f"{m}={e:.2g}" for m, e in sorted(self.errors.items()))
+            imagined = " ".join(f"{m}={v:.2f}" for m, v in sorted(self.imagined.items()))
             return (f"iteration {self.iterations} ({self.iterations / max(elapsed, 1e-9):.1f}/s) [{src}]"
                     + (f" {self.goal.name}~{self.reached}" if self.goal.target else "")
                     + (f" | {self.motivation}" if self.motivation else "")
-                    + (f" | err {errs}" if errs else ""))
+                    + (f" | err {errs}" if errs else "")
+                    + (f" | imagined satisfaction {imagined}" if imagined else ""))
 
 
 def _client_endpoint(host: HostConfig) -> list[str]:

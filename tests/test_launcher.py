@@ -234,3 +234,25 @@ def test_a_killed_launcher_leaves_no_process_behind(tmp_path):
     alive = [pid for pid in children if os.path.exists(f"/proc/{pid}")
              and open(f"/proc/{pid}/stat").read().split()[2] != "Z"]
     assert not alive, f"processes outlived their launcher: {alive}"
+
+
+def test_the_progress_line_tells_model_errors_from_controllers_imagined_satisfaction():
+    import numpy as np
+
+    from mdb.genome import Genome
+    from mdb.launcher import Progress
+    from mdb.messages import ModelBest, encode
+
+    class Sample:
+        def __init__(self, message) -> None:
+            self.payload = type("Payload", (), {"to_bytes": lambda _self: encode(message)})()
+
+    p = Progress()
+    net = Genome.from_vector([2, 1], np.zeros(3))
+    p.on_best(Sample(ModelBest(model="w_ball_angle", worker="a", genome=net, fitness=0.004, stm_version=3,
+                               generation=20)))
+    p.on_best(Sample(ModelBest(model="b_angular_speed", worker="c", genome=net, fitness=-0.82, stm_version=2,
+                               generation=10)))
+    line = p.line(1.0)
+    assert "err w_ball_angle=0.004" in line and "imagined satisfaction b_angular_speed=0.82" in line
+    assert "b_angular_speed" not in p.errors
