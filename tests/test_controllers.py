@@ -138,3 +138,22 @@ def test_a_context_whose_models_do_not_fit_their_names_is_rejected():
             decode(BehaviorContext, encode(msgspec.structs.replace(ctx, dynamics=models)))
     with pytest.raises(ValueError, match="satisfaction"):
         decode(BehaviorContext, encode(msgspec.structs.replace(ctx, satisfaction=too_few_names)))
+
+
+def test_a_controller_that_obtains_less_than_half_of_what_came_before_is_withdrawn():
+    from services.behavior.controllers import Probation
+
+    p = Probation(4, 0.5)
+    assert not any(p.obtained(0.8, driving=False) for _ in range(4))
+    p.shipped()                                        # the bar: 0.8 before it drove
+    assert [p.obtained(v, driving=True) for v in (0.6, 0.5, 0.3, 0.2)] == [False] * 4   # mean 0.4: not below
+    assert p.obtained(0.0, driving=True)              # 0.25 over its last 4 < 0.5 x 0.8
+    p.withdrawn()
+    assert not p.obtained(0.0, driving=True)          # nothing drives on probation now
+    young = Probation(4, 0.5)
+    young.obtained(0.9, driving=False)
+    young.shipped()                                   # fewer than 4 iterations before it: no bar
+    assert not any(young.obtained(0.0, driving=True) for _ in range(8))
+    off = Probation(0, 0.5)
+    off.shipped()
+    assert not any(off.obtained(0.0, driving=True) for _ in range(8))

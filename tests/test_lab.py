@@ -219,6 +219,38 @@ def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_ret
         assert rt.status().rejected.get(key) == 1 and evolver.island.stm_version == b.context.round
 
 
+def test_a_shipped_controller_that_loses_what_the_robot_obtained_is_withdrawn():
+    """Probation: while a controller drives, the satisfactions obtained fall below half of
+    what came before it; it is withdrawn, the gateway stops driving with it, the behaviour
+    commands again and ships nothing for `probation` decisions, and the next controller
+    must be imagined better than the withdrawn one."""
+    from mdb import keys
+    from mdb.lab.inprocess import replace_config
+    from mdb.messages import Satisfaction
+
+    def edit(name, conf):
+        conf = _evolved(name, conf)
+        return replace_config(conf, controller__probation=3) if name == "behavior" else conf
+
+    with InProcessRun("deploy/evolved.toml", seed=3, edit=edit) as run:
+        run.run(16)
+        b = run.behavior
+        assert b.shipped is not None and b.probation.baseline is not None and run.link.executor.driven
+        version = b.version
+        say = run.runtimes["observer"].publisher(keys.satisfaction(run.deployment.robot))
+        for seq in range(10_000, 10_003):     # the robot lost its ball
+            say.put(Satisfaction(seq=seq, value=0.0, motivation="play"))
+        run.bus.run_until_idle()
+        b._take_satisfactions(10_003)
+        assert b.shipped is None and b.withdrawn is not None and b.version == version + 1
+        assert b.summary()["behaviors_withdrawn"] == 1 and b.shipped_message is None
+        run.bus.run_until_idle()
+        assert not run.link.executor.driven   # the gateway waits for commands again
+        records = [run.step() for _ in range(3)]
+        assert [r.source for r in records] == ["command"] * 3   # the cool-down: direct decisions
+        assert b.cooldown == 0
+
+
 def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modelled_apart():
     """In the full experiment ball and dock are separate world models, none reading every
     input of a controller (ball and dock distance and angle, ...): the imagined start states

@@ -10,6 +10,8 @@ behaviours), and it replaces the shipped controller only if it is better there.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from mdb.config import Config, check_range
@@ -30,10 +32,50 @@ class ControllerConfig(Config):
     # controller islands recall them at a change of motivation (`[evolver] ltm_seeds`).
     ltm: bool = True
     store_after: int = 10
+    # Probation (0: off): a shipped controller that obtains, over its last `probation`
+    # driven iterations, less than `withdraw_below` times the mean satisfaction of the
+    # `probation` iterations before it was shipped is withdrawn: the behaviour decides
+    # directly again (exploring, searching) for `probation` decisions, and the next
+    # controller must be imagined better than the withdrawn one. A controller is judged in
+    # the models, which it can exploit; one that turns the robot away from its target
+    # explores no more, so the data that would correct the models never comes.
+    probation: int = 0
+    withdraw_below: float = 0.5
 
     def __post_init__(self) -> None:
         check_range("horizon", self.horizon, 1, 1000)
         check_range("store_after", self.store_after, 1, 1_000_000)
+        check_range("probation", self.probation, 0, 1_000_000)
+        check_range("withdraw_below", self.withdraw_below, 0.0, 1.0)
+
+
+class Probation:
+    """Whether the shipped controller serves in reality, from the satisfactions obtained
+    (taken in ``seq`` order, so the verdict does not depend on the bus's timing)."""
+
+    def __init__(self, window: int, below: float) -> None:
+        self.window, self.below = window, below
+        self.recent: deque[float] = deque(maxlen=max(window, 1))   # whoever drove
+        self.driven: deque[float] = deque(maxlen=max(window, 1))   # since the shipped controller drives
+        self.baseline: float | None = None
+
+    def shipped(self) -> None:
+        """A new controller drives from now on: the bar is what was obtained before it."""
+        full = self.window and len(self.recent) == self.window
+        self.baseline = float(np.mean(self.recent)) if full else None
+        self.driven.clear()
+
+    def obtained(self, value: float, driving: bool) -> bool:
+        """Record one satisfaction; True when the driving controller should be withdrawn."""
+        self.recent.append(value)
+        if not driving or self.baseline is None:
+            return False
+        self.driven.append(value)
+        return len(self.driven) == self.window and float(np.mean(self.driven)) < self.below * self.baseline
+
+    def withdrawn(self) -> None:
+        self.baseline = None
+        self.driven.clear()
 
 
 class Controllers:

@@ -36,7 +36,7 @@ from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.behavior.barrier import LockstepBarrier
-from services.behavior.controllers import ControllerConfig, Controllers
+from services.behavior.controllers import ControllerConfig, Controllers, Probation
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
 from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig, UndecidedConfig
@@ -343,6 +343,10 @@ class Behavior:
         self.context: BehaviorContext | None = None
         self.pending_controllers: dict[str, ModelBest] = {}
         self.warned_no_island = False
+        cc = self.conf.controller
+        self.probation = Probation(cc.probation, cc.withdraw_below)
+        self.withdrawn = None                    # the last withdrawn controller: the bar for the next
+        self.cooldown = 0                        # direct decisions left before the next shipment
         r = self.rt.robot
         self.context_pub = self.rt.publisher(keys.behavior_context(r, c.behavior))
         # Islands that start later ask for the newest context instead of waiting for the next.
@@ -411,17 +415,22 @@ class Behavior:
         pending = [self.pending_controllers[w] for w in sorted(self.pending_controllers)]
         self.pending_controllers.clear()
         starts = self.controllers.starts()
+        if self.cooldown:
+            self.cooldown -= 1
+            return
         if not pending or starts is None or not self.controllers.ready() or \
                 self.selection.decisions < self.conf.explore_iterations:
             return
-        genomes = [b.genome for b in pending] + ([self.shipped] if self.shipped is not None else [])
+        bar = self.shipped if self.shipped is not None else self.withdrawn
+        genomes = [b.genome for b in pending] + ([bar] if bar is not None else [])
         scores = self.controllers.score(genomes, starts)
         best = int(np.argmax(scores[:len(pending)]))
-        shipped_now = scores[-1] if self.shipped is not None else -np.inf
+        shipped_now = scores[-1] if bar is not None else -np.inf
         if not scores[best] > shipped_now:
             return
         genome, fitness = pending[best].genome, float(scores[best])
-        self.shipped = genome
+        self.shipped, self.withdrawn = genome, None
+        self.probation.shipped()
         self.version += 1
         self.shipped_message = BehaviorCurrent(
             genome=self.controllers.export(genome), inputs=self.controller_inputs, outputs=[self.conf.actuator],
@@ -450,11 +459,31 @@ class Behavior:
         if s.motivation != self.motivation:
             self.motivation = s.motivation
             self.driving.clear()
+        if self.probation.obtained(s.value, driving=self.shipped is not None):
+            self._withdraw()
         if self.shipped is None:
             return
         self.driving.append(s.value)
         if len(self.driving) == self.driving.maxlen:
             self._store_if_best()
+
+    def _withdraw(self) -> None:
+        """Probation failed: the robot goes back to direct decisions (see ControllerConfig)."""
+        p = self.probation
+        self.rt.log.warning("controller v%d withdrawn: it obtained %.2f over %d iterations, %.2f before it drove",
+                            self.version, float(np.mean(p.driven)), len(p.driven), p.baseline)
+        self.withdrawn, self.shipped = self.shipped, None
+        p.withdrawn()
+        self.driving.clear()
+        self.cooldown = self.conf.controller.probation
+        self.version += 1
+        # The gateway stops driving with it (it stays only as a fallback if one is configured).
+        self.shipped_message = None
+        self.behavior_pub.put(BehaviorCurrent(
+            genome=self.controllers.export(self.withdrawn), inputs=self.controller_inputs,
+            outputs=[self.conf.actuator], fitness=0.0, version=self.version, drives=False))
+        self.rt.count("behaviors_withdrawn")
+        self.rt.set_status(behavior_version=self.version, behavior_withdrawn=self.version - 1)
 
     def _store_if_best(self) -> None:
         """Store the driving controller if the last window of driven iterations obtained
@@ -478,7 +507,7 @@ class Behavior:
 
     def summary(self) -> dict:
         return {"decisions": {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS},
-                **{k: self.rt.counter(k) for k in ("behaviors_shipped", "behaviors_stored", "contexts")},
+                **{k: self.rt.counter(k) for k in ("behaviors_shipped", "behaviors_withdrawn", "behaviors_stored", "contexts")},
                 "digest": self.digest.summary(),
                 **self._models_record()}
 
