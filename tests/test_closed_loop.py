@@ -113,7 +113,8 @@ def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
     the run over the bus and the same deployment in one process act alike."""
     n = 40
     run = lockstep_run(tmp_path, n, SEED, deployment="deploy/evolved.toml", edits={
-        'selection = "direct"': 'selection = "direct"\nevolve_every = 2',   # evolved by the behaviour's command line
+        # evolved by the behaviour's command line; no probation: every controller drives on
+        'selection = "direct"': 'selection = "direct"\nevolve_every = 2\ncontroller = { probation = 0 }',
         "explore_iterations = 30": "explore_iterations = 4"})
     sources = run["robot-summary"]["action_sources"]
     behavior = run["behavior-summary"]

@@ -38,8 +38,11 @@ class ControllerConfig(Config):
     # directly again (exploring, searching) for `probation` decisions, and the next
     # controller must be imagined better than the withdrawn one. A controller is judged in
     # the models, which it can exploit; one that turns the robot away from its target
-    # explores no more, so the data that would correct the models never comes.
-    probation: int = 0
+    # explores no more, so the data that would correct the models never comes. The window
+    # spans about two catches of the paper task (10 iterations each): over 10, the few
+    # iterations with the ball out of view after the teacher re-places it were enough to
+    # withdraw a controller that served.
+    probation: int = 20
     withdraw_below: float = 0.5
 
     def __post_init__(self) -> None:
