@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mdb.genome import ACTIVATIONS, Genome, unpack
+from mdb.genome import ACTIVATIONS, Genome, forward, unpack
 from mdb.messages import BehaviorContext
 
 
@@ -69,17 +69,6 @@ def _batched_forward(layers: list[int], population: np.ndarray, x: np.ndarray,
     return h
 
 
-def _model(m: ImaginedModel, x: np.ndarray) -> np.ndarray:
-    """One model's outputs for inputs of shape (..., n_in)."""
-    params = unpack(m.genome.layers, m.genome.vector())
-    hidden, output = ACTIVATIONS[m.genome.activation], ACTIVATIONS[m.genome.output_activation]
-    h = x
-    for i, (w, b) in enumerate(params):
-        h = h @ w + b
-        h = output(h) if i == len(params) - 1 else hidden(h)
-    return h
-
-
 def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, starts: np.ndarray,
             horizon: int) -> np.ndarray:
     """Mean predicted satisfaction (normalized) of each controller (row of ``population``,
@@ -96,12 +85,12 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
             nxt = z.copy()
             for m in world.dynamics:
                 x = np.stack([actions if n == world.actuator else z[..., index[n]] for n in m.inputs], -1)
-                y = np.clip(_model(m, x.astype(np.float32)), -1, 1)
+                y = np.clip(forward(m.genome, x), -1, 1)
                 for j, name in enumerate(m.outputs):
                     nxt[..., index[name]] = y[..., j]
             z = nxt
-            x = np.stack([z[..., index[n]] for n in sat.inputs], -1).astype(np.float32)
-            total += _model(sat, x)[..., 0]
+            x = np.stack([z[..., index[n]] for n in sat.inputs], -1)
+            total += forward(sat.genome, x)[..., 0]
     value = (total / horizon).mean(1)
     return np.where(np.isfinite(value), value, -np.inf)
 

@@ -414,10 +414,10 @@ class Behavior:
         drives would end the exploring decisions)."""
         pending = [self.pending_controllers[w] for w in sorted(self.pending_controllers)]
         self.pending_controllers.clear()
-        starts = self.controllers.starts()
         if self.cooldown:
             self.cooldown -= 1
             return
+        starts = self.controllers.starts()
         if not pending or starts is None or not self.controllers.ready() or \
                 self.selection.decisions < self.conf.explore_iterations:
             return
