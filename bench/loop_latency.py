@@ -4,7 +4,8 @@ action frame out, through a real router and the real gateway process on loopback
 Side by side: the bare Zenoh round trip through the same router (what the bus alone costs),
 and the simulator's own iterations per second (physics + camera). Then the same again,
 loaded: the full experiment's brain running on the same machine with its evolvers
-evolving free (as on a robot's own computer).
+evolving free (as on a robot's own computer). The loop and the bare round trip alternate
+in blocks on the same sessions, so that the two see the same phases of the load.
 
     python bench/loop_latency.py [--quick] [--no-loaded] [--mode client|peer] [--json PATH]
 """
@@ -12,6 +13,7 @@ evolving free (as on a robot's own computer).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import socket
 import struct
@@ -28,6 +30,15 @@ from benchlib import free_port, isolated_deployment, percentiles, start
 from mdb import keys
 from mdb.bus import DEFAULT_CLIENT_CONFIG, MSGPACK, BusOptions, open_session
 from mdb.messages import Command, Perception, decode, encode
+
+# The loop and the bare round trip alternate in blocks of at least this many iterations
+# (a block's p99 needs a few hundred samples), at most MAX_BLOCKS of them.
+BLOCK = 250
+MAX_BLOCKS = 10
+
+
+def block_count(n: int) -> int:
+    return max(1, min(MAX_BLOCKS, n // BLOCK))
 
 
 def camera_frame() -> bytes:
@@ -48,79 +59,100 @@ def mode_args(mode: str) -> list[str]:
     return ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else []
 
 
-def gateway_loop(endpoint: str, port: int, image: bytes, n: int, mode: str) -> tuple[list[float], list[float]]:
-    """(frame -> action round trips, frame -> perception at the controller) in seconds."""
-    sent_at: dict[int, float] = {}
-    perceived: list[float] = []
-    with open_session(bus_options(endpoint, mode)) as s:
-        pub = s.declare_publisher(keys.command("aibo"), encoding=MSGPACK, express=True,
-                                  congestion_control=zenoh.CongestionControl.BLOCK)
+class GatewayLoop:
+    """The robot side and the fastest possible behaviour service, in this process: frames
+    go to the gateway over TCP, the perception comes back over the bus and is answered at
+    once with a command, the action frame comes back over TCP."""
 
-        def on_perception(sample) -> None:  # the fastest possible behaviour service
-            p = decode(Perception, sample.payload.to_bytes())
-            if p.seq in sent_at:
-                perceived.append(time.perf_counter() - sent_at[p.seq])
-            pub.put(encode(Command(seq=p.seq, actuators={"angular_speed": 0.1})))
+    def __init__(self, endpoint: str, port: int, image: bytes, mode: str) -> None:
+        self.image = image
+        self.sent_at: dict[int, float] = {}
+        self.perceived: dict[int, float] = {}
+        self.sources: dict[str, int] = {}
+        self.seq = 0
+        self.stack = contextlib.ExitStack()
+        self.session = self.stack.enter_context(open_session(bus_options(endpoint, mode)))
+        self.pub = self.session.declare_publisher(keys.command("aibo"), encoding=MSGPACK, express=True,
+                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sub = self.session.declare_subscriber(keys.perception("aibo"), self._on_perception)
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.reader = self.sock.makefile("rb")
+        self._send({"type": "hello", "robot": "aibo", "protocol": 1})
+        assert self._receive()["type"] == "welcome"
 
-        sub = s.declare_subscriber(keys.perception("aibo"), on_perception)
-        sock = socket.create_connection(("127.0.0.1", port))
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        reader = sock.makefile("rb")
+    def _on_perception(self, sample) -> None:
+        p = decode(Perception, sample.payload.to_bytes())
+        if p.seq in self.sent_at:
+            self.perceived[p.seq] = time.perf_counter() - self.sent_at[p.seq]
+        self.pub.put(encode(Command(seq=p.seq, actuators={"angular_speed": 0.1})))
 
-        def send(msg: dict) -> None:
-            body = msgpack.packb(msg, use_bin_type=True)
-            sock.sendall(struct.pack(">I", len(body)) + body)
+    def _send(self, msg: dict) -> None:
+        body = msgpack.packb(msg, use_bin_type=True)
+        self.sock.sendall(struct.pack(">I", len(body)) + body)
 
-        def receive() -> dict:
-            (length,) = struct.unpack(">I", reader.read(4))
-            return msgpack.unpackb(reader.read(length), raw=False)
+    def _receive(self) -> dict:
+        (length,) = struct.unpack(">I", self.reader.read(4))
+        return msgpack.unpackb(self.reader.read(length), raw=False)
 
-        send({"type": "hello", "robot": "aibo", "protocol": 1})
-        assert receive()["type"] == "welcome"
-        rtts, sources = [], {}
-        warmup = min(200, n // 5)
-        for seq in range(n + warmup):
+    def run(self, n: int) -> tuple[list[float], list[float]]:
+        """``n`` iterations: (frame -> action round trips, frame -> perception at the
+        controller) in seconds."""
+        rtts, first = [], self.seq
+        for _ in range(n):
+            seq, self.seq = self.seq, self.seq + 1
             frame = {"type": "sensors", "seq": seq, "time": seq * 0.8,
-                     "camera": {"width": 160, "height": 120, "encoding": "rgb8", "data": image},
+                     "camera": {"width": 160, "height": 120, "encoding": "rgb8", "data": self.image},
                      "sensors": {"head_angle": 0.0, "body_roll": 0.0, "body_pitch": 0.0,
                                  "battery": 0.9, "bump": 0.0}}
             t0 = time.perf_counter()
-            sent_at[seq] = t0
-            send(frame)
-            reply = receive()
-            if seq >= warmup:
-                rtts.append(time.perf_counter() - t0)
-                sources[reply["source"]] = sources.get(reply["source"], 0) + 1
-        send({"type": "bye"})
-        sock.close()
-        sub.undeclare()
-    if sources.get("command", 0) != n:
-        print(f"warning: {n - sources.get('command', 0)} iterations fell back ({sources})", file=sys.stderr)
-    return rtts, perceived[warmup:]
+            self.sent_at[seq] = t0
+            self._send(frame)
+            reply = self._receive()
+            rtts.append(time.perf_counter() - t0)
+            self.sources[reply["source"]] = self.sources.get(reply["source"], 0) + 1
+        return rtts, [self.perceived[s] for s in range(first, self.seq) if s in self.perceived]
+
+    def close(self) -> None:
+        self._send({"type": "bye"})
+        self.sock.close()
+        self.sub.undeclare()
+        self.stack.close()
+        if self.sources.get("command", 0) != self.seq:
+            print(f"warning: {self.seq - self.sources.get('command', 0)} iterations fell back ({self.sources})",
+                  file=sys.stderr)
 
 
-def bare_zenoh_rtt(endpoint: str, n: int, mode: str) -> list[float]:
-    """Ping-pong of a perception-sized message between two sessions."""
-    opts = bus_options(endpoint, mode)
-    payload = encode(Perception(seq=0, stamp=0.0, sensors={f"s{i}": 0.0 for i in range(15)}))
-    with open_session(opts) as a, open_session(opts) as b:
-        echo = b.declare_publisher("bench/pong", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        sub_b = b.declare_subscriber("bench/ping", lambda s: echo.put(s.payload))
-        got = threading.Semaphore(0)
-        sub_a = a.declare_subscriber("bench/pong", lambda s: got.release())
-        ping = a.declare_publisher("bench/ping", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        while not ping.matching_status.matching:
+class BareRoundTrip:
+    """Ping-pong of a perception-sized message between two sessions through the same router."""
+
+    def __init__(self, endpoint: str, mode: str) -> None:
+        opts = bus_options(endpoint, mode)
+        self.payload = encode(Perception(seq=0, stamp=0.0, sensors={f"s{i}": 0.0 for i in range(15)}))
+        self.stack = contextlib.ExitStack()
+        self.a = self.stack.enter_context(open_session(opts))
+        self.b = self.stack.enter_context(open_session(opts))
+        echo = self.b.declare_publisher("bench/pong", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sub_b = self.b.declare_subscriber("bench/ping", lambda s: echo.put(s.payload))
+        self.got = threading.Semaphore(0)
+        self.sub_a = self.a.declare_subscriber("bench/pong", lambda s: self.got.release())
+        self.ping = self.a.declare_publisher("bench/ping", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+        while not self.ping.matching_status.matching:
             time.sleep(0.01)
+
+    def run(self, n: int) -> list[float]:
         out = []
-        for i in range(n + 100):
+        for _ in range(n):
             t0 = time.perf_counter()
-            ping.put(payload)
-            got.acquire()
-            if i >= 100:
-                out.append(time.perf_counter() - t0)
-        sub_a.undeclare()
-        sub_b.undeclare()
-    return out
+            self.ping.put(self.payload)
+            self.got.acquire()
+            out.append(time.perf_counter() - t0)
+        return out
+
+    def close(self) -> None:
+        self.sub_a.undeclare()
+        self.sub_b.undeclare()
+        self.stack.close()
 
 
 def sim_rate(iterations: int) -> float:
@@ -136,7 +168,9 @@ def sim_rate(iterations: int) -> float:
 
 
 def measure(n: int, mode: str) -> dict[str, dict]:
-    """The gateway loop and the bare Zenoh round trip on a fresh router and gateway."""
+    """The gateway loop and the bare Zenoh round trip on a fresh router and gateway,
+    alternating in blocks (:func:`block_count`) of the same length, so that both see the same
+    machine: under load, one measured after the other met another phase of the load."""
     zport, gport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     router = start(["router", "--listen", endpoint], ready="listening on")
@@ -151,14 +185,29 @@ def measure(n: int, mode: str) -> dict[str, dict]:
                 time.sleep(0.05)
         image = camera_frame()
         time.sleep(0.5)  # let the gateway's command subscription meet our publisher
-        rtts, perceived = gateway_loop(endpoint, gport, image, n, mode)
-        bare = bare_zenoh_rtt(endpoint, n, mode)
+        loop, bare = GatewayLoop(endpoint, gport, image, mode), BareRoundTrip(endpoint, mode)
+        try:
+            loop.run(min(200, n // 5))   # warm-up: connections, caches, the gateway's first frames
+            bare.run(100)
+            rtts, perceived, pings, ratios = [], [], [], []
+            blocks = block_count(n)
+            per_block = n // blocks
+            for _ in range(blocks):
+                r, p = loop.run(per_block)
+                b = bare.run(per_block)
+                rtts += r
+                perceived += p
+                pings += b
+                ratios.append(float(np.percentile(r, 99) / np.percentile(b, 99)))
+        finally:
+            bare.close()
+            loop.close()
     finally:
         for proc in (gateway, router):
             proc.terminate()
             proc.wait(10)
     return {"loop": percentiles(rtts), "frame_to_perception": percentiles(perceived),
-            "bare_zenoh_rtt": percentiles(bare)}
+            "bare_zenoh_rtt": percentiles(pings), "block_p99_ratios": ratios}
 
 
 class Load:
@@ -240,7 +289,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label + name:<58} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['p999_ms']:>7.3f} {r['max_ms']:>7.3f}")
     if loaded is not None:
         ratio = loaded["loop"]["p99_ms"] / loaded["bare_zenoh_rtt"]["p99_ms"]
-        print(f"loaded: loop p99 / bare round trip p99 = {ratio:.1f} (goal: within 3x)")
+        loaded["p99_ratio"] = ratio
+        blocks = loaded["block_p99_ratios"]
+        loaded["block_p99_ratio_median"] = float(np.median(blocks))
+        print(f"loaded: loop p99 / bare round trip p99 = {ratio:.1f} (goal: within 3x); per block of "
+              f"{n // block_count(n)}: median {np.median(blocks):.1f}, {min(blocks):.1f} to {max(blocks):.1f}")
     print(f"{'simulator (physics + camera), iterations per second':<58} {sim_its:>7.1f}")
     result = {"iterations": n, "zenoh_mode": ns.mode, **idle, "loaded": loaded,
               "sim_iterations_per_s": sim_its, "sim_realtime_factor": sim_its * 0.8}
