@@ -156,6 +156,24 @@ def test_a_scanning_robot_searches_towards_where_its_target_went_out_of_view():
     assert scan.decide(perception(0.0, visible=False)).value == pytest.approx(-0.25)   # now searches right
 
 
+def test_after_an_exploring_turn_the_search_turns_back():
+    always = ExplorationConfig(explore_iterations=100, epsilon_start=1.0, epsilon_end=1.0)
+    for seed in range(6):
+        scan = ActionSelection(Imagination(DIVISION, perfect_models(), "angular_speed"), ACTIONS, {}, always,
+                               np.random.default_rng(seed), UndecidedConfig(mode="scan", turn_back=True))
+        explored = scan.decide(perception(0.2))
+        assert explored.why == "explore"
+        lost = scan.decide(perception(0.0, visible=False))
+        assert lost.why == "search"
+        if explored.value != 0.0:   # the ball moved away from the exploring turn's side: turn back
+            assert lost.value == pytest.approx(-0.25 if explored.value > 0 else 0.25)
+    # An imagined decision still sets the side it turned to (it tracked the target there).
+    track = ActionSelection(Imagination(DIVISION, perfect_models(), "angular_speed"), ACTIONS, {}, NO_EXPLORATION,
+                            np.random.default_rng(0), UndecidedConfig(mode="scan", turn_back=True))
+    assert track.decide(perception(0.2)).value > 0
+    assert track.decide(perception(0.0, visible=False)).value == pytest.approx(0.25)
+
+
 def test_a_scanning_robot_searches_when_every_candidate_is_imagined_alike():
     flat = perfect_models()
     flat.offer("s_satisfaction", Genome.from_vector([2, 1], np.array([0.0, 0.0, 0.5]), output_activation="linear"))

@@ -59,10 +59,18 @@ class UndecidedConfig(Config):
     could still decide (where the target went out of view), and keeps that direction until
     the models can tell the candidates apart again. Without a satisfaction model yet
     (``no_model``) the choice stays uniformly random either way: that is the young robot's
-    exploration."""
+    exploration.
+
+    ``turn_back`` (scan only): after an exploring decision the search turns the other way
+    than the exploring turn. An exploring turn moves the target across the view away from
+    the side it turns to, so if the target leaves the view, turning back finds it; the
+    search needs no knowledge of which way a turn moves the bearing (that is for the world
+    models to learn). Without it the side is that of the last imagined decision, and while
+    the robot has only explored, a coin's."""
 
     mode: str = "random"
     tolerance: float = 1e-3
+    turn_back: bool = False
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(UNDECIDED_MODES))
@@ -106,6 +114,8 @@ class ActionSelection:
             decision = Decision(self._scan(), "search", imagined)
         elif explore:
             decision = Decision(self._exploring(imagined), "explore", imagined)
+            if self.undecided.turn_back and decision.value != 0.0:
+                self.scan_direction = -float(np.sign(decision.value))
         else:
             decision = Decision(float(self.actions[imagined.best]), "imagined", imagined)
             if decision.value != 0.0:
