@@ -206,8 +206,10 @@ def measure(n: int, mode: str) -> dict[str, dict]:
         for proc in (gateway, router):
             proc.terminate()
             proc.wait(10)
-    return {"loop": percentiles(rtts), "frame_to_perception": percentiles(perceived),
-            "bare_zenoh_rtt": percentiles(pings), "block_p99_ratios": ratios}
+    loop_p, bare_p = percentiles(rtts), percentiles(pings)
+    return {"loop": loop_p, "frame_to_perception": percentiles(perceived), "bare_zenoh_rtt": bare_p,
+            "p99_ratio": loop_p["p99_ms"] / bare_p["p99_ms"], "block_iterations": per_block,
+            "block_p99_ratios": ratios, "block_p99_ratio_median": float(np.median(ratios))}
 
 
 class Load:
@@ -288,12 +290,10 @@ def main(argv: list[str] | None = None) -> int:
             r = figures[key]
             print(f"{label + name:<58} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['p999_ms']:>7.3f} {r['max_ms']:>7.3f}")
     if loaded is not None:
-        ratio = loaded["loop"]["p99_ms"] / loaded["bare_zenoh_rtt"]["p99_ms"]
-        loaded["p99_ratio"] = ratio
         blocks = loaded["block_p99_ratios"]
-        loaded["block_p99_ratio_median"] = float(np.median(blocks))
-        print(f"loaded: loop p99 / bare round trip p99 = {ratio:.1f} (goal: within 3x); per block of "
-              f"{n // block_count(n)}: median {np.median(blocks):.1f}, {min(blocks):.1f} to {max(blocks):.1f}")
+        print(f"loaded: loop p99 / bare round trip p99 = {loaded['p99_ratio']:.1f} (goal: within 3x); per block "
+              f"of {loaded['block_iterations']}: median {loaded['block_p99_ratio_median']:.1f}, "
+              f"{min(blocks):.1f} to {max(blocks):.1f}")
     print(f"{'simulator (physics + camera), iterations per second':<58} {sim_its:>7.1f}")
     result = {"iterations": n, "zenoh_mode": ns.mode, **idle, "loaded": loaded,
               "sim_iterations_per_s": sim_its, "sim_realtime_factor": sim_its * 0.8}
