@@ -62,8 +62,8 @@ def test_jade_f_is_positive_at_most_one_and_cr_is_normal_around_mu_cr():
     rng = np.random.default_rng(3)
     n, d = 4000, 5
     x = rng.uniform(-1, 1, (n, d)).astype(np.float32)
-    _, f, cr = kernels.jade_trials(x, rng.random(n), np.zeros((0, d), np.float32),
-                                   rng.random((n, d + 10), dtype=np.float32), 0.3, 0.6, 0.1, 5.0)
+    _, f, cr, _ = kernels.jade_trials(x, rng.random(n), np.zeros((0, d), np.float32),
+                                      rng.random((n, d + 10), dtype=np.float32), 0.3, 0.6, 0.1, 5.0)
     assert (f > 0).all() and (f <= 1).all()
     # The median of Cauchy(0.3, 0.1) conditioned on F > 0: the CDF's midpoint above F = 0.
     below = 0.5 + np.arctan(-0.3 / 0.1) / np.pi

@@ -15,7 +15,6 @@ so a checkpoint holds the population and the algorithm's adaptation together.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -76,10 +75,12 @@ class Algorithm(Protocol):
 
 
 def _next(state: State, population: np.ndarray, fitness: np.ndarray) -> State:
-    """The next generation's state, a new value (dataclasses.replace costs more)."""
-    new = copy.copy(state)
-    new.population, new.fitness, new.generation = population, fitness, state.generation + 1
-    return new
+    """The next generation's state, a new value. Built field by field: at the MDB's sizes a
+    generation costs tens of microseconds, and ``copy.copy`` (2.7 us) or
+    ``dataclasses.replace`` cost more than this constructor (0.5 us)."""
+    s = state
+    return State(population, fitness, s.generation + 1, s.mu_f, s.mu_cr, s.archive, s.trial_f, s.trial_cr,
+                 s.archive_keys)
 
 
 def _select(state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
@@ -123,11 +124,10 @@ class JADE:
         # One draw for the whole generation (kernels.jade_trials names the columns); the
         # last two columns are the keys tell uses to thin the archive (it takes no generator).
         u = rng.random((n, d + 10), dtype=np.float32)
-        trials, f, cr = kernels.jade_trials(x, state.fitness, _archive(state), u, state.mu_f, state.mu_cr,
-                                            c.p_best, c.bound)
-        new = copy.copy(state)
-        new.trial_f, new.trial_cr, new.archive_keys = f, cr, u[:, d + 8:].ravel()
-        return trials, new
+        trials, f, cr, keys = kernels.jade_trials(x, state.fitness, _archive(state), u, state.mu_f,
+                                                  state.mu_cr, c.p_best, c.bound)
+        s = state
+        return trials, State(x, s.fitness, s.generation, s.mu_f, s.mu_cr, s.archive, f, cr, keys)
 
     def tell(self, state: State, trials: np.ndarray, trial_fitness: np.ndarray) -> State:
         # Trial F/CR of another length (an old checkpoint's): the kernel does not adapt.
@@ -135,9 +135,8 @@ class JADE:
             state.population, state.fitness, trials, np.asarray(trial_fitness, np.float64),
             _archive(state), np.asarray(state.archive_keys, np.float32), np.asarray(state.trial_f, np.float64),
             np.asarray(state.trial_cr, np.float64), float(state.mu_f), float(state.mu_cr), self.config.c)
-        new = _next(state, pop, fit)
-        new.archive, new.mu_f, new.mu_cr = archive, mu_f, mu_cr
-        return new
+        return State(pop, fit, state.generation + 1, mu_f, mu_cr, archive, state.trial_f, state.trial_cr,
+                     state.archive_keys)
 
 
 def _archive(state: State) -> np.ndarray:

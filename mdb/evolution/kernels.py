@@ -200,8 +200,9 @@ def de_trials(x, u, f, cr, bound):
 @njit(cache=True, nogil=True, error_model="numpy")
 def jade_trials(x, fitness, archive, u, mu_f, mu_cr, p_best, bound):
     """JADE's current-to-pbest/1/bin trials with their F and CR, from uniforms ``u``
-    (P, >= D + 8): crossover (D columns), the gene always crossed, r1, r2, r2's repair,
-    pbest, F, and two for CR.
+    (P, D + 10): crossover (D columns), the gene always crossed, r1, r2, r2's repair,
+    pbest, F, two for CR, and two keys per member that :func:`jade_tell` thins the archive
+    by (returned as a flat copy, row by row).
 
     F is Cauchy(mu_F, 0.1) conditioned on F > 0 (by its inverse CDF: the distribution
     JADE's regenerate-until-positive gives, in one draw) and capped at 1; CR is
@@ -215,6 +216,7 @@ def jade_trials(x, fitness, archive, u, mu_f, mu_cr, p_best, bound):
     trials = np.empty_like(x)
     f_out = np.empty(n, np.float64)
     cr_out = np.empty(n, np.float64)
+    keys = np.empty(2 * n, np.float32)
     r = np.empty(1, np.int64)
     lo, hi = np.float32(-bound), np.float32(bound)
     f_low = 0.5 + np.arctan(-mu_f / 0.1) / np.pi   # Cauchy CDF at 0
@@ -226,6 +228,7 @@ def jade_trials(x, fitness, archive, u, mu_f, mu_cr, p_best, bound):
         z = np.sqrt(-2.0 * np.log(max(1.0 - ui[d + 6], 1e-12))) * np.cos(2.0 * np.pi * ui[d + 7])
         cr = min(max(mu_cr + 0.1 * z, 0.0), 1.0)
         f_out[i], cr_out[i] = f, cr
+        keys[2 * i], keys[2 * i + 1] = ui[d + 8], ui[d + 9]
         best = order[min(int(ui[d + 4] * n_best), n_best - 1)]
         _others(ui[d + 1:], i, n, 1, r)
         r1 = r[0]
@@ -246,7 +249,7 @@ def jade_trials(x, fitness, archive, u, mu_f, mu_cr, p_best, bound):
                 trials[i, k] = v
             else:
                 trials[i, k] = xi
-    return trials, f_out, cr_out
+    return trials, f_out, cr_out, keys
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -285,20 +288,33 @@ def jade_tell(x, fitness, trials, trial_fitness, archive, keys, trial_f, trial_c
             sum_f += trial_f[i]
             sum_f2 += trial_f[i] * trial_f[i]
             sum_cr += trial_cr[i]
-    m = archive.shape[0] + n_won
-    union = np.empty((m, d), np.float32)
-    union[:archive.shape[0]] = archive
-    row = archive.shape[0]
-    for i in range(n):
-        if strictly[i]:
-            union[row] = x[i]
-            row += 1
+    # The archive and the beaten parents, in that order, thinned to P members: the P of
+    # smallest key (ties by position) when there are more, written straight into the result
+    # without building their union first.
+    n_arch = archive.shape[0]
+    m = n_arch + n_won
+    keep = np.ones(m, np.bool_)
     if m > n:
         if keys.shape[0] >= m:
-            keep = np.sort(np.argsort(keys[:m], kind="mergesort")[:n])
-            union = union[keep]
+            keep[:] = False
+            idx = np.argsort(keys[:m], kind="mergesort")
+            for t in range(n):
+                keep[idx[t]] = True
         else:
-            union = union[:n].copy()
+            keep[n:] = False
+    union = np.empty((min(m, n), d), np.float32)
+    row = 0
+    for j in range(n_arch):
+        if keep[j]:
+            union[row] = archive[j]
+            row += 1
+    j = n_arch
+    for i in range(n):
+        if strictly[i]:
+            if keep[j]:
+                union[row] = x[i]
+                row += 1
+            j += 1
     if n_won > 0 and adapt:
         mu_cr = (1 - c) * mu_cr + c * sum_cr / n_won
         mu_f = (1 - c) * mu_f + c * sum_f2 / sum_f
@@ -315,7 +331,7 @@ def warm() -> None:
     mlp_mse(x, np.zeros((1, 2), np.float32), np.zeros((1, 2), np.float32), np.zeros(0, np.float32),
             np.array([1, 1], np.int64), TANH, LINEAR, np.float32(0.0))
     de_trials(x, u, 0.5, 0.9, 5.0)
-    _, f, cr = jade_trials(x, fitness, np.zeros((0, 3), np.float32), u, 0.5, 0.5, 0.1, 5.0)
+    _, f, cr, _ = jade_trials(x, fitness, np.zeros((0, 3), np.float32), u, 0.5, 0.5, 0.1, 5.0)
     jade_tell(x, fitness, x, fitness, np.zeros((0, 3), np.float32), np.zeros(8, np.float32), f, cr, 0.5, 0.5, 0.1)
     tanh32(np.zeros(2, np.float32))
 
