@@ -91,7 +91,6 @@ class World:
     def __init__(self, config: WorldConfig = WorldConfig()) -> None:
         self.config = config
         self.client = p.connect(p.GUI if config.gui else p.DIRECT)
-        self._urdf = quadruped.write_urdf()
         self.teacher = Teacher(config.teacher)
         self.truth = Truth()
         self.events: list[Event] = []
@@ -105,8 +104,6 @@ class World:
         if self.client is not None:
             p.disconnect(self.client)
             self.client = None
-        if os.path.exists(self._urdf):
-            os.unlink(self._urdf)
 
     def __enter__(self) -> "World":
         return self
@@ -131,7 +128,13 @@ class World:
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
         self._build_arena()
-        self.robot = p.loadURDF(self._urdf, [0, 0, 0.2], physicsClientId=c)
+        # pybullet loads a URDF only from a file: one lives for this call alone, so a
+        # process killed between resets leaves none behind in the temporary directory.
+        urdf = quadruped.write_urdf()
+        try:
+            self.robot = p.loadURDF(urdf, [0, 0, 0.2], physicsClientId=c)
+        finally:
+            os.unlink(urdf)
         self.joints = {p.getJointInfo(self.robot, j, physicsClientId=c)[1].decode(): j
                        for j in range(p.getNumJoints(self.robot, physicsClientId=c))}
         self._leg_names = [n for n in self.joints if n != "head_pan"]
