@@ -45,14 +45,14 @@ def proc_figures(pid: int) -> dict | None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="45 s instead of --minutes")
+    ap.add_argument("--quick", action="store_true", help="30 s instead of --minutes (with start and stop, within a minute)")
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--kill-every", type=float, default=0.0, metavar="MIN",
                     help="SIGKILL a random service (not the router, not the robot) every MIN minutes")
     ap.add_argument("--seed", type=int, default=0, help="which services are killed")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
-    duration = 45.0 if ns.quick else ns.minutes * 60
+    duration = 30.0 if ns.quick else ns.minutes * 60
     warmup, every = (10.0, 5.0) if ns.quick else (30.0, 30.0)
     window_s = every if ns.quick else 300.0
     rng = random.Random(ns.seed)
