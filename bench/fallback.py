@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     jobs = ns.jobs or min(len(seeds) + 1, max(1, len(os.sched_getaffinity(0))))
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
-        ref = pool.submit(reference, ns.config, ns.placement_seed, 6 if ns.quick else 22).result()["reference"]
+        n = 6 if ns.quick else 22
+        ref = reference(pool, ns.config, ns.placement_seed, n, min(jobs, n))["reference"]
         per_seed = list(pool.map(attribute, [ns.config] * len(seeds), seeds, [iterations] * len(seeds),
                                  [checkpoints] * len(seeds), [ref] * len(seeds)))
     falls = [f for r in per_seed for f in r["falls"]]

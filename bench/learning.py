@@ -41,16 +41,37 @@ def _episodes(config: str):
     return Episodes(world, robot), world
 
 
-def reference(config: str, placement_seed: int, n: int) -> dict:
-    """Oracle and random times on the placements, and the three baselines."""
-    from mdb.lab.evaluation import Reference, placements
+def reference_part(config: str, placement_seed: int, n: int, part: int, parts: int) -> dict:
+    """Oracle, random and baseline times on every ``parts``-th of the placements, from ``part``."""
+    from mdb.lab.evaluation import Reference, baseline_controllers, placements
 
     episodes, _ = _episodes(config)
+    where = placements(placement_seed, n)[part::parts]
     try:
-        ref = Reference.measure(episodes, placements(placement_seed, n))
-        return {"reference": ref, "baselines": ref.baselines(episodes)}
+        ref = Reference.measure(episodes, where)
+        return {"oracle": ref.oracle, "random": ref.random,
+                "baselines": {name: [episodes.run(p, c) for p in where] for name, c in baseline_controllers().items()}}
     finally:
         episodes.close()
+
+
+def reference(pool, config: str, placement_seed: int, n: int, parts: int) -> dict:
+    """The reference (oracle and random times) and the three baselines, measured in ``parts``
+    pieces on the pool's workers at once; the same figures as measured in one piece."""
+    from mdb.lab.evaluation import Reference, placements
+
+    futures = [pool.submit(reference_part, config, placement_seed, n, i, parts) for i in range(parts)]
+    pieces = [f.result() for f in futures]
+
+    def merged(get) -> list:  # back to the placements' order: piece i holds i, i + parts, ...
+        out = [None] * n
+        for i, piece in enumerate(pieces):
+            out[i::parts] = get(piece)
+        return out
+
+    ref = Reference(placements(placement_seed, n), merged(lambda x: x["oracle"]), merged(lambda x: x["random"]))
+    times = {name: merged(lambda x, name=name: x["baselines"][name]) for name in pieces[0]["baselines"]}
+    return {"reference": ref, "baselines": ref.baselines_from(times)}
 
 
 def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, settings=None) -> dict:
@@ -127,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     jobs = ns.jobs or min(len(seeds) + 1, max(1, len(__import__("os").sched_getaffinity(0))))
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
-        ref = pool.submit(reference, ns.config, ns.placement_seed, n_placements).result()
+        ref = reference(pool, ns.config, ns.placement_seed, n_placements, min(jobs, n_placements))
         futures = [pool.submit(learn, ns.config, s, iterations, checkpoints, ref["reference"], ns.settings)
                    for s in seeds]
         per_seed = []

@@ -104,6 +104,14 @@ def test_scores_are_zero_at_random_one_at_the_oracle_and_clipped():
     assert ref.scores([100, -100, 5, 5])[:2] == [-1.0, 1.5]
 
 
+def test_baselines_are_scored_on_their_times_and_checked_against_their_bounds():
+    ref = Reference(placements=placements(0, 2), oracle=[5, 5], random=[25.0, 25.0])
+    b = ref.baselines_from({"straight": [25, 25], "wrong_sign": [25, 20], "proportional": [5, 6]})
+    assert b["straight"] == {"competence": 0.0, "valid": True, "condition": "< 0.3"}
+    assert b["wrong_sign"]["competence"] == pytest.approx(0.125) and not b["wrong_sign"]["valid"]
+    assert b["proportional"]["competence"] == pytest.approx(0.975) and b["proportional"]["valid"]
+
+
 @pytest.mark.parametrize("curve, expected", [
     ({5: 0.1, 10: 0.9, 20: 0.95}, (10, 10, False)),
     ({5: 0.9, 10: 0.5, 20: 0.85, 40: 0.81}, (20, 5, True)),    # fell back once: counted from 20

@@ -204,15 +204,21 @@ class Reference:
     def competence(self, episodes: Episodes, controller: Controller, fresh: FreshData | None = None) -> float:
         return float(np.mean(self.scores([episodes.run(p, controller, fresh) for p in self.placements])))
 
-    def baselines(self, episodes: Episodes) -> dict[str, dict]:
-        """The three sanity baselines, each with whether it meets its validity condition."""
+    def baselines_from(self, times: dict[str, list[int]]) -> dict[str, dict]:
+        """The three sanity baselines, each with whether it meets its validity condition, from
+        their times on :attr:`placements` (in that order; measured by the caller, possibly
+        in pieces on several processes)."""
         out = {}
-        for name, controller in (("straight", straight), ("wrong_sign", wrong_sign), ("proportional", proportional)):
-            value = self.competence(episodes, controller)
+        for name in baseline_controllers():
+            value = float(np.mean(self.scores(times[name])))
             op, bound = VALIDITY[name]
             out[name] = {"competence": value, "valid": value < bound if op == "<" else value > bound,
                          "condition": f"{op} {bound}"}
         return out
+
+
+def baseline_controllers() -> dict[str, Controller]:
+    return {"straight": straight, "wrong_sign": wrong_sign, "proportional": proportional}
 
 
 def held_from(curve: dict[int, float], threshold: float = COMPETENT) -> tuple[int | None, int | None, bool]:
