@@ -123,8 +123,10 @@ def test_evolved_controllers_drive_the_robot_through_the_gateway(tmp_path):
     assert sources["behavior"] >= n // 2                 # then the shipped controllers
     assert behavior["decisions"]["controller"] == sources["behavior"]
     assert behavior["behaviors_shipped"] >= 1
-    # The controllers came from the controller island, a process of its own on the bus.
-    assert behavior["islands"]["b_angular_speed"]["evolver-behavior"]["adopted"] == behavior["behaviors_shipped"]
+    # The controllers came from the two controller islands, processes of their own on the bus.
+    islands = behavior["islands"]["b_angular_speed"]
+    assert set(islands) == {"evolver-behavior", "evolver-behavior-2"}
+    assert sum(seen["adopted"] for seen in islands.values()) == behavior["behaviors_shipped"]
     assert behavior["contexts"] >= n // 2 // 2
     with InProcessRun(tmp_path / "deploy.toml", seed=SEED) as lab:
         lab.run(n)

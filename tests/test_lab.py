@@ -166,11 +166,14 @@ def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministica
             records = run.run(16)
             summary = run.behavior.summary()
             runs.append(([r.source for r in records], run.actions.summary()))
-            island = run.runtimes["evolver-behavior"]
-            # Every context the behaviour sent was evolved on, and what was shipped came from the island.
-            assert island.counter("contexts") == summary["contexts"] >= 1
-            assert island.counter("bests") == summary["islands"]["b_angular_speed"]["evolver-behavior"]["bests"]
-            assert summary["islands"]["b_angular_speed"]["evolver-behavior"]["adopted"] == summary["behaviors_shipped"]
+            # Every context the behaviour sent was evolved on by both controller islands, and
+            # what was shipped came from them.
+            islands = summary["islands"]["b_angular_speed"]
+            assert set(islands) == {"evolver-behavior", "evolver-behavior-2"}
+            for name, seen in islands.items():
+                assert run.runtimes[name].counter("contexts") == summary["contexts"] >= 1
+                assert run.runtimes[name].counter("bests") == seen["bests"]
+            assert sum(seen["adopted"] for seen in islands.values()) == summary["behaviors_shipped"]
     sources, actions = runs[0]
     assert sources[:4] == ["command"] * 4            # exploring: direct decisions
     assert summary["behaviors_shipped"] >= 1
