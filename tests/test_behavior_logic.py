@@ -174,6 +174,27 @@ def test_after_an_exploring_turn_the_search_turns_back():
     assert track.decide(perception(0.0, visible=False)).value == pytest.approx(0.25)
 
 
+def test_a_held_exploring_turn_is_kept_for_its_decisions_and_ends_with_a_lost_target():
+    config = ExplorationConfig(explore_iterations=100, epsilon_start=1.0, epsilon_end=1.0, hold=3)
+    sel = ActionSelection(Imagination(DIVISION, perfect_models(), "angular_speed"), ACTIONS, {}, config,
+                          np.random.default_rng(4), UndecidedConfig(mode="scan"))
+    bursts = [[sel.decide(perception(0.2 - 0.05 * i)) for i in range(3)] for _ in range(4)]
+    for burst in bursts:
+        assert [d.why for d in burst] == ["explore"] * 3
+        assert len({d.value for d in burst}) == 1               # one action, kept
+    assert len({burst[0].value for burst in bursts}) > 1         # each burst draws its own
+    sel.decide(perception(0.2))                                  # a new burst starts...
+    assert sel.decide(perception(0.0, visible=False)).why == "search"   # ...and ends with the target
+    assert sel.held is None
+    # hold = 1 (the default) draws a fresh exploring action at every decision, as before.
+    single = ActionSelection(Imagination(DIVISION, perfect_models(), "angular_speed"), ACTIONS, {},
+                             ExplorationConfig(explore_iterations=100, epsilon_start=1.0, epsilon_end=1.0),
+                             np.random.default_rng(4))
+    assert len({single.decide(perception(0.2)).value for _ in range(12)}) > 3
+    with pytest.raises(ValueError, match="hold"):
+        ExplorationConfig(hold=0)
+
+
 def test_a_scanning_robot_searches_when_every_candidate_is_imagined_alike():
     flat = perfect_models()
     flat.offer("s_satisfaction", Genome.from_vector([2, 1], np.array([0.0, 0.0, 0.5]), output_activation="linear"))

@@ -30,18 +30,26 @@ class ExplorationConfig(Config):
     satisfaction model has in its STM: the robot goes where its satisfaction model has
     no data yet (the other side of the ball, early on), so that model learns its shape
     from a few samples instead of extrapolating one side's slope. Novelty steers only the
-    first ``explore_iterations`` decisions; exploring after them is random."""
+    first ``explore_iterations`` decisions; exploring after them is random.
+
+    ``hold`` > 1 makes exploration temporally extended (as in Dabney et al.'s
+    epsilon-z-greedy): an exploring action is kept for ``hold`` decisions while the models
+    can decide. Single random turns are a random walk, and a robot whose turn per
+    iteration is small against its camera's view keeps the target on the side it started
+    on; held turns sweep it across the view."""
 
     explore_iterations: int = 30
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     mode: str = "random"
+    hold: int = 1
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(EXPLORATION_MODES))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("epsilon_start", self.epsilon_start, 0.0, 1.0)
         check_range("epsilon_end", self.epsilon_end, 0.0, 1.0)
+        check_range("hold", self.hold, 1, 1000)
 
 
 NO_EXPLORATION = ExplorationConfig(explore_iterations=0, epsilon_start=0.0, epsilon_end=0.0)
@@ -93,6 +101,7 @@ class ActionSelection:
         self.decisions = 0
         self.last: Decision | None = None
         self.scan_direction = 0.0    # sign of the last decided turn; the side a search turns to
+        self.held: tuple[float, int] | None = None   # an exploring action and the decisions it has left
 
     def epsilon(self) -> float:
         c = self.exploration
@@ -105,7 +114,7 @@ class ActionSelection:
         """The action for perception ``p``: the best imagined candidate, an exploring one,
         or (see :class:`UndecidedConfig`) what to do when the models cannot tell."""
         imagined = self.imagination.imagine(p, self.actions, self.other_actions)
-        explore = self.rng.random() < self.epsilon()
+        explore = self.held is not None or self.rng.random() < self.epsilon()
         self.decisions += 1
         scan = self.undecided.mode == "scan"
         if imagined is None and not (scan and self.imagination.ready()):
@@ -113,15 +122,25 @@ class ActionSelection:
         elif imagined is None or (scan and self._tied(imagined)):
             decision = Decision(self._scan(), "search", imagined)
         elif explore:
-            decision = Decision(self._exploring(imagined), "explore", imagined)
+            decision = Decision(self._held_or_exploring(imagined), "explore", imagined)
             if self.undecided.turn_back and decision.value != 0.0:
                 self.scan_direction = -float(np.sign(decision.value))
         else:
             decision = Decision(float(self.actions[imagined.best]), "imagined", imagined)
             if decision.value != 0.0:
                 self.scan_direction = float(np.sign(decision.value))
+        if decision.why != "explore":
+            self.held = None     # a lost or undecided target ends a held exploring action
         self.last = decision
         return decision
+
+    def _held_or_exploring(self, imagined: Imagined) -> float:
+        if self.held is not None:
+            value, left = self.held
+        else:
+            value, left = self._exploring(imagined), self.exploration.hold
+        self.held = (value, left - 1) if left > 1 else None
+        return value
 
     def _tied(self, imagined: Imagined) -> bool:
         sat = imagined.satisfaction

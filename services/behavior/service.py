@@ -59,6 +59,7 @@ class BehaviorConfig(Config):
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
+    explore_hold: int = 1                         # decisions an exploring action is kept for
     undecided: UndecidedConfig = UndecidedConfig()  # [behavior.undecided]: when the models cannot tell
     controller: ControllerConfig = ControllerConfig()
     # evolved: perceptions between two contexts sent to the controller islands (each
@@ -73,13 +74,14 @@ class BehaviorConfig(Config):
         check_range("model_window", self.model_window, 0, 100_000)
         check_choice("exploration_mode", self.exploration_mode, list(EXPLORATION_MODES))
         check_range("explore_iterations", self.explore_iterations, 0)
+        check_range("explore_hold", self.explore_hold, 1, 1000)
         check_range("stall_report_s", self.stall_report_s, 0.01)
         check_range("evolve_every", self.evolve_every, 1, 100_000)
 
     @property
     def exploration(self) -> ExplorationConfig:
         return ExplorationConfig(explore_iterations=self.explore_iterations, epsilon_start=self.epsilon_start,
-                                 epsilon_end=self.epsilon_end, mode=self.exploration_mode)
+                                 epsilon_end=self.epsilon_end, mode=self.exploration_mode, hold=self.explore_hold)
 
 
 class Behavior:
