@@ -214,6 +214,10 @@ def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_ret
         rt = run.runtimes["evolver-behavior"]
         key = keys.behavior_context(run.deployment.robot, "b_angular_speed")
         recalled = rt.counter("ltm_seeded.motivation")
+        # What goes into the population at each recall (the generations that follow may
+        # replace it there by a better trial of its own).
+        seeded, seed = [], evolver.island.seed
+        evolver.island.seed = lambda genomes: (seeded.extend(genomes), seed(genomes))[1]
         for motivation, more in (("energy", 0), ("play", min(len(stored), 3))):   # nothing stored under energy
             b._send_context()
             assert b.context.motivation == motivation
@@ -221,8 +225,7 @@ def test_a_behaviour_that_served_a_motivation_is_stored_and_recalled_when_it_ret
             assert evolver.context == motivation
             assert rt.counter("ltm_seeded.motivation") == recalled + more
             b._take_satisfactions(10_001)
-        population = evolver.island.state.population
-        assert any(np.array_equal(row, stored[0].genome.vector()) for row in population)
+        assert any(np.array_equal(g.vector(), stored[0].genome.vector()) for g in seeded)
         # A context of another behaviour on this island's key is rejected, not evolved on.
         wrong = msgspec.structs.replace(b.context, behavior="b_other", round=b.context.round + 1)
         run.runtimes["observer"].publisher(key).put(wrong)
@@ -240,13 +243,15 @@ def test_a_shipped_controller_that_loses_what_the_robot_obtained_is_withdrawn():
     from mdb.messages import Satisfaction
 
     def edit(name, conf):
+        # Single exploring actions: on this seed the robot then obtained something before
+        # the first controller shipped, so there is a bar to fall below (asserted).
         conf = _evolved(name, conf)
-        return replace_config(conf, controller__probation=3) if name == "behavior" else conf
+        return replace_config(conf, controller__probation=3, explore_hold=1) if name == "behavior" else conf
 
     with InProcessRun("deploy/evolved.toml", seed=3, edit=edit) as run:
         run.run(16)
         b = run.behavior
-        assert b.shipped is not None and b.probation.baseline is not None and run.link.executor.driven
+        assert b.shipped is not None and b.probation.baseline > 0 and run.link.executor.driven
         version = b.version
         say = run.runtimes["observer"].publisher(keys.satisfaction(run.deployment.robot))
         for seq in range(10_000, 10_003):     # the robot lost its ball
