@@ -32,7 +32,8 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
 
         def competence(models) -> float:
             return ref.competence(episodes, frozen_controller(models, b.division, b.selection.actions,
-                                                              b.selection.other_actions, b.conf.actuator, seed))
+                                                              b.selection.other_actions, b.conf.actuator, seed,
+                                                              b.selection.imagination.motivation))
         try:
             good: tuple[int, dict] | None = None
             for k in range(1, iterations + 1):

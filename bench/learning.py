@@ -96,7 +96,8 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, 
                         driver[k] = "controller"
                     else:
                         control = frozen_controller(models, b.division, b.selection.actions,
-                                                    b.selection.other_actions, b.conf.actuator, seed)
+                                                    b.selection.other_actions, b.conf.actuator, seed,
+                                                    b.selection.imagination.motivation)
                         driver[k] = "imagination"
                     fresh = FreshData(b.division)
                     curve[k] = ref.competence(episodes, control, fresh)

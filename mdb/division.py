@@ -56,6 +56,12 @@ class DivisionConfig(Config):
     targets: list[str] = []                # [] = every target of the robot; else only these
     internal: bool = True                  # internal models for internal sensors
     satisfaction_inputs: list[str] = []    # [] = every world-model output
+    # Per motivation, the satisfaction inputs its satisfaction model reads: the others are
+    # held at 0 (mid-range) in the samples taken under it and in what the behaviour
+    # imagines with its model, so that a handful of samples is fitted on the target that
+    # satisfies the motivation, not on whatever else varied with them (the ball's inputs
+    # under energy). A motivation not listed reads every input.
+    satisfaction_inputs_by_motivation: dict[str, list[str]] = {}
     # True: a satisfaction sample needs its inputs' targets in view. False: every sample
     # counts (give the model the <target>_visible flags as inputs, then it can tell).
     satisfaction_gating: bool = True
@@ -103,6 +109,15 @@ class Division:
     ranges: dict[str, tuple[float, float]]
     actions: tuple[str, ...]
     max_change: dict[str, float] = field(default_factory=dict)
+    # Per motivation, 1 for each satisfaction input its model reads and 0 for those held
+    # at 0 (DivisionConfig.satisfaction_inputs_by_motivation); a motivation not here reads all.
+    satisfaction_masks: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def mask_satisfaction(self, x: np.ndarray, motivation: str) -> np.ndarray:
+        """``x`` (satisfaction-model inputs, normalized: one row or a matrix) as the model
+        of ``motivation`` reads it: the inputs it does not read set to 0."""
+        mask = self.satisfaction_masks.get(motivation)
+        return x if mask is None else (x * mask).astype(x.dtype, copy=False)
 
     def behaviors(self) -> dict[str, tuple[int, int]]:
         """Each actuator's behaviour id in the LTM -> (inputs, outputs) of its controller:
@@ -177,7 +192,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             if m.kind == "satisfaction":  # inputs are predictions of t+1
                 vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
             add(ModelSpec(m.id, m.kind, tuple(m.inputs), outputs, vis_t, vis_t1))
-        return Division(models, ranges, actions, dict(conf.max_change))
+        return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
     world_outputs: list[str] = []
@@ -203,4 +218,22 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     for name in conf.max_change:
         if name not in known:
             raise ValueError(f"max_change: unknown sensor {name!r}")
-    return Division(models, ranges, actions, dict(conf.max_change))
+    return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
+
+
+def _satisfaction_masks(models: dict[str, ModelSpec], conf: DivisionConfig) -> dict[str, np.ndarray]:
+    if not conf.satisfaction_inputs_by_motivation:
+        return {}
+    sat = next((s for s in models.values() if s.kind == "satisfaction"), None)
+    if sat is None:
+        raise ValueError("satisfaction_inputs_by_motivation: the division has no satisfaction model")
+    masks = {}
+    for motivation, names in conf.satisfaction_inputs_by_motivation.items():
+        where = f"satisfaction_inputs_by_motivation[{motivation!r}]"
+        unknown = [n for n in names if n not in sat.inputs]
+        if unknown:
+            raise ValueError(f"{where}: {unknown} are not inputs of the satisfaction model {list(sat.inputs)}")
+        if not names:
+            raise ValueError(f"{where}: give at least one input (leave the motivation out to read them all)")
+        masks[motivation] = np.array([1.0 if n in names else 0.0 for n in sat.inputs], np.float32)
+    return masks

@@ -218,3 +218,48 @@ def test_without_a_satisfaction_model_the_young_robot_explores_at_random_whateve
 def test_bad_undecided_settings_are_rejected_by_name(field, value, match):
     with pytest.raises(ValueError, match=match):
         UndecidedConfig(**{field: value})
+
+
+BOTH = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], internal=False, satisfaction_inputs_by_motivation={
+    "play": ["ball_distance", "ball_angle"], "energy": ["dock_distance", "dock_angle"]}))
+
+
+def test_the_satisfaction_model_of_a_motivation_reads_only_its_inputs():
+    """satisfaction = -|ball bearing| - |dock bearing|, the ball 0.2 rad to the left and the
+    dock 0.2 rad to the right: read whole, every turn ties; the model of play reads the
+    ball's inputs only and turns to the ball, that of energy turns to the dock."""
+    m = CurrentModels({k: s.n_inputs for k, s in BOTH.models.items()})
+    for t in ("ball", "dock"):
+        m.offer(f"w_{t}_distance", linear([1.0, 0.0, 0.0], 0.0))
+        m.offer(f"w_{t}_angle", linear([0.0, 1.0, -K], 0.0))
+    w1 = np.zeros((4, 4))
+    w1[1, :2], w1[3, 2:] = [1, -1], [1, -1]   # inputs (ball d, ball a, dock d, dock a) -> +-a per target
+    m.offer("s_satisfaction", Genome.from_vector([4, 4, 1], np.concatenate([w1.ravel(), np.zeros(4), -np.ones(4), [0.0]]),
+                                                 activation="relu"))
+    p = Perception(seq=1, stamp=0.0, visible={"ball": True, "dock": True},
+                   sensors={"ball_distance": 1.0, "ball_angle": 0.2, "dock_distance": 1.0, "dock_angle": -0.2})
+    imagination = Imagination(BOTH, m, "angular_speed")
+    chosen = {}
+    for motivation in ("", "play", "energy"):
+        m.slots["s_satisfaction"].motivation = motivation   # as a snapshot of that motivation sets it
+        im = imagination.imagine(p, ACTIONS, {})
+        chosen[motivation] = (ACTIONS[im.best], float(np.ptp(im.satisfaction)))
+    assert chosen[""][1] == pytest.approx(0.0, abs=1e-6)
+    assert chosen["play"][0] == pytest.approx(0.25) and chosen["energy"][0] == pytest.approx(-0.25)
+
+
+@pytest.mark.parametrize("by_motivation, match", [
+    ({"energy": ["battery"]}, r"satisfaction_inputs_by_motivation\['energy'\]: \['battery'\] are not inputs"),
+    ({"play": []}, r"satisfaction_inputs_by_motivation\['play'\]: give at least one input"),
+])
+def test_bad_satisfaction_inputs_by_motivation_are_named(by_motivation, match):
+    with pytest.raises(ValueError, match=match):
+        divide(ROBOT, DivisionConfig(satisfaction_inputs_by_motivation=by_motivation))
+
+
+def test_controllers_cannot_be_evolved_on_a_masked_satisfaction_model():
+    from services.behavior.service import BehaviorConfig
+
+    with pytest.raises(ValueError, match="not available with selection = \"evolved\""):
+        BehaviorConfig(selection="evolved", division=DivisionConfig(
+            satisfaction_inputs_by_motivation={"play": ["ball_distance", "ball_angle"]}))

@@ -375,3 +375,27 @@ def test_the_ltm_keeps_behaviours_by_motivation_and_best_obtained_satisfaction(t
         m.on_model_best(ModelBest(model="b_angular_speed", worker="w", genome=controller(0), fitness=0.0,
                                   generation=1, stm_version=1))
     assert m.ltm.count("b_angular_speed") == 4
+
+
+def test_a_satisfaction_sample_holds_only_what_its_motivation_reads(tmp_path):
+    """With [division] satisfaction_inputs_by_motivation, a sample taken under energy keeps
+    the dock's inputs and holds the ball's at 0; under play it keeps the ball's."""
+    m = Memory(MemoryConfig(division=DivisionConfig(
+        action_inputs=["angular_speed"], internal=False,
+        satisfaction_inputs_by_motivation={"energy": ["dock_distance", "dock_angle"]})), ROBOT, Ltm(tmp_path / "m.sqlite"))
+
+    def perception(seq):
+        return Perception(seq=seq, stamp=seq * 0.8, visible={"ball": True, "dock": True},
+                          sensors={"ball_distance": 1.2, "ball_angle": 0.2, "dock_distance": 2.4, "dock_angle": -0.3,
+                                   "battery": 0.9, "head_angle": 0.0, "bump": 0.0})
+
+    for seq, motivation in enumerate(["play", "play", "energy", "energy"]):
+        m.add_perception(perception(seq))
+        m.add_satisfaction(Satisfaction(seq=seq, value=0.5, motivation=motivation))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    whole = [2 * 1.2 / 6 - 1, 0.2 / np.pi, 2 * 2.4 / 6 - 1, -0.3 / np.pi]
+    snap = m.snapshot("s_satisfaction")
+    assert snap.motivation == "energy"
+    rows = snap.inputs.array()
+    np.testing.assert_allclose(rows[0], whole, rtol=1e-6)                   # taken under play
+    np.testing.assert_allclose(rows[-1], [0.0, 0.0, *whole[2:]], rtol=1e-6)  # under energy

@@ -101,12 +101,14 @@ def random_controller(seed: int) -> Controller:
 
 def frozen_controller(models: dict[str, object], division: Division, actions: np.ndarray,
                       other_actions: dict[str, float], actuator: str = "angular_speed",
-                      seed: int = 0) -> Controller:
-    """The behaviour's own decision code on frozen models, exploration off."""
+                      seed: int = 0, motivation: str = "") -> Controller:
+    """The behaviour's own decision code on frozen models, exploration off; ``motivation``:
+    the one the satisfaction model was learned under (it says which inputs it reads)."""
     frozen = CurrentModels.of(division)
     for model, genome in models.items():
         if genome is not None:
             frozen.slots[model].current = genome
+        frozen.slots[model].motivation = motivation
     selection = ActionSelection(Imagination(division, frozen, actuator), actions, other_actions,
                                 NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value

@@ -82,8 +82,15 @@ class Imagination:
 
     def _satisfaction_inputs(self, predicted: dict[str, np.ndarray]) -> np.ndarray:
         names = self.satisfaction.inputs
-        return np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in names],
-                        axis=1).astype(np.float32)
+        x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in names],
+                     axis=1).astype(np.float32)
+        # As the model's samples were stored: under the motivation of its newest snapshot.
+        return self.division.mask_satisfaction(x, self.motivation)
+
+    @property
+    def motivation(self) -> str:
+        """The motivation the satisfaction model's newest STM snapshot was taken under."""
+        return self.models.slots[self.satisfaction.id].motivation if self.satisfaction else ""
 
     def novelty(self, imagined: Imagined) -> np.ndarray | None:
         """Per candidate: the distance (normalized units) from its imagined satisfaction-model

@@ -77,6 +77,10 @@ class BehaviorConfig(Config):
         check_range("explore_hold", self.explore_hold, 1, 1000)
         check_range("stall_report_s", self.stall_report_s, 0.01)
         check_range("evolve_every", self.evolve_every, 1, 100_000)
+        if self.selection == "evolved" and self.division.satisfaction_inputs_by_motivation:
+            # Controller islands imagine with the satisfaction model on every input.
+            raise ValueError("division.satisfaction_inputs_by_motivation: not available with selection = "
+                             "\"evolved\" (controllers are evolved on every satisfaction input)")
 
     @property
     def exploration(self) -> ExplorationConfig:

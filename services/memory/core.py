@@ -184,6 +184,8 @@ class Memory:
             if sample is None:
                 continue
             x, y = sample
+            if spec.kind == "satisfaction":
+                x = self.division.mask_satisfaction(x, self.motivation)
             if self.stms[model_id].add(x, y, pair.seq, relevance=self.relevance(pair), context=self.motivation):
                 self.changed.add(model_id)
                 self.dirty = True
