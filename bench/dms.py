@@ -12,6 +12,12 @@ battery; the greedy Q policy in each visited state against the oracle's choice
 
     python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE]
                         [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]
+                        [--baselines PATH]
+
+``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
+deployment, iterations and seeds, and runs the learned DMS only: for variants of the
+Q-learning (``--set dms.q.FIELD=...``), which the two baselines do not use; any other
+setting must be the same as in PATH.
 """
 
 from __future__ import annotations
@@ -65,16 +71,19 @@ def main(argv: list[str] | None = None) -> int:
                     help="override a setting of every process whose name starts with PROCESS (TOML value)")
     ap.add_argument("--jobs", type=int, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
+    ap.add_argument("--baselines", metavar="PATH", action="append",
+                    help="reuse the random and oracle runs of this result (for --set dms.q.* variants; repeatable)")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-5"))
     iterations = ns.iterations or (150 if ns.quick else 1000)
     jobs = ns.jobs or max(1, len(__import__("os").sched_getaffinity(0)))
     config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
     t0 = time.perf_counter()
-    work = [(seed, policy) for seed in seeds for policy in POLICIES]
+    reused = load_baselines(ns.baselines, ns.config, iterations, seeds, ns.settings) if ns.baselines else {}
+    work = [(seed, policy) for seed in seeds for policy in POLICIES if (seed, policy) not in reused]
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
         futures = {w: pool.submit(run_policy, ns.config, w[0], w[1], iterations, ns.settings) for w in work}
-        runs = {w: f.result() for w, f in futures.items()}
+        runs = {**reused, **{w: f.result() for w, f in futures.items()}}
     per_seed = []
     for seed in seeds:
         by = {p: runs[(seed, p)] for p in POLICIES}
@@ -91,12 +100,50 @@ def main(argv: list[str] | None = None) -> int:
                          "greedy_policy": by["q"]["greedy_policy"],
                          "skill_rewards": {p: by[p]["skill_rewards"] for p in POLICIES},
                          "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
-    result = {"config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations, **summarize(per_seed),
+    result = {"config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations,
+              "baselines_from": ns.baselines or [], **summarize(per_seed),
               "wall_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed}
     report(result)
     if ns.json:
         write_json(ns.json, result)
     return 0
+
+
+def _not_q(settings: list[str] | None) -> list[str]:
+    return sorted(x for x in settings or [] if not x.strip().startswith("dms.q."))
+
+
+def load_baselines(paths: list[str], config: str, iterations: int, seeds: list[int],
+                   settings: list[str] | None) -> dict[tuple[int, str], dict]:
+    """The random and oracle runs of the results at ``paths`` as run_policy summaries, once
+    each is checked to be the same experiment but for the Q-learning's settings."""
+    import json
+
+    by_seed = {}
+    for path in paths:
+        try:
+            old = json.loads(open(path).read())
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"--baselines {path}: {exc}") from None
+        mismatch = [f"{what} {theirs!r} (here {ours!r})" for what, theirs, ours in [
+            ("config", old.get("config"), config), ("iterations", old.get("iterations"), iterations),
+            ("settings other than dms.q.*", _not_q(old.get("settings")), _not_q(settings))] if theirs != ours]
+        if mismatch:
+            raise SystemExit(f"--baselines {path}: not the same experiment: " + "; ".join(mismatch))
+        by_seed.update({r["seed"]: r for r in old.get("per_seed", [])})
+    missing = [s for s in seeds if s not in by_seed]
+    if missing:
+        raise SystemExit(f"--baselines: no runs of seeds {missing} in {paths}")
+    out = {}
+    for seed in seeds:
+        r = by_seed[seed]
+        for p in ("random", "oracle"):
+            out[(seed, p)] = {"wellbeing": {"second_half": r["wellbeing_second_half"][p]},
+                              "flat_battery_iterations": r["flat_battery_iterations"][p],
+                              "skill_switches_per_100": r["skill_switches_per_100"][p],
+                              "catches": r["catches"][p], "battery_end": r["battery_end"][p],
+                              "skill_rewards": r["skill_rewards"][p], "wall_s": 0.0}
+    return out
 
 
 # The oracle policy must beat random choice by this much for a seed's normalized wellbeing
