@@ -274,6 +274,11 @@ def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modell
     from mdb.lab.inprocess import replace_config
 
     def evolved(name, conf):
+        # Controllers are evolved on every satisfaction input (the behaviour refuses evolved
+        # selection with satisfaction_inputs_by_motivation): the memory and the behaviour
+        # read every input here.
+        if name in ("behavior", "memory"):
+            conf = replace_config(conf, division__satisfaction_inputs_by_motivation={})
         return replace_config(conf, selection="evolved") if name == "behavior" else conf
 
     with InProcessRun("deploy/full.toml", seed=0, edit=evolved) as run:
