@@ -139,6 +139,18 @@ class Division:
         return out if isinstance(out, np.ndarray) else float(out)
 
 
+def check_division(robot_config: str, conf: DivisionConfig) -> None:
+    """Raise ``ValueError`` (naming the [division] key) if ``conf`` cannot divide the robot
+    of the file ``robot_config``: what a service checks before it opens the bus."""
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+
+    try:
+        divide(load_robot(resolve_path(robot_config)), conf)
+    except ValueError as exc:
+        raise ValueError(f"[division] {exc}") from None
+
+
 def behavior_id(actuator: str) -> str:
     """The LTM's name for the evolved behaviours that drive ``actuator`` (models are
     ``w_``, ``i_`` and ``s_``)."""

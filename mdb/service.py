@@ -52,6 +52,9 @@ class ServiceSpec:
     ports: tuple[Port, ...] = ()
     # Top-level tables of an experiment file this service shares with others ([division]).
     shared: tuple[str, ...] = ()
+    # Validation that needs more than the configuration's own fields (the robot file it
+    # names, the model division): run before the bus opens; a ValueError names the file.
+    check: Callable[[Any], None] | None = None
 
 
 def load_spec(name: str) -> ServiceSpec:
@@ -116,6 +119,11 @@ def parse(spec: ServiceSpec, argv: list[str] | None = None, prog: str | None = N
         ns.config = cfg.resolve_path(ns.config)
     conf = cfg.from_args(ns, spec.config, ns.config, _section(ns.config, spec.name) if ns.config else None,
                          spec.shared)
+    if spec.check is not None:
+        try:
+            spec.check(conf)
+        except ValueError as exc:
+            raise cfg.ConfigError(f"{ns.config or 'the command line'}: {exc}") from None
     return Invocation(conf=conf, bus=BusOptions.from_env(env=env).with_args(ns),
                       run=RunContext.from_env(env).with_args(ns),
                       instance=ns.instance or env.get("MDB_INSTANCE"), log_level=ns.log_level,

@@ -148,6 +148,23 @@ def test_the_division_is_one_table_shared_by_the_memory_and_the_behaviour(tmp_pa
         svc.parse(svc.load_spec("memory"), ["--config", str(twice)], env={})
 
 
+@pytest.mark.parametrize("division, match", [
+    ('targets = ["cat"]', r"\[division\] targets: 'cat' is not a target"),
+    ('[division.satisfaction_inputs_by_motivation]\nenergy = ["sonar"]',
+     r"\[division\] satisfaction_inputs_by_motivation\['energy'\]: \['sonar'\] are not inputs"),
+])
+def test_a_division_the_robot_cannot_have_is_refused_before_the_bus_opens(tmp_path, division, match):
+    """The memory and the behaviour divide the robot file's sensors before they connect: a
+    bad [division] is a configuration error naming the file and the key, not a traceback."""
+    from mdb import service as svc
+
+    path = tmp_path / "exp.toml"
+    path.write_text(f'[division]\n{division}\n[memory]\n[behavior]\n')
+    for name in ("memory", "behavior"):
+        with pytest.raises(cfg.ConfigError, match=f"exp.toml: {match}"):
+            svc.parse(svc.load_spec(name), ["--config", str(path)], env={})
+
+
 def test_the_memorys_stm_strategy_and_huber_delta_are_checked(tmp_path):
     from services.memory.core import MemoryConfig
 

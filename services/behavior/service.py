@@ -25,7 +25,7 @@ import rerun as rr
 from mdb import keys
 from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.digest import Digest
-from mdb.division import DivisionConfig, divide
+from mdb.division import DivisionConfig, check_division, divide
 from mdb.genome import forward
 from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Perception,
                           Satisfaction, StmIngested, StmSnapshot, StmVersion)
@@ -546,4 +546,5 @@ PORTS = (
 )
 
 SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="current models, action selection by imagination, behaviour evolution",
-                   config=BehaviorConfig, setup=setup, shared=("division",), nice=0)
+                   config=BehaviorConfig, setup=setup, shared=("division",),
+                   check=lambda conf: check_division(conf.robot_config, conf.division), nice=0)

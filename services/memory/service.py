@@ -7,7 +7,7 @@ import math
 
 from mdb import keys
 from mdb.config import resolve_path
-from mdb.division import is_behavior_id
+from mdb.division import check_division, is_behavior_id
 from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion, encode
 from mdb.robot_config import load_robot
 from mdb.runtime import QueryError, Runtime, run_path
@@ -189,4 +189,5 @@ PORTS = (
 )
 
 SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite", ports=PORTS,
-                   config=MemoryConfig, setup=setup, shared=("division",), nice=5)
+                   config=MemoryConfig, setup=setup, shared=("division",),
+                   check=lambda conf: check_division(conf.robot_config, conf.division), nice=5)
