@@ -399,3 +399,29 @@ def test_a_satisfaction_sample_holds_only_what_its_motivation_reads(tmp_path):
     rows = snap.inputs.array()
     np.testing.assert_allclose(rows[0], whole, rtol=1e-6)                   # taken under play
     np.testing.assert_allclose(rows[-1], [0.0, 0.0, *whole[2:]], rtol=1e-6)  # under energy
+
+
+def test_a_mirrored_satisfaction_input_stores_each_sample_with_its_mirror_image(tmp_path):
+    """[division] satisfaction_mirror = ["ball_angle"]: a sample with the ball to the left is
+    also stored with it to the right (same satisfaction); one dead ahead is stored once."""
+    m = Memory(MemoryConfig(division=DivisionConfig(
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]},
+        satisfaction_mirror=["ball_angle"])), ROBOT, Ltm(tmp_path / "mirror.sqlite"))
+    for seq, angle in enumerate([0.3, 0.3, 0.0]):
+        m.add_perception(_perception(seq, d=1.2, a=angle))
+        m.add_satisfaction(Satisfaction(seq=seq, value=0.5, motivation="play"))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    snap = m.snapshot("s_satisfaction")
+    d = 2 * 1.2 / 6 - 1
+    np.testing.assert_allclose(snap.inputs.array(), [[d, 0.3], [d, -0.3], [d, 0.0]], rtol=1e-6)
+    np.testing.assert_allclose(snap.targets.array()[:, 0], [0.0, 0.0, 0.0], atol=1e-6)
+    assert m.stms["w_ball_angle"].size == 2    # the world models' samples are not mirrored
+
+
+@pytest.mark.parametrize("conf, match", [
+    (dict(satisfaction_mirror=["battery"]), "satisfaction_mirror: 'battery' is not an input"),
+    (dict(satisfaction_mirror=["ball_distance"]), r"the range of 'ball_distance' is \[0.0, 6.0\]; a mirrored input"),
+])
+def test_bad_satisfaction_mirror_is_named(conf, match):
+    with pytest.raises(ValueError, match=match):
+        divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False, **conf))

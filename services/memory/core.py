@@ -184,14 +184,19 @@ class Memory:
             if sample is None:
                 continue
             x, y = sample
+            rows = [x]
             if spec.kind == "satisfaction":
                 x = self.division.mask_satisfaction(x, self.motivation)
-            if self.stms[model_id].add(x, y, pair.seq, relevance=self.relevance(pair), context=self.motivation):
-                self.changed.add(model_id)
-                self.dirty = True
-                self.counters[f"stored.{model_id}"] += 1
-                if self.stms[model_id].version >= self._reserved[model_id]:
-                    self._reserve(model_id, self.stms[model_id].version)
+                mirror = self.division.satisfaction_mirror
+                rows = [x] if mirror is None or np.array_equal(x * mirror, x) else [x, (x * mirror).astype(x.dtype)]
+            relevance = self.relevance(pair)
+            for row in rows:
+                if self.stms[model_id].add(row, y, pair.seq, relevance=relevance, context=self.motivation):
+                    self.changed.add(model_id)
+                    self.dirty = True
+                    self.counters[f"stored.{model_id}"] += 1
+                    if self.stms[model_id].version >= self._reserved[model_id]:
+                        self._reserve(model_id, self.stms[model_id].version)
 
     def relevance(self, pair: Pair) -> float:
         """The initial relevance of ``pair``'s samples (RelevanceConfig)."""
