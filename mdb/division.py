@@ -63,11 +63,6 @@ class DivisionConfig(Config):
     # satisfies the motivation, not on whatever else varied with them (the ball's inputs
     # under energy). A motivation not listed reads every input.
     satisfaction_inputs_by_motivation: dict[str, list[str]] = {}
-    # Satisfaction inputs whose sign the satisfaction does not depend on (a bilaterally
-    # symmetric robot and task: the target's bearing): each satisfaction sample is also
-    # stored as its mirror image, these inputs negated, so that a few samples on one side
-    # of the target show the model the other side too. Their ranges must be symmetric.
-    satisfaction_mirror: list[str] = []
     # True: a satisfaction sample needs its inputs' targets in view. False: every sample
     # counts (give the model the <target>_visible flags as inputs, then it can tell).
     satisfaction_gating: bool = True
@@ -118,9 +113,23 @@ class Division:
     # Per motivation, 1 for each satisfaction input its model reads and 0 for those held
     # at 0 (DivisionConfig.satisfaction_inputs_by_motivation); a motivation not here reads all.
     satisfaction_masks: dict[str, np.ndarray] = field(default_factory=dict)
-    # -1 for each satisfaction input negated in a sample's mirror image, 1 for the others
-    # (DivisionConfig.satisfaction_mirror); None: no mirror images.
-    satisfaction_mirror: np.ndarray | None = None
+
+    def mirror_signs(self, names: list[str]) -> np.ndarray:
+        """Per satisfaction input, -1 if it is one of ``names`` (negated in a sample's mirror
+        image) and 1 otherwise; ``ValueError`` naming an input the satisfaction model does
+        not read or whose range is not symmetric about 0."""
+        sat = next((s for s in self.models.values() if s.kind == "satisfaction"), None)
+        if sat is None:
+            raise ValueError("satisfaction_mirror: the division has no satisfaction model")
+        for name in names:
+            if name not in sat.inputs:
+                raise ValueError(f"satisfaction_mirror: {name!r} is not an input of the satisfaction model "
+                                 f"{list(sat.inputs)}")
+            lo, hi = self.ranges[name]
+            if not math.isclose(lo, -hi, abs_tol=1e-9):
+                raise ValueError(f"satisfaction_mirror: the range of {name!r} is [{lo}, {hi}]; a mirrored input "
+                                 "needs one symmetric about 0 (set it in [division] ranges)")
+        return np.array([-1.0 if n in names else 1.0 for n in sat.inputs], np.float32)
 
     def mask_satisfaction(self, x: np.ndarray, motivation: str) -> np.ndarray:
         """``x`` (satisfaction-model inputs, normalized: one row or a matrix) as the model
@@ -213,8 +222,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             if m.kind == "satisfaction":  # inputs are predictions of t+1
                 vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
             add(ModelSpec(m.id, m.kind, tuple(m.inputs), outputs, vis_t, vis_t1))
-        return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf),
-                        _satisfaction_mirror(models, ranges, conf))
+        return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
     world_outputs: list[str] = []
@@ -240,26 +248,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     for name in conf.max_change:
         if name not in known:
             raise ValueError(f"max_change: unknown sensor {name!r}")
-    return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf),
-                    _satisfaction_mirror(models, ranges, conf))
-
-
-def _satisfaction_mirror(models: dict[str, ModelSpec], ranges: dict[str, tuple[float, float]],
-                         conf: DivisionConfig) -> np.ndarray | None:
-    if not conf.satisfaction_mirror:
-        return None
-    sat = next((s for s in models.values() if s.kind == "satisfaction"), None)
-    if sat is None:
-        raise ValueError("satisfaction_mirror: the division has no satisfaction model")
-    for name in conf.satisfaction_mirror:
-        if name not in sat.inputs:
-            raise ValueError(f"satisfaction_mirror: {name!r} is not an input of the satisfaction model "
-                             f"{list(sat.inputs)}")
-        lo, hi = ranges[name]
-        if not math.isclose(lo, -hi, abs_tol=1e-9):
-            raise ValueError(f"satisfaction_mirror: the range of {name!r} is [{lo}, {hi}]; a mirrored input "
-                             "needs one symmetric about 0 (set it in [division] ranges)")
-    return np.array([-1.0 if n in conf.satisfaction_mirror else 1.0 for n in sat.inputs], np.float32)
+    return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
 
 
 def _satisfaction_masks(models: dict[str, ModelSpec], conf: DivisionConfig) -> dict[str, np.ndarray]:

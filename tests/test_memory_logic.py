@@ -402,11 +402,11 @@ def test_a_satisfaction_sample_holds_only_what_its_motivation_reads(tmp_path):
 
 
 def test_a_mirrored_satisfaction_input_stores_each_sample_with_its_mirror_image(tmp_path):
-    """[division] satisfaction_mirror = ["ball_angle"]: a sample with the ball to the left is
+    """[memory] satisfaction_mirror = ["ball_angle"]: a sample with the ball to the left is
     also stored with it to the right (same satisfaction); one dead ahead is stored once."""
     m = Memory(MemoryConfig(division=DivisionConfig(
-        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]},
-        satisfaction_mirror=["ball_angle"])), ROBOT, Ltm(tmp_path / "mirror.sqlite"))
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]}),
+        satisfaction_mirror=["ball_angle"]), ROBOT, Ltm(tmp_path / "mirror.sqlite"))
     for seq, angle in enumerate([0.3, 0.3, 0.0]):
         m.add_perception(_perception(seq, d=1.2, a=angle))
         m.add_satisfaction(Satisfaction(seq=seq, value=0.5, motivation="play"))
@@ -422,6 +422,12 @@ def test_a_mirrored_satisfaction_input_stores_each_sample_with_its_mirror_image(
     (dict(satisfaction_mirror=["battery"]), "satisfaction_mirror: 'battery' is not an input"),
     (dict(satisfaction_mirror=["ball_distance"]), r"the range of 'ball_distance' is \[0.0, 6.0\]; a mirrored input"),
 ])
-def test_bad_satisfaction_mirror_is_named(conf, match):
+def test_bad_satisfaction_mirror_is_named(tmp_path, conf, match):
+    from services.memory.core import check_memory
+
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False),
+                          **conf)
     with pytest.raises(ValueError, match=match):
-        divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False, **conf))
+        check_memory(config)
+    with pytest.raises(ValueError, match=match):
+        Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))

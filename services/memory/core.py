@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 
 from mdb.config import Config, check_range
-from mdb.division import Division, DivisionConfig, ModelSpec, divide
+from mdb.division import Division, DivisionConfig, ModelSpec, check_division, divide
 from mdb.genome import Genome, forward, mse
 from mdb.messages import Action, LtmEntry, LtmReply, Matrix, ModelBest, Perception, Satisfaction, StmSnapshot
 from mdb.robot_config import RobotConfig
@@ -55,11 +55,27 @@ class MemoryConfig(Config):
     join_timeout_s: float = 5.0
     stm_flush_s: float = 0.5                # STM journal write-behind period
     max_snapshot_samples: int = 100_000
+    # Satisfaction inputs whose sign the satisfaction does not depend on (a bilaterally
+    # symmetric robot and task: the target's bearing): each satisfaction sample is also
+    # stored as its mirror image, these inputs negated, so that a few samples on one side
+    # of the target show the model the other side too. Their ranges must be symmetric.
+    satisfaction_mirror: list[str] = []
 
     def __post_init__(self) -> None:
         check_range("ltm_max_per_model", self.ltm_max_per_model, 1)
         check_range("join_timeout_s", self.join_timeout_s, 0.01)
         check_range("stm_flush_s", self.stm_flush_s, 0.01)
+
+
+def check_memory(conf: MemoryConfig) -> None:
+    """What the memory checks before it opens the bus: the division of its robot and the
+    satisfaction inputs it mirrors (``ValueError`` naming the key)."""
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+
+    check_division(conf.robot_config, conf.division)
+    if conf.satisfaction_mirror:
+        divide(load_robot(resolve_path(conf.robot_config)), conf.division).mirror_signs(conf.satisfaction_mirror)
 
 
 class MemoryInputError(ValueError):
@@ -119,6 +135,8 @@ class Memory:
 
     def __post_init__(self) -> None:
         self.division = divide(self.robot, self.config.division)
+        self.mirror = (self.division.mirror_signs(self.config.satisfaction_mirror)
+                       if self.config.satisfaction_mirror else None)
         self.stms = {m: Stm(self.config.stm_models.get(m, self.config.stm), spec.n_inputs, spec.n_outputs)
                      for m, spec in self.division.models.items()}
         unknown = sorted(set(self.config.stm_models) - set(self.stms))
@@ -187,7 +205,7 @@ class Memory:
             rows = [x]
             if spec.kind == "satisfaction":
                 x = self.division.mask_satisfaction(x, self.motivation)
-                mirror = self.division.satisfaction_mirror
+                mirror = self.mirror
                 rows = [x] if mirror is None or np.array_equal(x * mirror, x) else [x, (x * mirror).astype(x.dtype)]
             relevance = self.relevance(pair)
             for row in rows:

@@ -7,7 +7,7 @@ import math
 
 from mdb import keys
 from mdb.config import resolve_path
-from mdb.division import check_division, is_behavior_id
+from mdb.division import is_behavior_id
 from mdb.messages import Action, LtmEntry, ModelBest, Perception, Satisfaction, StmIngested, StmVersion, encode
 from mdb.robot_config import load_robot
 from mdb.runtime import QueryError, Runtime, run_path
@@ -15,7 +15,7 @@ from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from mdb.transport import Request
-from services.memory.core import Ingest, Memory, MemoryConfig, MemoryInputError
+from services.memory.core import Ingest, Memory, MemoryConfig, MemoryInputError, check_memory
 from services.memory.ltm import Ltm
 
 NAME = "memory"
@@ -190,4 +190,4 @@ PORTS = (
 
 SPEC = ServiceSpec(name=NAME, summary="action-perception pairs, one STM per model, LTM in SQLite", ports=PORTS,
                    config=MemoryConfig, setup=setup, shared=("division",),
-                   check=lambda conf: check_division(conf.robot_config, conf.division), nice=5)
+                   check=check_memory, nice=5)
