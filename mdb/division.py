@@ -118,7 +118,7 @@ class Division:
         """Per satisfaction input, -1 if it is one of ``names`` (negated in a sample's mirror
         image) and 1 otherwise; ``ValueError`` naming an input the satisfaction model does
         not read or whose range is not symmetric about 0."""
-        sat = next((s for s in self.models.values() if s.kind == "satisfaction"), None)
+        sat = _satisfaction_spec(self.models)
         if sat is None:
             raise ValueError("satisfaction_mirror: the division has no satisfaction model")
         for name in names:
@@ -141,7 +141,7 @@ class Division:
         """Each actuator's behaviour id in the LTM -> (inputs, outputs) of its controller:
         a controller reads what the satisfaction model reads (normalized) and drives one
         actuator."""
-        sat = next((s for s in self.models.values() if s.kind == "satisfaction"), None)
+        sat = _satisfaction_spec(self.models)
         if sat is None:
             return {}
         return {behavior_id(a): (len(sat.inputs), 1) for a in self.actions}
@@ -157,16 +157,20 @@ class Division:
         return out if isinstance(out, np.ndarray) else float(out)
 
 
-def check_division(robot_config: str, conf: DivisionConfig) -> None:
-    """Raise ``ValueError`` (naming the [division] key) if ``conf`` cannot divide the robot
-    of the file ``robot_config``: what a service checks before it opens the bus."""
+def check_division(robot_config: str, conf: DivisionConfig) -> Division:
+    """The division of the robot of the file ``robot_config``, or ``ValueError`` naming the
+    [division] key it cannot have: what a service checks before it opens the bus."""
     from mdb.config import resolve_path
     from mdb.robot_config import load_robot
 
     try:
-        divide(load_robot(resolve_path(robot_config)), conf)
+        return divide(load_robot(resolve_path(robot_config)), conf)
     except ValueError as exc:
         raise ValueError(f"[division] {exc}") from None
+
+
+def _satisfaction_spec(models: dict[str, ModelSpec]) -> ModelSpec | None:
+    return next((s for s in models.values() if s.kind == "satisfaction"), None)
 
 
 def behavior_id(actuator: str) -> str:
@@ -254,7 +258,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
 def _satisfaction_masks(models: dict[str, ModelSpec], conf: DivisionConfig) -> dict[str, np.ndarray]:
     if not conf.satisfaction_inputs_by_motivation:
         return {}
-    sat = next((s for s in models.values() if s.kind == "satisfaction"), None)
+    sat = _satisfaction_spec(models)
     if sat is None:
         raise ValueError("satisfaction_inputs_by_motivation: the division has no satisfaction model")
     masks = {}

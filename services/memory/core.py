@@ -70,12 +70,9 @@ class MemoryConfig(Config):
 def check_memory(conf: MemoryConfig) -> None:
     """What the memory checks before it opens the bus: the division of its robot and the
     satisfaction inputs it mirrors (``ValueError`` naming the key)."""
-    from mdb.config import resolve_path
-    from mdb.robot_config import load_robot
-
-    check_division(conf.robot_config, conf.division)
+    division = check_division(conf.robot_config, conf.division)
     if conf.satisfaction_mirror:
-        divide(load_robot(resolve_path(conf.robot_config)), conf.division).mirror_signs(conf.satisfaction_mirror)
+        division.mirror_signs(conf.satisfaction_mirror)
 
 
 class MemoryInputError(ValueError):
@@ -205,8 +202,8 @@ class Memory:
             rows = [x]
             if spec.kind == "satisfaction":
                 x = self.division.mask_satisfaction(x, self.motivation)
-                mirror = self.mirror
-                rows = [x] if mirror is None or np.array_equal(x * mirror, x) else [x, (x * mirror).astype(x.dtype)]
+                mirrored = None if self.mirror is None else (x * self.mirror).astype(x.dtype)
+                rows = [x] if mirrored is None or np.array_equal(mirrored, x) else [x, mirrored]
             relevance = self.relevance(pair)
             for row in rows:
                 if self.stms[model_id].add(row, y, pair.seq, relevance=relevance, context=self.motivation):
