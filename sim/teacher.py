@@ -48,15 +48,22 @@ class Teacher:
             return "lost"
         return None
 
-    def place(self, x: float, y: float, yaw: float, bound: float,
-              tries: int = 50) -> tuple[float, float] | None:
-        """A spot in front of the robot inside ``|x|, |y| <= bound``, or None."""
+    def place(self, x: float, y: float, yaw: float, bound: float, tries: int = 50,
+              spread_deg: float | None = None,
+              clear_of: tuple[float, float, float] | None = None) -> tuple[float, float] | None:
+        """A spot in front of the robot (within ``place_bearing_deg``, or ``spread_deg`` of
+        its heading) inside ``|x|, |y| <= bound`` and outside the circle ``clear_of``
+        (x, y, radius), or None."""
         cfg = self.config
+        spread = cfg.place_bearing_deg if spread_deg is None else spread_deg
         self.unseen, self.age = 0, 0
         for _ in range(tries):
             d = self.rng.uniform(cfg.place_min, cfg.place_max)
-            b = yaw + math.radians(self.rng.uniform(-cfg.place_bearing_deg, cfg.place_bearing_deg))
+            b = yaw + math.radians(self.rng.uniform(-spread, spread))
             bx, by = x + d * math.cos(b), y + d * math.sin(b)
-            if abs(bx) <= bound and abs(by) <= bound:
-                return float(bx), float(by)
+            if abs(bx) > bound or abs(by) > bound:
+                continue
+            if clear_of is not None and math.hypot(bx - clear_of[0], by - clear_of[1]) < clear_of[2]:
+                continue
+            return float(bx), float(by)
         return None

@@ -52,6 +52,11 @@ class WorldConfig(Config):
     # The robot charges within dock_radius + charge_margin of the dock's centre (its body's
     # centre: the dock is a solid cylinder it cannot drive onto).
     charge_margin: float = 0.25          # m
+    # Within this distance of the dock's centre the teacher never carries the robot back to
+    # the middle when it finds no spot in front of it (facing the wall the dock stands by):
+    # a person does not lift a robot off its charger. The ball goes to a spot around the
+    # robot instead. 0: the teacher carries it from anywhere.
+    teacher_spares_dock_within: float = 1.0   # m
     battery_start: float = 1.0
     motor_force: float = 10.0
     floor_friction: float = 0.3         # times the feet's 1.0: a smooth floor (more grip makes the feet stick and turn less)
@@ -62,6 +67,7 @@ class WorldConfig(Config):
         check_range("iteration_s", self.iteration_s, 1.0 / PHYSICS_HZ, 60.0)
         check_range("arena_size", self.arena_size, 1.0, 50.0)
         check_range("charge_margin", self.charge_margin, 0.0, 5.0)
+        check_range("teacher_spares_dock_within", self.teacher_spares_dock_within, 0.0, 50.0)
         check_range("camera_width", self.camera_width, 8, 1024)
         check_range("camera_height", self.camera_height, 8, 1024)
         check_range("camera_hfov_deg", self.camera_hfov_deg, 10.0, 170.0)
@@ -272,7 +278,14 @@ class World:
         c, cfg = self.client, self.config
         x, y = self.truth.robot_xy if self.truth.path else self._robot_pose()[:2]
         yaw = self._robot_pose()[2]
-        spot = self.teacher.place(x, y, yaw, cfg.arena_size / 2 - 0.3)
+        bound = cfg.arena_size / 2 - 0.3
+        spot = self.teacher.place(x, y, yaw, bound)
+        dx, dy = cfg.dock_xy
+        if spot is None and math.hypot(x - dx, y - dy) < cfg.teacher_spares_dock_within:
+            # Facing the wall by the dock: the ball goes anywhere around the robot, clear of
+            # the dock, and the robot stays where it charges (or is about to).
+            spot = self.teacher.place(x, y, yaw, bound, spread_deg=180.0,
+                                      clear_of=(dx, dy, cfg.dock_radius + cfg.ball_radius + 0.05))
         if spot is None:  # facing a wall: the teacher carries the robot back to the middle
             heading = float(self.teacher.rng.uniform(-math.pi, math.pi))
             pos, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)
@@ -280,7 +293,7 @@ class World:
                                               p.getQuaternionFromEuler((0, 0, heading)),
                                               physicsClientId=c)
             self._event("robot_moved", at=(0.0, 0.0, float(heading)))
-            spot = self.teacher.place(0.0, 0.0, heading, cfg.arena_size / 2 - 0.3)
+            spot = self.teacher.place(0.0, 0.0, heading, bound)
         bx, by = spot
         p.resetBasePositionAndOrientation(self.ball, (bx, by, cfg.ball_radius), (0, 0, 0, 1),
                                           physicsClientId=c)

@@ -183,3 +183,31 @@ def test_the_charging_zone_reaches_charge_margin_beyond_the_dock(margin, charges
 def test_a_negative_charge_margin_is_refused():
     with pytest.raises(ValueError, match="charge_margin"):
         WorldConfig(charge_margin=-0.1)
+
+
+@pytest.mark.parametrize("spares_within, carried", [(1.0, False), (0.0, True)])
+def test_the_teacher_does_not_carry_a_robot_off_its_dock(spares_within, carried):
+    """The dock stands by a wall: a robot charging there faces it, and a lost ball has no
+    spot in front of it. The teacher places it around the robot instead of carrying the
+    robot back to the middle (which had the recharge skill lose the dock at every arrival)."""
+    with World(WorldConfig(battery_start=0.5, teacher_spares_dock_within=spares_within)) as w:
+        w.reset(seed=0)
+        dx, dy = w.config.dock_xy
+        p.resetBasePositionAndOrientation(w.robot, (dx + 0.3, dy, 0.16), (0, 0, 1, 0), physicsClientId=w.client)
+        p.resetBasePositionAndOrientation(w.ball, (2.0, 2.0, 0.08), (0, 0, 0, 1), physicsClientId=w.client)
+        w._update_truth()
+        for _ in range(w.config.teacher.lost_after + 1):
+            w.step({"angular_speed": 0.0, "linear_speed": 0.0})
+        kinds = [e.kind for e in w.events]
+        assert "lost" in kinds
+        assert ("robot_moved" in kinds) is carried
+        assert w.truth.at_dock is not carried
+        if not carried:
+            placed = next(e for e in w.events if e.kind == "ball_placed")
+            assert math.hypot(placed.at[0] - dx, placed.at[1] - dy) > w.config.dock_radius + w.config.ball_radius
+            assert w.battery > 0.5
+
+
+def test_a_negative_dock_spare_distance_is_refused():
+    with pytest.raises(ValueError, match="teacher_spares_dock_within"):
+        WorldConfig(teacher_spares_dock_within=-1.0)
