@@ -148,3 +148,24 @@ def test_replay_keeps_the_newest_transitions_and_stops_when_exploiting():
     for r in (0.1, 0.2, 0.3, 0.4, 0.5):
         ql2.update("dock", 0, {"dock": 0}, {"dock": 0}, r)
     assert [t[4] for t in ql2.transitions] == [0.3, 0.4, 0.5]
+
+
+@pytest.mark.parametrize("over, rest_share", [("pairs", 2 / 3), ("skills", 1 / 2)])
+def test_a_skill_both_tables_hold_is_drawn_once_over_skills(over, rest_share):
+    """Rest is an action of the ball's table and of the dock's: drawn over pairs it has two
+    tickets against chase's one; drawn over skills, one, at its better table's value."""
+    ql = ObjectQLearning(QConfig(temperature=1.0, boltzmann_over=over), {"ball": 1, "dock": 1},
+                         {"ball": 2, "dock": 1})
+    skills = [[("ball", 0)], [("ball", 1), ("dock", 0)]]  # chase; rest (ball's, dock's)
+    ql.q["dock"][0, 0] = 0.9                               # the dock's rest is worth less
+    rng = np.random.default_rng(0)
+    picks = [ql.choose({"ball": 0, "dock": 0}, rng, skills=skills) for _ in range(3000)]
+    rests = sum(p != ("ball", 0) for p in picks) / len(picks)
+    assert rests == pytest.approx(rest_share, abs=0.05)
+    if over == "skills":
+        assert ("dock", 0) not in picks   # the skill is acted on its best pair
+
+
+def test_an_unknown_boltzmann_choice_is_refused():
+    with pytest.raises(ValueError, match="boltzmann_over"):
+        QConfig(boltzmann_over="targets")

@@ -354,7 +354,9 @@ class Dms:
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
         allowed = {t: [i for i, name in enumerate(self.actions[t]) if name not in blocked] for t in self.targets}
-        target, action = self.q.choose(state, self.rng, allowed)
+        by_skill = {name: [(t, a) for t in self.targets for a in allowed[t] if self.actions[t][a] == name]
+                    for name in dict.fromkeys(s.name for s in self.skills)}
+        target, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))
         name = self.actions[target][action]
         return next(s for s in self.skills if s.name == name and s.target == target)
 

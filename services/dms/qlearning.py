@@ -9,7 +9,8 @@ and the robot reached ``s'`` with reward ``r``::
     Q_i(s_i, a) <- (1 - alpha) Q_i(s_i, a) + alpha (r + gamma V)
 
 ``s_j`` is the robot's state with respect to target j. Actions are chosen by Boltzmann
-exploration with a temperature over every (target, action) pair. The learning rate follows
+exploration with a temperature over the skills (each at its best target's value) or over
+every (target, action) pair. The learning rate follows
 seed 001: it stays at its highest for an exploration phase (``alpha_hold_updates``), then
 decays to its minimum, where the exploitation phase starts and (``exploit_at_min``) the Q
 values do not change anymore.
@@ -22,7 +23,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mdb.config import Config, check_range
+from mdb.config import Config, check_choice, check_range
+
+BOLTZMANN_OVER = ("pairs", "skills")
 
 
 class QConfig(Config):
@@ -35,6 +38,11 @@ class QConfig(Config):
     temperature: float = 0.2      # Boltzmann temperature
     temperature_min: float = 0.02
     temperature_decay: float = 0.999
+    # What Boltzmann exploration draws from: every skill once, valued at its best (target,
+    # action) pair, so that a skill every target's table holds (rest) is not drawn once per
+    # target; or ("pairs") every pair. Measured (README, "The DMS"): 12 seeds x 1,000
+    # iterations, the learned DMS's median wellbeing 0.846 over pairs, 0.874 over skills.
+    boltzmann_over: str = "skills"
     initial_q: float = 1.0
     # Experience replay (Lin 1992; Dyna-style): after each update, every stored transition is
     # applied again this many times with the current alpha, so that a value learned in one
@@ -52,6 +60,7 @@ class QConfig(Config):
         check_range("temperature", self.temperature, 1e-6)
         check_range("replay_sweeps", self.replay_sweeps, 0)
         check_range("replay_capacity", self.replay_capacity, 1)
+        check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
 
 
 @dataclass
@@ -119,20 +128,23 @@ class ObjectQLearning:
         return c.exploit_at_min and self.updates > c.alpha_hold_updates and self.alpha <= c.alpha_min
 
     def choose(self, state: dict[str, int], rng: np.random.Generator,
-               allowed: dict[str, list[int]] | None = None) -> tuple[str, int]:
-        """A (target, action) by Boltzmann exploration over every target's actions."""
-        pairs, values = [], []
-        for target, table in self.q.items():
-            actions = range(table.shape[1]) if allowed is None else allowed.get(target, [])
-            for a in actions:
-                pairs.append((target, a))
-                values.append(table[state[target], a])
-        if not pairs:
+               allowed: dict[str, list[int]] | None = None,
+               skills: list[list[tuple[str, int]]] | None = None) -> tuple[str, int]:
+        """A (target, action) by Boltzmann exploration over every target's actions, or
+        (``boltzmann_over = "skills"`` and ``skills``, each skill's (target, action) pairs)
+        over the skills, each drawn at its best pair's value and acted on that pair."""
+        if skills is not None and self.config.boltzmann_over == "skills":
+            groups = [g for g in skills if g]
+        else:
+            groups = [[(target, a)] for target, table in self.q.items()
+                      for a in (range(table.shape[1]) if allowed is None else allowed.get(target, []))]
+        if not groups:
             raise ValueError("choose: no action is allowed")
-        v = np.array(values) / self.temperature
+        best = [max(g, key=lambda ta: self.q[ta[0]][state[ta[0]], ta[1]]) for g in groups]
+        v = np.array([self.q[t][state[t], a] for t, a in best]) / self.temperature
         p = np.exp(v - v.max())
         p /= p.sum()
-        return pairs[int(rng.choice(len(pairs), p=p))]
+        return best[int(rng.choice(len(best), p=p))]
 
     def greedy(self, state: dict[str, int]) -> tuple[str, int]:
         best = max(((t, a, table[state[t], a]) for t, table in self.q.items() for a in range(table.shape[1])),
