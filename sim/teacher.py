@@ -52,8 +52,9 @@ class Teacher:
               spread_deg: float | None = None,
               clear_of: tuple[float, float, float] | None = None) -> tuple[float, float] | None:
         """A spot in front of the robot (within ``place_bearing_deg``, or ``spread_deg`` of
-        its heading) inside ``|x|, |y| <= bound`` and outside the circle ``clear_of``
-        (x, y, radius), or None."""
+        its heading) inside ``|x|, |y| <= bound``, or None. With ``clear_of`` (x, y, radius)
+        the robot's straight way to the spot keeps that far from the circle's centre, once
+        it leaves where it stands: a ball behind the dock pinned the robot against it."""
         cfg = self.config
         spread = cfg.place_bearing_deg if spread_deg is None else spread_deg
         self.unseen, self.age = 0, 0
@@ -63,7 +64,19 @@ class Teacher:
             bx, by = x + d * math.cos(b), y + d * math.sin(b)
             if abs(bx) > bound or abs(by) > bound:
                 continue
-            if clear_of is not None and math.hypot(bx - clear_of[0], by - clear_of[1]) < clear_of[2]:
+            if clear_of is not None and _blocked(x, y, bx, by, clear_of):
                 continue
             return float(bx), float(by)
         return None
+
+
+def _blocked(x: float, y: float, bx: float, by: float, circle: tuple[float, float, float]) -> bool:
+    """Whether the segment (x, y) -> (bx, by) comes within the circle's radius of its centre
+    beyond its start (a robot already near the obstacle may still walk away from it)."""
+    cx, cy, r = circle
+    dx, dy = bx - x, by - y
+    t = ((cx - x) * dx + (cy - y) * dy) / max(dx * dx + dy * dy, 1e-12)
+    if t <= 0.0:
+        return False
+    t = min(t, 1.0)
+    return math.hypot(x + t * dx - cx, y + t * dy - cy) < r

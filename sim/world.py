@@ -27,6 +27,9 @@ from sim.teacher import Teacher, TeacherConfig
 PHYSICS_HZ = 240
 BALL_RGBA = (1.0, 0.4, 0.7, 1.0)     # pink
 DOCK_RGBA = (0.15, 0.35, 0.95, 1.0)  # blue
+# m beyond the dock and the ball's radii the way to a ball placed by the dock keeps clear
+# of the dock's centre: about the robot's half width.
+DOCK_CLEARANCE = 0.15
 FLOOR_RGBA = (0.78, 0.74, 0.66, 1.0)
 WALL_RGBA = (0.82, 0.82, 0.82, 1.0)
 
@@ -279,13 +282,16 @@ class World:
         x, y = self.truth.robot_xy if self.truth.path else self._robot_pose()[:2]
         yaw = self._robot_pose()[2]
         bound = cfg.arena_size / 2 - 0.3
-        spot = self.teacher.place(x, y, yaw, bound)
         dx, dy = cfg.dock_xy
-        if spot is None and math.hypot(x - dx, y - dy) < cfg.teacher_spares_dock_within:
-            # Facing the wall by the dock: the ball goes anywhere around the robot, clear of
-            # the dock, and the robot stays where it charges (or is about to).
-            spot = self.teacher.place(x, y, yaw, bound, spread_deg=180.0,
-                                      clear_of=(dx, dy, cfg.dock_radius + cfg.ball_radius + 0.05))
+        by_dock = math.hypot(x - dx, y - dy) < cfg.teacher_spares_dock_within
+        # By the dock the way to the ball passes clear of it (a ball behind the dock pinned
+        # the robot against it until the teacher's next placement).
+        clear = (dx, dy, cfg.dock_radius + cfg.ball_radius + DOCK_CLEARANCE) if by_dock else None
+        spot = self.teacher.place(x, y, yaw, bound, clear_of=clear)
+        if spot is None and by_dock:
+            # Facing the wall by the dock: the ball goes anywhere around the robot, and the
+            # robot stays where it charges (or is about to).
+            spot = self.teacher.place(x, y, yaw, bound, spread_deg=180.0, clear_of=clear)
         if spot is None:  # facing a wall: the teacher carries the robot back to the middle
             heading = float(self.teacher.rng.uniform(-math.pi, math.pi))
             pos, orn = p.getBasePositionAndOrientation(self.robot, physicsClientId=c)

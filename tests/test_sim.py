@@ -211,3 +211,24 @@ def test_the_teacher_does_not_carry_a_robot_off_its_dock(spares_within, carried)
 def test_a_negative_dock_spare_distance_is_refused():
     with pytest.raises(ValueError, match="teacher_spares_dock_within"):
         WorldConfig(teacher_spares_dock_within=-1.0)
+
+
+def test_by_the_dock_the_teacher_never_places_the_ball_behind_it():
+    """A ball beyond the dock pinned the robot, which only walks forward, against the dock."""
+    with World(WorldConfig()) as w:
+        w.reset(seed=0)
+        dx, dy = w.config.dock_xy
+        clear = w.config.dock_radius + w.config.ball_radius
+        for side in np.linspace(-1.2, 1.2, 7):           # on the arena's side of the dock
+            for turn in (-0.5, 0.0, 0.5):                 # facing the dock, or past it
+                x, y = dx + 0.35 * math.cos(side), dy + 0.35 * math.sin(side)
+                heading = side + math.pi + turn
+                p.resetBasePositionAndOrientation(w.robot, (x, y, 0.16), p.getQuaternionFromEuler((0, 0, heading)),
+                                                  physicsClientId=w.client)
+                w._update_truth()
+                w._place_ball(reason="lost")
+                assert w.events[-2].kind != "robot_moved"
+                bx, by = w.events[-1].at
+                # The straight way from the robot to the ball passes clear of the dock.
+                for t in np.linspace(0.05, 1.0, 20):
+                    assert math.hypot(x + t * (bx - x) - dx, y + t * (by - y) - dy) > clear
