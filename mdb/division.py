@@ -131,6 +131,25 @@ class Division:
                                  "needs one symmetric about 0 (set it in [division] ranges)")
         return np.array([-1.0 if n in names else 1.0 for n in sat.inputs], np.float32)
 
+    def world_mirror_signs(self, names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per world or internal model that reads one of ``names`` (sensors and actions whose
+        sign flips in the mirror image of the robot's world: the target's bearing and the
+        turn), the signs of its inputs and of its outputs in a sample's mirror image;
+        ``ValueError`` naming a name no such model reads or predicts, or one whose range is
+        not symmetric about 0."""
+        dynamics = [s for s in self.models.values() if s.kind in ("world", "internal")]
+        known = {n for s in dynamics for n in (*s.inputs, *s.outputs)}
+        for name in names:
+            if name not in known:
+                raise ValueError(f"world_mirror: {name!r} is no input or output of a world or internal model "
+                                 f"(expected one of {sorted(known)})")
+            lo, hi = self.ranges[name]
+            if not math.isclose(lo, -hi, abs_tol=1e-9):
+                raise ValueError(f"world_mirror: the range of {name!r} is [{lo}, {hi}]; a mirrored value "
+                                 "needs one symmetric about 0 (set it in [division] ranges)")
+        sign = lambda ns: np.array([-1.0 if n in names else 1.0 for n in ns], np.float32)  # noqa: E731
+        return {s.id: (sign(s.inputs), sign(s.outputs)) for s in dynamics if any(n in names for n in s.inputs)}
+
     def mask_satisfaction(self, x: np.ndarray, motivation: str) -> np.ndarray:
         """``x`` (satisfaction-model inputs, normalized: one row or a matrix) as the model
         of ``motivation`` reads it: the inputs it does not read set to 0."""

@@ -431,3 +431,39 @@ def test_bad_satisfaction_mirror_is_named(tmp_path, conf, match):
         check_memory(config)
     with pytest.raises(ValueError, match=match):
         Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+
+
+def test_world_mirror_stores_each_world_sample_with_its_mirror_image(tmp_path):
+    """[memory] world_mirror = ["ball_angle", "angular_speed"]: a turn left with the ball to
+    the left is also stored as a turn right with it to the right; the bearing model's target
+    flips, the distance model's does not; a sample that is its own mirror is stored once."""
+    m = Memory(MemoryConfig(division=DivisionConfig(
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]}),
+        world_mirror=["ball_angle", "angular_speed"]), ROBOT, Ltm(tmp_path / "mirror.sqlite"))
+    for seq, (angle, turn) in enumerate([(0.3, 0.2), (0.1, 0.0), (0.0, 0.0), (0.0, 0.0)]):
+        m.add_perception(_perception(seq, d=1.2, a=angle))
+        m.add_satisfaction(Satisfaction(seq=seq, value=0.5, motivation="play"))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": turn, "linear_speed": 0.1}))
+    d, w = 2 * 1.2 / 6 - 1, 0.2 / 0.25
+    angle = m.snapshot("w_ball_angle")
+    np.testing.assert_allclose(angle.inputs.array(), [[d, 0.3, w], [d, -0.3, -w], [d, 0.1, 0.0], [d, -0.1, 0.0],
+                                                      [d, 0.0, 0.0]], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(angle.targets.array()[:, 0], [0.1, -0.1, 0.0, 0.0, 0.0], atol=1e-6)
+    distance = m.snapshot("w_ball_distance")
+    np.testing.assert_allclose(distance.targets.array()[:2, 0], [d, d], rtol=1e-6)
+    assert m.stms["s_satisfaction"].size == 3   # the satisfaction's samples are not mirrored
+
+
+@pytest.mark.parametrize("names, match", [
+    (["battery_level"], "world_mirror: 'battery_level' is no input or output of a world or internal model"),
+    (["ball_distance"], r"world_mirror: the range of 'ball_distance' is \[0.0, 6.0\]; a mirrored value"),
+])
+def test_bad_world_mirror_is_named(tmp_path, names, match):
+    from services.memory.core import check_memory
+
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False),
+                          world_mirror=names)
+    with pytest.raises(ValueError, match=match):
+        check_memory(config)
+    with pytest.raises(ValueError, match=match):
+        Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))

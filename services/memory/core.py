@@ -60,6 +60,11 @@ class MemoryConfig(Config):
     # stored as its mirror image, these inputs negated, so that a few samples on one side
     # of the target show the model the other side too. Their ranges must be symmetric.
     satisfaction_mirror: list[str] = []
+    # The same for the world and internal models: sensors and actions whose sign flips in
+    # the mirror image of the robot's world (the target's bearing and the turn, for a robot
+    # that turns alike both ways). Each sample of a model reading one of them is also stored
+    # mirrored, so that what a turn does on one side is known on the other.
+    world_mirror: list[str] = []
 
     def __post_init__(self) -> None:
         check_range("ltm_max_per_model", self.ltm_max_per_model, 1)
@@ -73,6 +78,8 @@ def check_memory(conf: MemoryConfig) -> None:
     division = check_division(conf.robot_config, conf.division)
     if conf.satisfaction_mirror:
         division.mirror_signs(conf.satisfaction_mirror)
+    if conf.world_mirror:
+        division.world_mirror_signs(conf.world_mirror)
 
 
 class MemoryInputError(ValueError):
@@ -134,6 +141,8 @@ class Memory:
         self.division = divide(self.robot, self.config.division)
         self.mirror = (self.division.mirror_signs(self.config.satisfaction_mirror)
                        if self.config.satisfaction_mirror else None)
+        self.world_mirror = (self.division.world_mirror_signs(self.config.world_mirror)
+                             if self.config.world_mirror else {})
         self.stms = {m: Stm(self.config.stm_models.get(m, self.config.stm), spec.n_inputs, spec.n_outputs)
                      for m, spec in self.division.models.items()}
         unknown = sorted(set(self.config.stm_models) - set(self.stms))
@@ -199,14 +208,19 @@ class Memory:
             if sample is None:
                 continue
             x, y = sample
-            rows = [x]
+            rows = [(x, y)]
             if spec.kind == "satisfaction":
                 x = self.division.mask_satisfaction(x, self.motivation)
                 mirrored = None if self.mirror is None else (x * self.mirror).astype(x.dtype)
-                rows = [x] if mirrored is None or np.array_equal(mirrored, x) else [x, mirrored]
+                rows = [(x, y)] if mirrored is None or np.array_equal(mirrored, x) else [(x, y), (mirrored, y)]
+            elif model_id in self.world_mirror:
+                signs_in, signs_out = self.world_mirror[model_id]
+                mirrored = ((x * signs_in).astype(x.dtype), (y * signs_out).astype(y.dtype))
+                if not (np.array_equal(mirrored[0], x) and np.array_equal(mirrored[1], y)):
+                    rows.append(mirrored)
             relevance = self.relevance(pair)
-            for row in rows:
-                if self.stms[model_id].add(row, y, pair.seq, relevance=relevance, context=self.motivation):
+            for row, target in rows:
+                if self.stms[model_id].add(row, target, pair.seq, relevance=relevance, context=self.motivation):
                     self.changed.add(model_id)
                     self.dirty = True
                     self.counters[f"stored.{model_id}"] += 1
