@@ -125,11 +125,15 @@ class Division:
             if name not in sat.inputs:
                 raise ValueError(f"satisfaction_mirror: {name!r} is not an input of the satisfaction model "
                                  f"{list(sat.inputs)}")
-            lo, hi = self.ranges[name]
-            if not math.isclose(lo, -hi, abs_tol=1e-9):
-                raise ValueError(f"satisfaction_mirror: the range of {name!r} is [{lo}, {hi}]; a mirrored input "
-                                 "needs one symmetric about 0 (set it in [division] ranges)")
+            self._check_symmetric("satisfaction_mirror", name, "input")
         return np.array([-1.0 if n in names else 1.0 for n in sat.inputs], np.float32)
+
+    def _check_symmetric(self, key: str, name: str, what: str) -> None:
+        """A mirror image negates ``name`` in normalized units: its range must be symmetric."""
+        lo, hi = self.ranges[name]
+        if not math.isclose(lo, -hi, abs_tol=1e-9):
+            raise ValueError(f"{key}: the range of {name!r} is [{lo}, {hi}]; a mirrored {what} "
+                             "needs one symmetric about 0 (set it in [division] ranges)")
 
     def world_mirror_signs(self, names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Per world or internal model that reads one of ``names`` (sensors and actions whose
@@ -143,10 +147,7 @@ class Division:
             if name not in known:
                 raise ValueError(f"world_mirror: {name!r} is no input or output of a world or internal model "
                                  f"(expected one of {sorted(known)})")
-            lo, hi = self.ranges[name]
-            if not math.isclose(lo, -hi, abs_tol=1e-9):
-                raise ValueError(f"world_mirror: the range of {name!r} is [{lo}, {hi}]; a mirrored value "
-                                 "needs one symmetric about 0 (set it in [division] ranges)")
+            self._check_symmetric("world_mirror", name, "value")
         sign = lambda ns: np.array([-1.0 if n in names else 1.0 for n in ns], np.float32)  # noqa: E731
         return {s.id: (sign(s.inputs), sign(s.outputs)) for s in dynamics if any(n in names for n in s.inputs)}
 

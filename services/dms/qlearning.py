@@ -41,7 +41,8 @@ class QConfig(Config):
     # What Boltzmann exploration draws from: every skill once, valued at its best (target,
     # action) pair, so that a skill every target's table holds (rest) is not drawn once per
     # target; or ("pairs") every pair. Measured (README, "The DMS"): 12 seeds x 1,000
-    # iterations, the learned DMS's median wellbeing 0.846 over pairs, 0.874 over skills.
+    # iterations, the learned DMS's median wellbeing 0.874 over pairs, 0.879 over skills
+    # (mean 0.851, 0.869; better on 9 of 12 seeds).
     boltzmann_over: str = "skills"
     initial_q: float = 1.0
     # Experience replay (Lin 1992; Dyna-style): after each update, every stored transition is
