@@ -301,13 +301,15 @@ class ModelBest(Message):
 
 
 class Migrants(Message):
-    """Individuals an island sends to its siblings every few generations."""
+    """Individuals an island sends to its siblings every few generations (in a lockstep run:
+    once per version it finishes, possibly none, see :mod:`services.evolver.exchange`)."""
 
     model: str
     worker: str
     generation: int
     genomes: list[Genome]
     fitness: list[float]
+    stm_version: int = -1        # the version (or context round) they were evolved on
 
     def __post_init__(self) -> None:
         if len(self.fitness) != len(self.genomes):

@@ -154,15 +154,26 @@ def _evolved(name, conf):
     return replace_config(conf, selection="evolved", explore_iterations=4, evolve_every=2, controller__store_after=3)
 
 
-def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministically():
+def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministically(monkeypatch):
     """selection = "evolved" end to end (deploy/evolved.toml): the behaviour decides
     directly while it explores, then the controller its controller island evolved inside
     the behaviour's models drives through the gateway's reactive executor, with no command
     and no timeout per iteration (in lockstep a missing command would stall the lab); the
-    same seed gives the same actions."""
+    same seed gives the same actions, also when the islands evolve one generation per slice
+    instead of a whole context's generations in one (as on a loaded machine): the two
+    controller islands' migrants are taken in between contexts, never between slices."""
+    import services.evolver.service as evolver
+    from mdb.lab.inprocess import replace_config
+
+    def edit(name, conf):
+        if name.startswith("evolver-behavior"):   # migrants due mid-context (5 generations each)
+            return replace_config(conf, behaviors__island__migrate_every=3)
+        return _evolved(name, conf)
+
     runs = []
-    for _ in range(2):
-        with InProcessRun("deploy/evolved.toml", seed=3, edit=_evolved) as run:
+    for chunk_s in (evolver.CHUNK_S, 0.0):
+        monkeypatch.setattr(evolver, "CHUNK_S", chunk_s)
+        with InProcessRun("deploy/evolved.toml", seed=3, edit=edit) as run:
             records = run.run(16)
             summary = run.behavior.summary()
             runs.append(([r.source for r in records], run.actions.summary()))
@@ -173,6 +184,7 @@ def test_evolved_selection_hands_the_robot_to_shipped_controllers_deterministica
             for name, seen in islands.items():
                 assert run.runtimes[name].counter("contexts") == summary["contexts"] >= 1
                 assert run.runtimes[name].counter("bests") == seen["bests"]
+                assert run.runtimes[name].counter("migrants_in") > 0     # the islands did exchange
             assert sum(seen["adopted"] for seen in islands.values()) == summary["behaviors_shipped"]
     sources, actions = runs[0]
     assert sources[:4] == ["command"] * 4            # exploring: direct decisions

@@ -5,10 +5,10 @@ process becomes the same service class, configured from the same command line, o
 runtime of its own with the same instance name, over one :class:`~mdb.localbus.LocalBus`;
 the ``sim`` process becomes its :class:`~sim.world.World`, driven directly through the
 gateway's :class:`~services.robot_gateway.link.RobotLink` instead of TCP. The run is in
-lockstep, so it depends on its seed alone: with one island per model it makes exactly the
-decisions ``mdb up FILE --lockstep`` makes over the real bus (a test checks this), many
-times faster, and without sockets, threads or a router. The benchmarks run it over many
-seeds.
+lockstep, so it depends on its seed alone: it makes exactly the decisions
+``mdb up FILE --lockstep`` makes over the real bus, with one island per model or several
+(tests check both), many times faster, and without sockets, threads or a router. The
+benchmarks run it over many seeds.
 """
 
 from __future__ import annotations

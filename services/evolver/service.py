@@ -15,7 +15,8 @@ best with the context's round; siblings exchange migrants and recall behaviours 
 LTM at a change of motivation just as model islands do.
 
 In a lockstep run every island paces itself per version: the robot's next iteration
-waits for each island's best on the newest version, or round (see the behaviour service).
+waits for each island's best on the newest version, or round (see the behaviour service);
+and siblings exchange migrants at version boundaries only (:mod:`services.evolver.exchange`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from mdb.contract import Port
 from mdb.service import ServiceSpec
 from mdb.trace import Tracer
 from services.evolver.behaviors import BehaviorIslandConfig, ControllerIsland
+from services.evolver.exchange import LockstepExchange
 from services.evolver.island import Island, IslandConfig
 from mdb.evolution.population import configure_threads
 
@@ -117,6 +119,11 @@ class Evolver:
         self.resumed_budget = 0
         self.last_published = (-1, -1)
         self.scheduled = False
+        # Lockstep: migrants exchanged between versions; a start held until they are in.
+        self.exchange = LockstepExchange(self.island_config.migrate_every) \
+            if rt.context.lockstep and self.island_config.migrants else None
+        self.held_start: bool | None = None   # the held start's `resumed`
+        self.waiting_for: list[str] = []
         r, m = rt.robot, conf.model
         self.ckpt_path = self._checkpoint_path()
         self.best_pub = rt.publisher(keys.model_best(r, m, self.worker))
@@ -195,10 +202,34 @@ class Evolver:
         self._start_budget(resumed)
 
     def _start_budget(self, resumed: bool) -> None:
+        if self.exchange is not None:
+            self.held_start = resumed
+            self._start_when_migrants_in()
+            return
+        self._begin(resumed)
+
+    def _start_when_migrants_in(self) -> None:
+        """Lockstep: start the held version once every live sibling's migrants of the
+        version this island finished last are in, and take them in first."""
+        if self.held_start is None:
+            return
+        waiting = self.exchange.waiting_for(self.siblings)
+        if waiting != self.waiting_for:   # a stalled lockstep run shows who it waits for
+            self.waiting_for = waiting
+            self.rt.set_status(waiting_for_migrants=waiting)
+        if waiting:
+            return
+        for m in self.exchange.take():
+            self._take_in(m)
+        resumed, self.held_start = self.held_start, None
+        self._begin(resumed)
+
+    def _begin(self, resumed: bool) -> None:
         # A checkpoint of this very version resumes the generations it had left.
         self.budget = self.resumed_budget if resumed else self.conf.generations
         if self.budget <= 0 and not self.continuous:
             self._publish()
+            self._version_done()
             return
         self._schedule()
 
@@ -247,11 +278,11 @@ class Evolver:
     def _evolve(self) -> None:
         self.scheduled = False
         island = self.island
-        if island is None or not island.ready:
-            return
+        if island is None or not island.ready or self.held_start is not None:
+            return   # (held: the version starts once its migrants are in)
         free = self.continuous
         deadline = time.monotonic() + CHUNK_S
-        while (free or self.budget > 0) and time.monotonic() < deadline:
+        while free or self.budget > 0:   # at least one generation a slice, however short
             step = island.step()
             self.budget -= 1
             self.rt.count("generations")
@@ -262,20 +293,38 @@ class Evolver:
                                  island.stm_version, step.best_fitness)
                 self._seed_from_ltm("collapse")
             c = self.island_config
-            if c.migrants and self.siblings and step.generation % c.migrate_every == 0:
-                genomes, fitness = island.emigrants(c.migrants)
-                self.migrant_pub.put(Migrants(model=self.conf.model, worker=self.worker,
-                                              generation=step.generation, genomes=genomes, fitness=fitness))
-                self.rt.count("migrants_out", len(genomes))
+            if self.exchange is None and c.migrants and self.siblings and step.generation % c.migrate_every == 0:
+                self._emigrate(c.migrants)
             if step.generation - self.last_checkpoint >= self.conf.checkpoint_every:
                 self.checkpoint()
             if free and step.improved:
                 self._publish()
+            if time.monotonic() >= deadline:
+                break
         if not free and self.budget <= 0:
             self._publish()
+            self._version_done()
         self.rt.set_status(generation=island.generation)  # also when nothing better was found
         if free or self.budget > 0:
             self._schedule()
+
+    def _emigrate(self, k: int) -> None:
+        island = self.island
+        genomes, fitness = island.emigrants(k) if k else ([], [])
+        self.migrant_pub.put(Migrants(model=self.conf.model, worker=self.worker, generation=island.generation,
+                                      genomes=genomes, fitness=fitness, stm_version=island.stm_version))
+        self.rt.count("migrants_out", len(genomes))
+
+    def _version_done(self) -> None:
+        """Lockstep: this version's migrants (none when not due), which also tell the
+        siblings that it is finished."""
+        x = self.exchange
+        if x is None or self.island.stm_version <= x.finished:
+            return
+        due = bool(self.siblings) and x.due(self.island.generation)
+        if self.siblings:   # alone, nobody waits for it
+            self._emigrate(self.island_config.migrants if due else 0)
+        x.sent(self.island.stm_version, self.island.generation, due)
 
     def _publish(self) -> None:
         island = self.island
@@ -316,6 +365,9 @@ class Evolver:
         if worker in self.siblings:
             self.siblings.discard(worker)
             self.rt.log.info("island %s left", worker)
+            if self.exchange is not None:
+                self.exchange.sibling_left(worker)
+                self._start_when_migrants_in()
 
     def _on_migrants(self, m: Migrants, key: str) -> None:
         if m.worker == self.worker:
@@ -323,8 +375,16 @@ class Evolver:
         if (m.model, m.worker) != keys.parse_model_migrants(key):
             self.rt.reject(key, f"Migrants: model {m.model!r} from {m.worker!r} on {key}")
             return
+        if self.exchange is not None:
+            self.exchange.receive(m)      # taken in when this island's next version starts
+            self._start_when_migrants_in()
+            return
+        self._take_in(m, key)
+
+    def _take_in(self, m: Migrants, key: str = "") -> None:
         if self.island is None or self.island.state is None:
             return  # nothing to replace yet
+        key = key or keys.model_migrants(self.rt.robot, m.model, m.worker)
         problems = [p for g in m.genomes if (p := self.island.incompatibility(g))]
         if problems:
             self.rt.reject(key, f"Migrants: {problems[0]}")
