@@ -22,13 +22,14 @@ GARBAGE_KEYS = {
     "behavior": keys.behavior_current(R), "satisfaction": keys.satisfaction(R),
     "version": keys.stm_version(R, "w_ball_angle"), "best": keys.model_best(R, "w_ball_angle", "x"),
     "migrants": keys.model_migrants(R, "w_ball_angle", "x"), "store": keys.ltm_store(R, "w_ball_angle"),
+    "motivation": keys.motivation(R),
 }
 SUBSCRIBED = {  # service -> the keys above it listens on
     "robot_gateway": ["command", "behavior"],
     "memory": ["perception", "action", "satisfaction", "best", "store"],
     "evolver": ["version", "migrants"],
     "dms": ["perception"],
-    "behavior": ["best", "version", "perception"],
+    "behavior": ["best", "version", "perception", "motivation"],   # follow_skills below
 }
 
 
@@ -38,7 +39,7 @@ def test_garbage_on_every_subscribed_key_is_rejected_per_key_and_services_go_on(
                     'targets = ["ball"]\ninternal = false\n'
                     f'[evolver]\nmodel = "w_ball_angle"\ncheckpoint_dir = "{tmp_path}"\n'
                     f'[dms]\ndb_path = "{tmp_path}/q.sqlite"\n'
-                    '[behavior]\n[behavior.division]\naction_inputs = ["angular_speed"]\ntargets = ["ball"]\ninternal = false\n')
+                    '[behavior]\nfollow_skills = true\n[behavior.division]\naction_inputs = ["angular_speed"]\ntargets = ["ball"]\ninternal = false\n')
     port = free_port()
     watch = AliveWatch(session, keys.alive(R))
     procs = [spawn(["run", "robot_gateway", "--port", str(port)], router)]
@@ -99,7 +100,10 @@ def test_a_fuzzed_robot_connection_never_stops_the_gateway(router, session):
             else:  # hello with random fields
                 robot.send({"type": "hello", "robot": str(rng.choice(["aibo", "", "x"])), "protocol": int(rng.integers(0, 3))})
             robot.close()
-        st = wait_status(session, R, "robot_gateway", lambda st: st.counters.get("rejected", 0) >= 100)
+        # Until the gateway has seen every hostile connection close, one that said hello as
+        # "aibo" still holds the name, and a new "aibo" is refused as a duplicate.
+        st = wait_status(session, R, "robot_gateway", lambda st: st.counters.get("rejected", 0) >= 100
+                         and st.extra.get("connections") == 0)
         assert sum(v for k, v in st.counters.items() if k.startswith("protocol.")) >= 100
         robot = RawRobot(port)  # and a well-behaved robot is still served
         assert robot.hello()["type"] == "welcome"
