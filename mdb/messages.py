@@ -180,11 +180,15 @@ class Motivation(Message):
     skill_state: str = "activated"
     # target ("ball", "dock") -> skill -> Q value in the current state.
     q_values: dict[str, dict[str, float]] = {}
+    # The actuators the active skill holds on iteration seq (resting: standing still), which
+    # the behaviour commands instead of what it imagines when it follows skills; {}: none.
+    actuators: dict[str, float] = {}
 
     def __post_init__(self) -> None:
         _finite("stamp", self.stamp)
         _finite("wellbeing", self.wellbeing)
         _finite_map("drives", self.drives)
+        _finite_map("actuators", self.actuators)
         for target, row in self.q_values.items():
             _finite_map(f"q_values[{target!r}]", row)
 

@@ -61,3 +61,17 @@ def test_evolved_selection_waits_for_every_live_controller_island_on_the_newest_
     b.on_best("b_turn", "c1", 2)
     b.island_left("b_turn", "c2")             # one that stops is not waited for
     assert b.missing(3) == []
+
+
+def test_following_skills_waits_for_the_motivation_of_the_iteration():
+    b = LockstepBarrier(["w"], needs_motivation=True)
+    b.on_ingested(_ingested(3, 7))
+    b.on_snapshot("w", 7)
+    assert b.missing(3) == ["dms: motivation of iteration 3 not yet received"]
+    b.on_motivation(2)
+    assert b.missing(3) == ["dms: motivation of iteration 3 not yet received"]
+    b.on_motivation(3)
+    assert b.missing(3) == []
+    for seq in range(4, 4 + 2 * KEEP):    # bounded memory of what was received
+        b.on_motivation(seq)
+    assert len(b.motivated) == KEEP

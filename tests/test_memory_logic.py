@@ -222,6 +222,25 @@ def test_a_jump_no_action_could_make_stays_out_of_the_world_models(tmp_path):
     assert {"w_ball_distance", "w_ball_angle"} <= changed
 
 
+def test_a_transition_driven_by_an_actuator_the_models_do_not_read_stays_out_of_them(tmp_path):
+    """The robot standing still while it rests (linear speed 0, where the models, which read
+    the turn only, assume the default 0.1 m/s): not what the world models model. The
+    satisfaction sample of the iteration still counts (it reads no action)."""
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False))
+    m = Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+    m.add_perception(_perception(0, d=1.0))
+    m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.0}))
+    changed = m.add_perception(_perception(1, d=1.0)).changed
+    assert changed == set()
+    assert m.counters["unmodelled_action.w_ball_distance"] == 1 and m.counters["unmodelled_action.w_ball_angle"] == 1
+    assert m.add_satisfaction(Satisfaction(seq=1, value=1.0, motivation="rest")).changed == {"s_satisfaction"}
+    m.add_action(Action(seq=1, stamp=0.0, actuators={"angular_speed": 0.1, "linear_speed": 0.1}))   # walking again
+    assert m.add_perception(_perception(2, d=0.9)).changed == {"w_ball_distance", "w_ball_angle"}
+    # An actuator the models read may take any value; a missing one counts as its default.
+    m.add_action(Action(seq=2, stamp=0.0, actuators={"angular_speed": -0.2}))
+    assert m.add_perception(_perception(3, d=0.8)).changed == {"w_ball_distance", "w_ball_angle"}
+
+
 def test_the_store_rule_survives_a_restart_of_the_memory(tmp_path):
     criterion = StoreCriterion(success_mse=0.01, stable_versions=2, stability=1.0, improve_factor=0.7)
     genome = Genome.random([3, 4, 1], np.random.default_rng(0), scale=0.5)

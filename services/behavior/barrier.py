@@ -11,6 +11,8 @@ In a lockstep run the robot's next iteration waits until
    the shipped controllers obtained decides what goes to the LTM, in ``seq`` order), and
    every live controller island has published its best on the newest context the
    behaviour sent (its round);
+5. when the behaviour follows the DMS's skills, it holds the DMS's motivation of ``seq``
+   (whether the active skill holds actuators on it);
 
 and then the behaviour commands, which the gateway waits for. Everything is decided by
 ``seq`` and STM versions seen on the bus, never by time; what is still missing is named,
@@ -27,10 +29,13 @@ KEEP = 64  # ingested iterations remembered (only the newest matters in lockstep
 
 
 class LockstepBarrier:
-    def __init__(self, models: list[str], needs_satisfaction: bool = False, behavior: str = "") -> None:
+    def __init__(self, models: list[str], needs_satisfaction: bool = False, behavior: str = "",
+                 needs_motivation: bool = False) -> None:
         """``behavior``: the behaviour id whose controller islands must answer each context."""
         self.models = list(models)
         self.needs_satisfaction = needs_satisfaction
+        self.needs_motivation = needs_motivation
+        self.motivated: set[int] = set()
         self.behavior = behavior
         self.round = 0            # the newest context sent to the controller islands
         self.satisfied: set[int] = set()
@@ -58,6 +63,11 @@ class LockstepBarrier:
         if len(self.satisfied) > KEEP:
             self.satisfied = set(sorted(self.satisfied)[-KEEP:])
 
+    def on_motivation(self, seq: int) -> None:
+        self.motivated.add(seq)
+        if len(self.motivated) > KEEP:
+            self.motivated = set(sorted(self.motivated)[-KEEP:])
+
     def on_best(self, model: str, worker: str, stm_version: int) -> None:
         key = (model, worker)
         self.best_version[key] = max(stm_version, self.best_version.get(key, -1))
@@ -79,6 +89,8 @@ class LockstepBarrier:
         out = []
         if self.needs_satisfaction and seq not in self.satisfied:
             out.append(f"dms: satisfaction of iteration {seq} not yet received")
+        if self.needs_motivation and seq not in self.motivated:
+            out.append(f"dms: motivation of iteration {seq} not yet received")
         for model in self.models:
             version = ingested.versions.get(model)
             if version is None or ingested.sizes.get(model, 1) == 0:

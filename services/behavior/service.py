@@ -27,7 +27,7 @@ from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.digest import Digest
 from mdb.division import DivisionConfig, check_division, divide
 from mdb.genome import forward
-from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Perception,
+from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Motivation, Perception,
                           Satisfaction, StmIngested, StmSnapshot, StmVersion)
 from mdb.robot_config import load_robot
 from mdb.runtime import Runtime
@@ -42,8 +42,9 @@ from services.behavior.models import CurrentModels
 from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig, UndecidedConfig
 
 NAME = "behavior"
-DECISION_KINDS = ("imagined", "explore", "search", "no_model", "controller")
+DECISION_KINDS = ("imagined", "explore", "search", "no_model", "controller", "skill")
 SATISFACTIONS_HELD = 1024   # evolved: satisfactions received and not yet taken at a decision
+MOTIVATIONS_HELD = 1024     # follow_skills: the DMS's motivations not yet taken at a decision
 
 
 class BehaviorConfig(Config):
@@ -65,6 +66,10 @@ class BehaviorConfig(Config):
     # evolved: perceptions between two contexts sent to the controller islands (each
     # island then evolves its configured generations on the models current at that perception)
     evolve_every: int = 5
+    # Command the actuators the DMS's active skill holds (a skill's `actuators`: resting
+    # stands still) instead of imagining, on the iterations it holds them. In lockstep each
+    # decision then waits for the DMS's motivation of its iteration.
+    follow_skills: bool = False
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
 
@@ -96,6 +101,7 @@ class Behavior:
         if conf.actuator not in robot.actuator_ranges():
             raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
         lo, hi = robot.actuator_ranges()[conf.actuator]
+        self.actuator_ranges = robot.actuator_ranges()
         self.required = set(robot.perception_ranges())
         self.models = CurrentModels.of(self.division, conf.model_window,
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
@@ -108,7 +114,8 @@ class Behavior:
         evolved = conf.selection == "evolved"
         self.controllers = Controllers(self.division, self.models, conf.actuator, conf.controller) if evolved else None
         self.barrier = LockstepBarrier(sorted(self.division.models), needs_satisfaction=evolved,
-                                       behavior=self.controllers.behavior if evolved else "")
+                                       behavior=self.controllers.behavior if evolved else "",
+                                       needs_motivation=conf.follow_skills)
         self.pending_bests: dict[str, dict[str, ModelBest]] = {m: {} for m in self.division.models}
         # Per model and island: bests received and adopted, so a user sees which islands
         # (e.g. one started later on another host) actually feed the current models.
@@ -134,6 +141,10 @@ class Behavior:
         # Evolved selection still decides directly (exploring, imagining) until the
         # exploration schedule is over and a controller has been shipped.
         rt.subscribe(keys.perception(r), Perception, self._on_perception)
+        # follow_skills: per seq, the actuators the DMS's active skill holds ({}: none).
+        self.holds: dict[int, dict[str, float]] = {}
+        if conf.follow_skills:
+            rt.subscribe(keys.motivation(r), Motivation, self._on_motivation)
         if conf.selection == "evolved":
             self._setup_evolution()
         for model in self.division.models:  # the memory may already hold data
@@ -259,6 +270,43 @@ class Behavior:
                     any(m.startswith(f"evolver {self.controllers.behavior}/") for m in missing):
                 self.context_pub.put(self.context)   # an island that joined after it went out
 
+    # --- skills that hold actuators -----------------------------------------------------
+
+    def _on_motivation(self, m: Motivation, key: str) -> None:
+        hold = dict(m.actuators)
+        problem = self._hold_problem(hold)
+        if problem:
+            # Rejected, and the iteration is imagined as usual: the robot keeps going.
+            self.rt.reject(key, f"Motivation of seq {m.seq} (skill {m.skill!r}): {problem}")
+            hold = {}
+        self.holds[m.seq] = hold
+        while len(self.holds) > MOTIVATIONS_HELD:   # a DMS far ahead of the robot
+            del self.holds[min(self.holds)]
+        if self.lockstep:
+            self.barrier.on_motivation(m.seq)
+            self._try_decide()
+
+    def _hold_problem(self, hold: dict[str, float]) -> str:
+        for name, value in sorted(hold.items()):
+            if name not in self.actuator_ranges:
+                return f"actuators.{name}: not an actuator of the robot ({sorted(self.actuator_ranges)})"
+            lo, hi = self.actuator_ranges[name]
+            if not lo <= value <= hi:
+                return f"actuators.{name}: {value} outside the robot's range [{lo}, {hi}]"
+        return ""
+
+    def _take_hold(self, seq: int) -> dict[str, float]:
+        """The actuators held on ``seq``: its own motivation's (lockstep waits for it), or
+        free-running the newest received before it."""
+        seqs = [k for k in self.holds if k <= seq]
+        if not seqs:
+            return {}
+        newest = max(seqs)
+        for k in seqs:
+            if k != newest:
+                del self.holds[k]
+        return self.holds[newest]
+
     # --- direct action selection -----------------------------------------------------
 
     def _on_perception(self, p: Perception, key: str) -> None:
@@ -285,6 +333,15 @@ class Behavior:
         evolved = self.conf.selection == "evolved"
         if evolved:
             self._take_satisfactions(p.seq)
+        hold = self._take_hold(p.seq) if self.conf.follow_skills else {}
+        if hold:
+            # A command wins over a shipped controller at the gateway (in lockstep in place
+            # of the go-ahead it waits for).
+            self._command_hold(p, hold)
+            if evolved:
+                self.held.append(p.seq)
+                self._after_decision()
+            return
         if evolved and self.shipped is not None:
             # The gateway's reactive executor runs the shipped controller on this frame.
             self.rt.count("decisions.controller")
@@ -332,6 +389,23 @@ class Behavior:
         if evolved:
             self._after_decision()
 
+    def _command_hold(self, p: Perception, hold: dict[str, float]) -> None:
+        """The active skill holds these actuators: commanded as they are, nothing imagined
+        (and the exploration schedule, which is the models', does not advance)."""
+        self.rt.count("decisions.skill")
+        self.command_pub.put(Command(seq=p.seq, actuators=hold, stamp=p.stamp, by="skill"))
+        value = hold.get(self.conf.actuator)
+        self.digest.add([p.seq, value, "skill", self._scores()])
+        self.rt.log.debug("decision %s", self.digest.last[-1])
+
+        def log(rec: rr.RecordingStream) -> None:
+            rec.set_time("iteration", sequence=p.seq)
+            rec.log("behavior/decision", rr.TextLog("skill"))
+            if value is not None:
+                rec.log("behavior/command", rr.Scalars(value))
+
+        self.tracer.submit(log)
+
     def _scores(self) -> dict[str, float]:
         return {m: float(s.score) for m, s in sorted(self.models.slots.items()) if np.isfinite(s.score)}
 
@@ -371,6 +445,7 @@ class Behavior:
         # for each), not as they arrive: which controller a satisfaction is credited to,
         # and so what the LTM keeps, must not depend on the bus's timing.
         self.satisfactions: dict[int, Satisfaction] = {}
+        self.held: deque[int] = deque(maxlen=SATISFACTIONS_HELD)   # seqs a skill's actuators were held on
         self.rt.subscribe(keys.satisfaction(r), Satisfaction, self._on_satisfaction)
 
     def _answer_context(self, request: Request) -> BehaviorContext | None:
@@ -465,6 +540,8 @@ class Behavior:
         if s.motivation != self.motivation:
             self.motivation = s.motivation
             self.driving.clear()
+        if s.seq - 1 in self.held:
+            return   # what a held skill's action led to: neither a controller's doing nor the decisions'
         if self.probation.obtained(s.value, driving=self.shipped is not None):
             self._withdraw()
         if self.shipped is None:
@@ -539,6 +616,8 @@ PORTS = (
     Port("publishes", keys.command, "Command"),
     Port("publishes", keys.behavior_current, "BehaviorCurrent"),
     Port("subscribes", keys.satisfaction, "Satisfaction", note="what a shipped controller obtains", when="evolved"),
+    Port("subscribes", keys.motivation, "Motivation", note="the actuators the active skill holds",
+         when="follow_skills"),
     Port("publishes", keys.ltm_store, "LtmEntry", note="a behaviour that earned its place", when="evolved"),
     Port("publishes", keys.behavior_context, "BehaviorContext",
          note="every evolve_every perceptions: the current models, start states, motivation", when="evolved"),

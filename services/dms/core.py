@@ -25,6 +25,7 @@ form, the paper-faithful mode.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -83,9 +84,16 @@ class SkillConfig(Config):
     mode: str = "periodic"
     ends_on: list[str] = []
     max_iterations: int = 0
+    # Actuators the skill holds at these values while it is active, instead of the actions
+    # the behaviour imagines (resting: standing still, {linear_speed = 0, angular_speed =
+    # 0}); told to the behaviour with each iteration's motivation. {}: the behaviour decides.
+    actuators: dict[str, float] = {}
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(SKILL_MODES))
+        for name, value in self.actuators.items():
+            if not math.isfinite(value):
+                raise ValueError(f"actuators.{name}: {value} is not a finite number (skill {self.name!r})")
         for event in self.ends_on:
             check_choice("ends_on", event, list(SKILL_EVENTS))
         if self.ends_on and self.mode != "events":
@@ -197,6 +205,7 @@ class Skill:
     mode: str = "periodic"
     ends_on: tuple[str, ...] = ()
     max_iterations: int = 0
+    actuators: tuple[tuple[str, float], ...] = ()   # held while active (SkillConfig.actuators)
 
 
 @dataclass
@@ -226,8 +235,8 @@ class Dms:
 
     def __post_init__(self) -> None:
         c = self.config
-        self.skills = [Skill(s.name, s.motivation, s.target, s.mode, tuple(s.ends_on), s.max_iterations)
-                       for s in c.skills]
+        self.skills = [Skill(s.name, s.motivation, s.target, s.mode, tuple(s.ends_on), s.max_iterations,
+                             tuple(sorted(s.actuators.items()))) for s in c.skills]
         self.targets = c.targets
         self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
         if self.q is None:

@@ -57,7 +57,7 @@ class DmsService:
         wellbeing = self.dms.wellbeing()
         self.mot_pub.put(Motivation(stamp=p.stamp, seq=p.seq, motivation=skill.motivation, skill=skill.name,
                                     skill_state=self.dms.states[skill.name], drives=dict(self.dms.drives),
-                                    wellbeing=wellbeing, q_values=q_values))
+                                    wellbeing=wellbeing, q_values=q_values, actuators=dict(skill.actuators)))
         self.rt.set_status(skill=skill.name, motivation=skill.motivation, wellbeing=wellbeing,
                            drives=dict(self.dms.drives), q_updates=self.dms.q.updates)
         drives = dict(self.dms.drives)

@@ -139,6 +139,7 @@ class Memory:
 
     def __post_init__(self) -> None:
         self.division = divide(self.robot, self.config.division)
+        self.defaults = self.robot.actuator_defaults()
         self.mirror = (self.division.mirror_signs(self.config.satisfaction_mirror)
                        if self.config.satisfaction_mirror else None)
         self.world_mirror = (self.division.world_mirror_signs(self.config.world_mirror)
@@ -201,8 +202,12 @@ class Memory:
 
     def _on_pair(self, pair: Pair, with_satisfaction: bool) -> None:
         self.counters["pairs_satisfaction" if with_satisfaction else "pairs"] += 1
+        unmodelled = self._unmodelled(pair)
         for model_id, spec in self.models.items():
             if (spec.kind == "satisfaction") != with_satisfaction:
+                continue
+            if unmodelled and spec.kind != "satisfaction":
+                self.counters[f"unmodelled_action.{model_id}"] += 1
                 continue
             sample = self._sample(spec, pair)
             if sample is None:
@@ -226,6 +231,15 @@ class Memory:
                     self.counters[f"stored.{model_id}"] += 1
                     if self.stms[model_id].version >= self._reserved[model_id]:
                         self._reserve(model_id, self.stms[model_id].version)
+
+    def _unmodelled(self, pair: Pair) -> list[str]:
+        """The actuators the world and internal models do not read that were away from
+        their default in ``pair`` (the robot standing still while it rests, where the
+        models assume it walks at the default linear speed): such a transition is not what
+        the models model, and a sample of it would teach them that turning does nothing."""
+        return [name for name, default in self.defaults.items()
+                if name not in self.division.actions
+                and abs(pair.action.actuators.get(name, default) - default) > 1e-9]
 
     def relevance(self, pair: Pair) -> float:
         """The initial relevance of ``pair``'s samples (RelevanceConfig)."""
