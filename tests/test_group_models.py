@@ -114,7 +114,14 @@ def test_the_lab_runs_the_paper_experiment_with_a_group_model_deterministically(
 
     def edit(name: str, conf):
         if name.startswith(("memory", "behavior")):   # the experiment's [division], as both read it
-            return msgspec.structs.replace(conf, division=msgspec.structs.replace(conf.division, group_models=True))
+            conf = msgspec.structs.replace(conf, division=msgspec.structs.replace(conf.division, group_models=True))
+        if name == "memory":   # the two world models' STMs: now w_ball's
+            stms = dict(conf.stm_models)
+            stms["w_ball"] = stms.pop("w_ball_angle")
+            del stms["w_ball_distance"]
+            return msgspec.structs.replace(conf, stm_models=stms)
+        if name.startswith("behavior"):
+            return conf
         if name in ("evolver-distance", "evolver-angle"):   # the two world models' islands: now w_ball's two
             return msgspec.structs.replace(conf, model="w_ball")
         return conf
