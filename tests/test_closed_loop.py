@@ -26,10 +26,12 @@ SEED = 0
 
 
 def lockstep_run(tmp_path: Path, iterations: int, seed: int, rerun: str = "off",
-                 edits: dict[str, str] | None = None, deployment: str = "deploy/paper.toml") -> dict[str, dict]:
+                 edits: dict[str, str] | None = None, deployment: str = "deploy/paper.toml",
+                 processes: str = "") -> dict[str, dict]:
     """``mdb up --lockstep --seed`` of a paper deployment; the run's summary files by name."""
     tmp_path.mkdir(parents=True, exist_ok=True)
-    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun, experiment_edits=edits, deployment=deployment)
+    path, _ = paper_deployment(tmp_path, iterations, rerun=rerun, experiment_edits=edits, deployment=deployment,
+                               processes=processes)
     out = subprocess.run([sys.executable, "-m", "mdb", "up", str(path), "--lockstep", "--seed", str(seed)],
                          cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -55,6 +57,27 @@ def test_two_lockstep_runs_over_the_bus_and_one_in_process_make_identical_decisi
         == lab_decisions["sha256"]
     assert a["behavior-summary"]["models"] == b["behavior-summary"]["models"] == json.loads(json.dumps(lab_models))
     assert lab_decisions["count"] == 60
+
+
+def test_two_islands_of_a_world_model_over_the_bus_act_as_in_one_process(tmp_path):
+    """A second island of the bearing model, a process of its own: the two exchange
+    migrants between STM versions only, so what each population holds when a version
+    starts depends on the seed alone, and the run over the bus makes the same decisions
+    as the same deployment in one process (where both islands are seen to take migrants in)."""
+    n = 30
+    second = ('[[process]]\nname = "evolver-angle-2"\ncommand = ["run", "evolver", "--config", '
+              '"deploy/experiments/paper.toml", "--model", "w_ball_angle"]\n')
+    run = lockstep_run(tmp_path, n, SEED, processes=second)
+    behavior = run["behavior-summary"]
+    islands = behavior["islands"]["w_ball_angle"]
+    assert set(islands) == {"evolver-angle", "evolver-angle-2"}
+    assert islands["evolver-angle"]["bests"] == islands["evolver-angle-2"]["bests"] > 0   # one per STM version each
+    with InProcessRun(tmp_path / "deploy.toml", seed=SEED) as lab:
+        lab.run(n)
+        for name in ("evolver-angle", "evolver-angle-2"):
+            assert lab.runtimes[name].counter("migrants_in") > 0
+        assert lab.actions.summary()["sha256"] == run["robot-summary"]["actions"]["sha256"]
+        assert lab.behavior.digest.summary()["sha256"] == behavior["digest"]["sha256"]
 
 
 def test_the_robot_learns_to_catch_the_ball(tmp_path):

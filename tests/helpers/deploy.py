@@ -41,10 +41,11 @@ main = true
 
 def paper_deployment(tmp_path: Path, iterations: int, zport: int | None = None,
                      experiment_edits: dict[str, str] | None = None, rerun: str = "off",
-                     deployment: str = "deploy/paper.toml") -> tuple[Path, int]:
+                     deployment: str = "deploy/paper.toml", processes: str = "") -> tuple[Path, int]:
     """``deployment`` (one of the paper experiment's: deploy/paper.toml, deploy/evolved.toml)
     for an isolated run: free ports, the run dir in ``tmp_path``, no Rerun, ``iterations``
-    for the robot. Returns (deployment file, router port)."""
+    for the robot, and ``processes`` (more ``[[process]]`` tables) appended. Returns
+    (deployment file, router port)."""
     from tests.helpers.bus import REPO
 
     zport, rport = zport or free_port(), free_port()
@@ -54,7 +55,7 @@ def paper_deployment(tmp_path: Path, iterations: int, zport: int | None = None,
     for old, new in edits.items():
         experiment = experiment.replace(old, new)
     (tmp_path / "paper.toml").write_text(experiment)
-    text = (REPO / deployment).read_text()
+    text = (REPO / deployment).read_text() + "\n" + processes
     for old, new in {'run_dir = "runs"': f'run_dir = "{tmp_path / "runs"}"', 'rerun = "file"': f'rerun = "{rerun}"',
                      "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{zport}",
                      "deploy/experiments/paper.toml": str(tmp_path / "paper.toml"),
