@@ -28,6 +28,11 @@ from mdb.messages import StmIngested
 KEEP = 64  # ingested iterations remembered (only the newest matters in lockstep)
 
 
+def _newest(seqs: set[int]) -> set[int]:
+    """The ``KEEP`` newest of ``seqs`` (what was received, bounded)."""
+    return seqs if len(seqs) <= KEEP else set(sorted(seqs)[-KEEP:])
+
+
 class LockstepBarrier:
     def __init__(self, models: list[str], needs_satisfaction: bool = False, behavior: str = "",
                  needs_motivation: bool = False) -> None:
@@ -59,14 +64,10 @@ class LockstepBarrier:
             del self.ingested[seq]
 
     def on_satisfaction(self, seq: int) -> None:
-        self.satisfied.add(seq)
-        if len(self.satisfied) > KEEP:
-            self.satisfied = set(sorted(self.satisfied)[-KEEP:])
+        self.satisfied = _newest(self.satisfied | {seq})
 
     def on_motivation(self, seq: int) -> None:
-        self.motivated.add(seq)
-        if len(self.motivated) > KEEP:
-            self.motivated = set(sorted(self.motivated)[-KEEP:])
+        self.motivated = _newest(self.motivated | {seq})
 
     def on_best(self, model: str, worker: str, stm_version: int) -> None:
         key = (model, worker)

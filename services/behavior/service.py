@@ -47,6 +47,12 @@ SATISFACTIONS_HELD = 1024   # evolved: satisfactions received and not yet taken 
 MOTIVATIONS_HELD = 1024     # follow_skills: the DMS's motivations not yet taken at a decision
 
 
+def _drop_oldest(by_seq: dict[int, object], limit: int) -> None:
+    """Keep the ``limit`` newest entries of ``by_seq`` (a DMS far ahead of the robot)."""
+    while len(by_seq) > limit:
+        del by_seq[min(by_seq)]
+
+
 class BehaviorConfig(Config):
     robot_config: str = "deploy/robots/aibo.toml"
     division: DivisionConfig = DivisionConfig()   # the memory's: one [division] table of the experiment
@@ -98,10 +104,10 @@ class Behavior:
         self.rt, self.conf = rt, conf
         robot = load_robot(resolve_path(conf.robot_config))
         self.division = divide(robot, conf.division)
-        if conf.actuator not in robot.actuator_ranges():
-            raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
-        lo, hi = robot.actuator_ranges()[conf.actuator]
         self.actuator_ranges = robot.actuator_ranges()
+        if conf.actuator not in self.actuator_ranges:
+            raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
+        lo, hi = self.actuator_ranges[conf.actuator]
         self.required = set(robot.perception_ranges())
         self.models = CurrentModels.of(self.division, conf.model_window,
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
@@ -280,8 +286,7 @@ class Behavior:
             self.rt.reject(key, f"Motivation of seq {m.seq} (skill {m.skill!r}): {problem}")
             hold = {}
         self.holds[m.seq] = hold
-        while len(self.holds) > MOTIVATIONS_HELD:   # a DMS far ahead of the robot
-            del self.holds[min(self.holds)]
+        _drop_oldest(self.holds, MOTIVATIONS_HELD)
         if self.lockstep:
             self.barrier.on_motivation(m.seq)
             self._try_decide()
@@ -525,8 +530,7 @@ class Behavior:
 
     def _on_satisfaction(self, s: Satisfaction, key: str) -> None:
         self.satisfactions[s.seq] = s
-        while len(self.satisfactions) > SATISFACTIONS_HELD:   # a DMS far ahead of the robot
-            del self.satisfactions[min(self.satisfactions)]
+        _drop_oldest(self.satisfactions, SATISFACTIONS_HELD)
         if self.lockstep:
             self.barrier.on_satisfaction(s.seq)
             self._try_decide()
