@@ -217,8 +217,13 @@ def test_ltm_entries_committed_before_a_sigkill_are_intact_after_restart(router,
     try:
         st = wait_status(session, "aibo", "memory", lambda st: st.extra.get("ltm_entries", 0) >= 20)
         committed = st.extra["ltm_entries"]       # counted only after their transaction committed
+        key = watch.wait_join("memory")
         proc.send_signal(signal.SIGKILL)          # while it is still storing
         proc.wait(10)
+        # Until the router has seen the killed session go, its liveliness token stands: a
+        # new watch would take it for the restarted memory and query before that one
+        # answers (an empty reply, seen on a loaded machine).
+        assert watch.wait(lambda w: key not in w.present, timeout=30)
     finally:
         stop.set()
         writer.join()
