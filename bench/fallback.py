@@ -22,7 +22,7 @@ from learning import CHECKPOINTS, QUICK_CHECKPOINTS, _episodes, reference
 
 
 def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], ref) -> dict:
-    from mdb.lab.evaluation import COMPETENT, frozen_controller
+    from mdb.lab.evaluation import COMPETENT, frozen_controller, model_support
     from mdb.lab.inprocess import InProcessRun
 
     curve, falls = {}, []
@@ -33,7 +33,8 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
         def competence(models) -> float:
             return ref.competence(episodes, frozen_controller(models, b.division, b.selection.actions,
                                                               b.selection.other_actions, b.conf.actuator, seed,
-                                                              b.selection.imagination.motivation))
+                                                              b.selection.imagination.motivation,
+                                                              model_support(b)))
         try:
             good: tuple[int, dict] | None = None
             for k in range(1, iterations + 1):

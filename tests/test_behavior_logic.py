@@ -24,10 +24,10 @@ def linear(weights, bias) -> Genome:
     return Genome.from_vector([len(weights), 1], np.array([*weights, bias]), output_activation="linear")
 
 
-def perfect_models() -> CurrentModels:
+def perfect_models(bearing: Genome | None = None) -> CurrentModels:
     m = CurrentModels({k: s.n_inputs for k, s in DIVISION.models.items()})
     m.offer("w_ball_distance", linear([1.0, 0.0, 0.0], -0.01))      # a little closer each step
-    m.offer("w_ball_angle", linear([0.0, 1.0, -K], 0.0))            # turning left lowers the bearing
+    m.offer("w_ball_angle", bearing or linear([0.0, 1.0, -K], 0.0))  # turning left lowers the bearing
     # satisfaction = -|bearing| (relu(a) + relu(-a) = |a|), a little more when closer
     s = Genome.from_vector([2, 2, 1], np.array([0, 0, 1, -1, 0, 0, -1, -1, 0.0]), activation="relu")
     m.offer("s_satisfaction", s)
@@ -263,3 +263,50 @@ def test_controllers_cannot_be_evolved_on_a_masked_satisfaction_model():
     with pytest.raises(ValueError, match="not available with selection = \"evolved\""):
         BehaviorConfig(selection="evolved", division=DivisionConfig(
             satisfaction_inputs_by_motivation={"play": ["ball_distance", "ball_angle"]}))
+
+
+def _bearing_model_that_drifts_beyond(d0: float, drift: float) -> Genome:
+    """A bearing model right up to normalized distance ``d0`` (the turn moves the ball as
+    the perfect one does) that, farther away, sees every ball ``drift`` further right."""
+    w1 = [0.0, 0.0, 1.0,      # distance -> relu(d - d0)
+          1.0, -1.0, 0.0,     # bearing  -> relu(a - K w), relu(-(a - K w))
+          -K, K, 0.0]         # turn
+    return Genome.from_vector([3, 3, 1], np.array([*w1, 0.0, 0.0, -d0, 1.0, -1.0, -drift / (0.0 - d0), 0.0]),
+                              activation="relu", output_activation="linear")
+
+
+def test_clamped_to_its_support_a_world_model_is_asked_only_where_it_was_fitted():
+    d0 = -0.3
+    models = perfect_models(bearing=_bearing_model_that_drifts_beyond(d0, 0.1))
+    # The bearing model's STM saw the ball up to d0 (3 m is 0.0 in these units: beyond).
+    seen = np.array([[d, a, w] for d in (-0.8, d0) for a in (-0.2, 0.2) for w in (-1.0, 1.0)], np.float32)
+    models.slots["w_ball_angle"].x = seen
+    far = perception(0.2, distance=3.0)
+    unclamped = Imagination(DIVISION, models, "angular_speed").imagine(far, ACTIONS, {})
+    clamped = Imagination(DIVISION, models, "angular_speed", clamp_to_support=True).imagine(far, ACTIONS, {})
+    assert ACTIONS[unclamped.best] < 0          # drifted: the robot turns away from a ball on its left
+    assert ACTIONS[clamped.best] == pytest.approx(0.25)   # as for the farthest ball it has seen
+    at_edge = perception(0.2, distance=DIVISION.denormalize("ball_distance", d0))
+    edge = Imagination(DIVISION, models, "angular_speed").imagine(at_edge, ACTIONS, {})
+    np.testing.assert_allclose(clamped.predicted["ball_angle"], edge.predicted["ball_angle"], atol=1e-5)
+    # Within the support the clamp changes nothing.
+    near = perception(0.2, distance=DIVISION.denormalize("ball_distance", -0.5))
+    np.testing.assert_allclose(
+        Imagination(DIVISION, models, "angular_speed", clamp_to_support=True).imagine(near, ACTIONS, {}).satisfaction,
+        Imagination(DIVISION, models, "angular_speed").imagine(near, ACTIONS, {}).satisfaction, atol=1e-6)
+
+
+def test_the_clamp_leaves_the_imagined_actions_apart():
+    models = perfect_models()
+    # Only gentle turns so far: every candidate is still imagined with its own turn.
+    models.slots["w_ball_angle"].x = np.array([[-0.5, a, w] for a in (-0.1, 0.1) for w in (-0.2, 0.2)], np.float32)
+    im = Imagination(DIVISION, models, "angular_speed", clamp_to_support=True).imagine(perception(0.2), ACTIONS, {})
+    assert len(np.unique(np.round(im.predicted["ball_angle"], 6))) == len(ACTIONS)
+    assert ACTIONS[im.best] == pytest.approx(0.25)
+
+
+def test_before_its_first_stm_snapshot_a_clamped_model_is_asked_as_it_is():
+    far = perception(0.2, distance=3.0)
+    a = Imagination(DIVISION, perfect_models(), "angular_speed", clamp_to_support=True).imagine(far, ACTIONS, {})
+    b = Imagination(DIVISION, perfect_models(), "angular_speed").imagine(far, ACTIONS, {})
+    np.testing.assert_allclose(a.satisfaction, b.satisfaction)

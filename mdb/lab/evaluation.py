@@ -101,17 +101,30 @@ def random_controller(seed: int) -> Controller:
 
 def frozen_controller(models: dict[str, object], division: Division, actions: np.ndarray,
                       other_actions: dict[str, float], actuator: str = "angular_speed",
-                      seed: int = 0, motivation: str = "") -> Controller:
+                      seed: int = 0, motivation: str = "", support: dict[str, np.ndarray] | None = None) -> Controller:
     """The behaviour's own decision code on frozen models, exploration off; ``motivation``:
-    the one the satisfaction model was learned under (it says which inputs it reads)."""
+    the one the satisfaction model was learned under (it says which inputs it reads);
+    ``support``: per world model, the inputs of its newest STM snapshot, to clamp to
+    (the behaviour's ``clamp_to_support``; None: unclamped)."""
     frozen = CurrentModels.of(division)
     for model, genome in models.items():
         if genome is not None:
             frozen.slots[model].current = genome
         frozen.slots[model].motivation = motivation
-    selection = ActionSelection(Imagination(division, frozen, actuator), actions, other_actions,
+    for model, x in (support or {}).items():
+        frozen.slots[model].x = np.asarray(x, np.float32).copy()
+    selection = ActionSelection(Imagination(division, frozen, actuator, support is not None), actions, other_actions,
                                 NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value
+
+
+def model_support(behavior) -> dict[str, np.ndarray] | None:
+    """What ``frozen_controller`` clamps a behaviour's world and internal models to: their
+    newest STM snapshots' inputs, when the behaviour clamps (``clamp_to_support``)."""
+    if not behavior.conf.clamp_to_support:
+        return None
+    return {m: s.x for m, s in behavior.models.slots.items()
+            if behavior.division.models[m].kind != "satisfaction" and len(s.x)}
 
 
 def shipped_controller(behavior: BehaviorCurrent, robot: RobotConfig, actuator: str = "angular_speed") -> Controller:

@@ -6,6 +6,16 @@ All model inputs and outputs are in the memory's normalized units ([-1, 1] with 
 configured ranges); the division says which sensors each model reads and predicts.
 Sensors no model predicts (or whose model cannot run because its target is not seen)
 are assumed unchanged.
+
+With ``clamp_to_support`` a world or internal model is asked only about situations like
+those it was fitted on: each of its sensor inputs is clamped to the range that input spans
+in the model's newest STM snapshot. A network's answer beyond its samples is arbitrary,
+and a robot whose arena rarely lets the teacher place the ball far away had a bearing
+model fitted up to 1.1 m that, asked about a ball at 1.4 m, predicted it centred whatever
+the turn (and the robot did not turn); clamped, it answers as for the farthest ball it has
+seen. The actions are not clamped: candidates beyond the turns the STM holds would all be
+imagined alike, and the gentlest would win every such tie (measured: clamping the turn
+too cost catches, 13.3 iterations per catch against 10.9).
 """
 
 from __future__ import annotations
@@ -34,8 +44,10 @@ class Imagined:
 
 
 class Imagination:
-    def __init__(self, division: Division, models: CurrentModels, actuator: str) -> None:
+    def __init__(self, division: Division, models: CurrentModels, actuator: str,
+                 clamp_to_support: bool = False) -> None:
         self.division, self.models, self.actuator = division, models, actuator
+        self.clamp_to_support = clamp_to_support
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
         self.satisfaction = next((s for s in specs if s.kind == "satisfaction"), None)
@@ -51,6 +63,17 @@ class Imagination:
             else:
                 cols.append(np.array([self.division.normalize(name, v) for v in np.broadcast_to(sensors[name], actions.shape)]))
         return np.stack(cols, axis=1).astype(np.float32)
+
+    def _supported(self, spec: ModelSpec, x: np.ndarray) -> np.ndarray:
+        """``x`` with each sensor input clamped to its range in the model's newest STM
+        snapshot (unchanged without the option or before the first snapshot)."""
+        stm = self.models.slots[spec.id].x
+        if not self.clamp_to_support or stm.shape[0] == 0 or stm.shape[1] != x.shape[1]:
+            return x
+        sensor = np.array([name not in self.division.actions for name in spec.inputs])
+        lo = np.where(sensor, stm.min(0), -np.inf)
+        hi = np.where(sensor, stm.max(0), np.inf)
+        return np.clip(x, lo, hi).astype(np.float32)
 
     def ready(self) -> bool:
         """There is a satisfaction model to imagine with (its target may still be out of view)."""
@@ -68,7 +91,7 @@ class Imagination:
             if genome is None or not all(p.visible.get(t, False) for t in spec.needs_visible_t):
                 continue
             try:
-                y = forward(genome, self._inputs(spec, now, actions, other_actions))
+                y = forward(genome, self._supported(spec, self._inputs(spec, now, actions, other_actions)))
             except KeyError:
                 return None
             for j, name in enumerate(spec.outputs):   # one sensor, or a group model's several

@@ -76,6 +76,10 @@ class BehaviorConfig(Config):
     # stands still) instead of imagining, on the iterations it holds them. In lockstep each
     # decision then waits for the DMS's motivation of its iteration.
     follow_skills: bool = False
+    # Ask the world and internal models only within the range each sensor input spans in
+    # the model's newest STM snapshot, clamping the rest (services/behavior/imagination.py):
+    # in direct decisions; the controller islands of selection = "evolved" imagine unclamped.
+    clamp_to_support: bool = False
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
 
@@ -112,7 +116,8 @@ class Behavior:
         self.models = CurrentModels.of(self.division, conf.model_window,
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
-        self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator),
+        self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator,
+                                                     conf.clamp_to_support),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
                                          np.random.default_rng(rt.context.seed_for(NAME, rt.instance)),
                                          conf.undecided)
