@@ -255,10 +255,12 @@ def test_a_shipped_controller_that_loses_what_the_robot_obtained_is_withdrawn():
     from mdb.messages import Satisfaction
 
     def edit(name, conf):
-        # Single exploring actions: on this seed the robot then obtained something before
-        # the first controller shipped, so there is a bar to fall below (asserted).
+        # Single exploring actions and unclamped imagination: on this seed the robot then
+        # obtained something before the first controller shipped, so there is a bar to fall
+        # below (asserted; with the paper deployment's clamp its first 16 decisions differ).
         conf = _evolved(name, conf)
-        return replace_config(conf, controller__probation=3, explore_hold=1) if name == "behavior" else conf
+        return replace_config(conf, controller__probation=3, explore_hold=1, clamp_to_support=False) \
+            if name == "behavior" else conf
 
     with InProcessRun("deploy/evolved.toml", seed=3, edit=edit) as run:
         run.run(16)
