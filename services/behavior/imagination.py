@@ -15,7 +15,8 @@ model fitted up to 1.1 m that, asked about a ball at 1.4 m, predicted it centred
 the turn (and the robot did not turn); clamped, it answers as for the farthest ball it has
 seen. The actions are not clamped: candidates beyond the turns the STM holds would all be
 imagined alike, and the gentlest would win every such tie (measured: clamping the turn
-too cost catches, 13.3 iterations per catch against 10.9).
+too, 13.3 iterations per catch and 3 of 12 seeds falling back, against 12.7 and 1 of 12
+with the sensors alone).
 """
 
 from __future__ import annotations
