@@ -51,6 +51,8 @@ class Imagination:
         self.clamp_to_support = clamp_to_support
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
+        # Per world or internal model, which of its inputs are sensors (clamped) and not actions.
+        self._sensor_inputs = {s.id: np.array([n not in division.actions for n in s.inputs]) for s in self.dynamics}
         self.satisfaction = next((s for s in specs if s.kind == "satisfaction"), None)
 
     def _inputs(self, spec: ModelSpec, sensors: dict[str, np.ndarray], actions: np.ndarray,
@@ -71,7 +73,7 @@ class Imagination:
         stm = self.models.slots[spec.id].x
         if not self.clamp_to_support or stm.shape[0] == 0 or stm.shape[1] != x.shape[1]:
             return x
-        sensor = np.array([name not in self.division.actions for name in spec.inputs])
+        sensor = self._sensor_inputs[spec.id]
         lo = np.where(sensor, stm.min(0), -np.inf)
         hi = np.where(sensor, stm.max(0), np.inf)
         return np.clip(x, lo, hi).astype(np.float32)
