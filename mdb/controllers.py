@@ -9,6 +9,12 @@ the models it holds current and sends it to the controller islands (evolvers of 
 behaviour id), which evolve controllers on it; the behaviour re-scores what they send on
 the models current when it arrives, so both judge by this one function.
 
+With the behaviour's ``clamp_to_support`` each world or internal model carries the range
+its inputs span in its newest STM snapshot, and its sensor inputs are clamped to it at every
+imagined step (not the actuator), as in the behaviour's direct decisions
+(:mod:`services.behavior.imagination`): a controller is not rated on what a model says
+beyond its samples.
+
 The exported genome takes raw sensor values and gives the actuator's value in its own
 units (the normalization is folded into the first and last layers), so the gateway's
 reactive executor runs it as is.
@@ -24,11 +30,20 @@ from mdb.genome import ACTIVATIONS, Genome, forward, unpack
 from mdb.messages import BehaviorContext
 
 
+def within_support(x: np.ndarray, low: np.ndarray, high: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """``x`` (..., one column per model input) with each input that is not ``free`` (the
+    actions) clamped to ``[low, high]``: a model asked only within the range it was fitted on."""
+    return np.clip(x, np.where(free, -np.inf, low), np.where(free, np.inf, high)).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class ImaginedModel:
     genome: Genome
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
+    # (low, high) per input: its range in the model's newest STM snapshot, to clamp the
+    # sensor inputs to; None: asked as it is.
+    support: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -46,7 +61,8 @@ class ImaginedWorld:
     def of(cls, context: BehaviorContext) -> "ImaginedWorld":
         """The world of a context (which validated its shapes and names on decoding)."""
         def model(m) -> ImaginedModel:
-            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs))
+            support = (np.array(m.low, np.float32), np.array(m.high, np.float32)) if m.low else None
+            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs), support)
 
         return cls(tuple(context.inputs), context.actuator, tuple(model(m) for m in context.dynamics),
                    model(context.satisfaction))
@@ -79,12 +95,15 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
     z = np.broadcast_to(np.asarray(starts, np.float32), (p, s, len(world.inputs))).copy()   # (P, S, n_in)
     total = np.zeros((p, s))
     sat = world.satisfaction
+    free = [np.array([n == world.actuator for n in m.inputs]) for m in world.dynamics]   # the actuator
     with np.errstate(all="ignore"):
         for _ in range(horizon):
             actions = np.clip(_batched_forward(layers, population, z)[..., 0], -1, 1)   # (P, S)
             nxt = z.copy()
-            for m in world.dynamics:
+            for m, actuator in zip(world.dynamics, free):
                 x = np.stack([actions if n == world.actuator else z[..., index[n]] for n in m.inputs], -1)
+                if m.support is not None:
+                    x = within_support(x, *m.support, actuator)
                 y = np.clip(forward(m.genome, x), -1, 1)
                 for j, name in enumerate(m.outputs):
                     nxt[..., index[name]] = y[..., j]

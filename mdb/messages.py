@@ -332,6 +332,25 @@ class ContextModel(msgspec.Struct, kw_only=True, frozen=True):
     inputs: list[str]
     outputs: list[str]
     stm_version: int = 0
+    # Per input, its range in the model's newest STM snapshot (normalized): a controller is
+    # imagined with the model's sensor inputs clamped to it (the behaviour's
+    # ``clamp_to_support``). Empty: the model is asked as it is.
+    low: list[float] = []
+    high: list[float] = []
+
+
+def _check_support(where: str, m: ContextModel) -> None:
+    if not (m.low or m.high):
+        return
+    for name, bound in (("low", m.low), ("high", m.high)):
+        if len(bound) != len(m.inputs):
+            raise ValueError(f"{where} ({m.model}).{name}: {len(bound)} values for {len(m.inputs)} inputs")
+        for i, v in enumerate(bound):
+            if not math.isfinite(v):
+                raise ValueError(f"{where} ({m.model}).{name}[{i}]: must be finite, got {v}")
+    for i, (lo, hi) in enumerate(zip(m.low, m.high)):
+        if lo > hi:
+            raise ValueError(f"{where} ({m.model}).low[{i}]: {lo} is above high[{i}] ({hi})")
 
 
 class BehaviorContext(Message):
@@ -367,6 +386,7 @@ class BehaviorContext(Message):
             if (m.genome.n_inputs, m.genome.n_outputs) != (len(m.inputs), len(m.outputs)):
                 raise ValueError(f"{where} ({m.model}): network {m.genome.layers} for {len(m.inputs)} inputs -> "
                                  f"{len(m.outputs)} outputs")
+            _check_support(where, m)
             readable = set(self.inputs) | ({self.actuator} if where != "satisfaction" else set())
             if not set(m.inputs) <= readable:
                 raise ValueError(f"{where} ({m.model}): reads {sorted(set(m.inputs) - readable)}, neither "

@@ -13,7 +13,7 @@ from mdb.genome import Genome, forward
 from mdb.messages import BehaviorContext, MessageError, decode, encode
 from services.behavior.controllers import ControllerConfig, Controllers
 from services.evolver.behaviors import ControllerIsland, ControllerIslandConfig
-from tests.test_behavior_logic import DIVISION, perfect_models
+from tests.test_behavior_logic import DIVISION, _bearing_model_that_drifts_beyond, perfect_models
 
 
 def _starts(n: int = 64, seed: int = 0) -> np.ndarray:
@@ -21,8 +21,9 @@ def _starts(n: int = 64, seed: int = 0) -> np.ndarray:
     return np.column_stack([rng.uniform(-0.9, -0.4, n), rng.uniform(-0.15, 0.15, n)]).astype(np.float32)
 
 
-def _controllers(horizon: int = 4) -> Controllers:
-    return Controllers(DIVISION, perfect_models(), "angular_speed", ControllerConfig(horizon=horizon))
+def _controllers(horizon: int = 4, models=None, clamp_to_support: bool = False) -> Controllers:
+    return Controllers(DIVISION, models or perfect_models(), "angular_speed", ControllerConfig(horizon=horizon),
+                       clamp_to_support)
 
 
 def _context(round_: int = 1, motivation: str = "play") -> BehaviorContext:
@@ -113,6 +114,83 @@ def _raw_context(**changes) -> bytes:
     ctx = msgspec.msgpack.decode(encode(_controllers().context(1, _starts())))
     ctx.update(changes)
     return msgspec.msgpack.encode(ctx)
+
+
+D0 = -0.3   # the bearing model's STM saw the ball no farther than this (normalized distance)
+
+
+def _drifting_models() -> object:
+    """The bearing model right up to D0 and drifting beyond it, its STM within D0."""
+    models = perfect_models(bearing=_bearing_model_that_drifts_beyond(D0, 0.1))
+    seen = np.array([[d, a, w] for d in (-0.8, D0) for a in (-0.2, 0.2) for w in (-1.0, 1.0)], np.float32)
+    for m in ("w_ball_distance", "w_ball_angle"):
+        models.slots[m].x = seen
+    return models
+
+
+def test_controllers_are_imagined_with_the_world_models_clamped_to_their_stm_ranges():
+    far = np.array([[0.0, 0.2], [0.2, -0.2]], np.float32)        # farther than the STM ever saw
+    at_edge = np.array([[D0, 0.2], [D0, -0.2]], np.float32)
+    population = np.random.default_rng(3).uniform(-2, 2, (6, 17)).astype(np.float32)
+    population[:, :4] = 0.0          # controllers that read the bearing only (the first row of weights)
+    clamped = _controllers(horizon=1, models=_drifting_models(), clamp_to_support=True)
+    unclamped = _controllers(horizon=1, models=_drifting_models())
+    # Through the wire, as the islands get it: the ranges travel with each world model.
+    ctx = decode(BehaviorContext, encode(clamped.context(1, far)))
+    for m in ctx.dynamics:
+        np.testing.assert_allclose([m.low, m.high], [[-0.8, -0.2, -1.0], [D0, 0.2, 1.0]], atol=1e-6)
+    assert not ctx.satisfaction.low                                 # imagination never clamps it
+    island_world = ImaginedWorld.of(ctx)
+    # One step from a far ball is imagined as from the farthest ball seen; unclamped, the
+    # drifting model is asked beyond its samples and rates the controllers otherwise.
+    np.testing.assert_allclose(rollout(island_world, [2, 4, 1], population, far, 1),
+                               rollout(unclamped.world(), [2, 4, 1], population, at_edge, 1), atol=1e-6)
+    assert not np.allclose(rollout(island_world, [2, 4, 1], population, far, 1),
+                           rollout(unclamped.world(), [2, 4, 1], population, far, 1), atol=1e-3)
+    # The behaviour judges by the same clamped world as the islands.
+    np.testing.assert_allclose(rollout(clamped.world(), [2, 4, 1], population, far, 1),
+                               rollout(island_world, [2, 4, 1], population, far, 1), atol=1e-6)
+
+
+def test_the_clamp_leaves_a_controllers_actions_and_the_supported_states_alone():
+    models = _drifting_models()
+    # Every bearing, but only gentle turns so far.
+    gentle = np.array([[d, a, w] for d in (-0.8, D0) for a in (-1.0, 1.0) for w in (-0.1, 0.1)], np.float32)
+    for m in ("w_ball_distance", "w_ball_angle"):
+        models.slots[m].x = gentle
+    near = np.array([[-0.5, 0.1], [-0.6, -0.15]], np.float32)
+    population = np.random.default_rng(4).uniform(-2, 2, (6, 17)).astype(np.float32)
+    clamped = rollout(_controllers(3, models, True).world(), [2, 4, 1], population, near, 3)
+    plain = rollout(_controllers(3, _drifting_models()).world(), [2, 4, 1], population, near, 3)
+    # Within the sensors' ranges and whatever the turns: as unclamped (the imagined states
+    # stay near, and the turns beyond the STM's are imagined as they are).
+    np.testing.assert_allclose(clamped, plain, atol=1e-6)
+
+
+def test_without_the_clamp_or_before_a_snapshot_no_range_is_sent():
+    assert all(not m.low for m in _controllers(models=_drifting_models()).context(1, _starts()).dynamics)
+    fresh = _controllers(clamp_to_support=True)        # perfect models, no STM snapshot yet
+    assert all(not m.low for m in fresh.context(1, _starts()).dynamics)
+    assert all(m.support is None for m in fresh.world().dynamics)
+    # A context from a sender that knows no ranges (an older release) decodes, unclamped.
+    raw = msgspec.msgpack.decode(encode(_controllers(models=_drifting_models(), clamp_to_support=True)
+                                        .context(1, _starts())))
+    for m in raw["dynamics"]:
+        del m["low"], m["high"]
+    assert all(m.support is None for m in ImaginedWorld.of(decode(BehaviorContext, msgspec.msgpack.encode(raw))).dynamics)
+
+
+@pytest.mark.parametrize("low, high, field", [
+    ([-0.8, -0.2], [0.3, 0.2, 1.0], "low: 2 values for 3 inputs"),
+    ([-0.8, -0.2, -1.0], [0.3, float("nan"), 1.0], r"high\[1\]: must be finite"),
+    ([-0.8, 0.5, -1.0], [0.3, 0.2, 1.0], r"low\[1\]: 0.5 is above high\[1\]"),
+])
+def test_a_context_whose_model_ranges_are_malformed_is_rejected(low, high, field):
+    ctx = msgspec.msgpack.decode(encode(_controllers(models=_drifting_models(), clamp_to_support=True)
+                                        .context(1, _starts())))
+    ctx["dynamics"][1].update(low=low, high=high)
+    with pytest.raises(MessageError, match=field):
+        decode(BehaviorContext, msgspec.msgpack.encode(ctx))
 
 
 @pytest.mark.parametrize("change, field", [

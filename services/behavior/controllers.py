@@ -82,8 +82,10 @@ class Probation:
 
 
 class Controllers:
-    def __init__(self, division: Division, models: CurrentModels, actuator: str, config: ControllerConfig) -> None:
+    def __init__(self, division: Division, models: CurrentModels, actuator: str, config: ControllerConfig,
+                 clamp_to_support: bool = False) -> None:
         self.division, self.models, self.actuator, self.config = division, models, actuator, config
+        self.clamp_to_support = clamp_to_support
         self.behavior = behavior_id(actuator)
         specs = division.models.values()
         self.satisfaction = next(s for s in specs if s.kind == "satisfaction")
@@ -107,9 +109,17 @@ class Controllers:
         slot = self.models.slots[self.satisfaction.id]
         return slot.x if len(slot.x) else None
 
+    def support(self, spec) -> tuple[np.ndarray, np.ndarray] | None:
+        """The range of each input of world or internal model ``spec`` in its newest STM
+        snapshot, when the behaviour clamps to it (None without, or before a snapshot)."""
+        x = self.models.slots[spec.id].x
+        if not self.clamp_to_support or spec.kind == "satisfaction" or not len(x) or x.shape[1] != len(spec.inputs):
+            return None
+        return x.min(0).astype(np.float32), x.max(0).astype(np.float32)
+
     def world(self) -> ImaginedWorld:
         def model(spec) -> ImaginedModel:
-            return ImaginedModel(self.models.get(spec.id), tuple(spec.inputs), tuple(spec.outputs))
+            return ImaginedModel(self.models.get(spec.id), tuple(spec.inputs), tuple(spec.outputs), self.support(spec))
 
         return ImaginedWorld(tuple(self.inputs), self.actuator, tuple(model(s) for s in self.dynamics),
                              model(self.satisfaction))
@@ -117,8 +127,11 @@ class Controllers:
     def context(self, round_: int, starts: np.ndarray, motivation: str = "") -> BehaviorContext:
         """What the islands evolve in: the current models (:meth:`ready` must hold)."""
         def model(spec) -> ContextModel:
+            support = self.support(spec)
+            low, high = ([float(v) for v in b] for b in support) if support else ([], [])
             return ContextModel(model=spec.id, genome=self.models.get(spec.id), inputs=list(spec.inputs),
-                                outputs=list(spec.outputs), stm_version=max(self.models.slots[spec.id].version, 0))
+                                outputs=list(spec.outputs), stm_version=max(self.models.slots[spec.id].version, 0),
+                                low=low, high=high)
 
         return BehaviorContext(behavior=self.behavior, round=round_, actuator=self.actuator, inputs=self.inputs,
                                dynamics=[model(s) for s in self.dynamics], satisfaction=model(self.satisfaction),

@@ -16,7 +16,8 @@ the turn (and the robot did not turn); clamped, it answers as for the farthest b
 seen. The actions are not clamped: candidates beyond the turns the STM holds would all be
 imagined alike, and the gentlest would win every such tie (measured: clamping the turn
 too, 13.3 iterations per catch and 3 of 12 seeds falling back, against 12.7 and 1 of 12
-with the sensors alone).
+with the sensors alone). Controllers evolved by the controller islands are imagined with the
+same clamp (:mod:`mdb.controllers`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mdb.controllers import within_support
 from mdb.division import Division, ModelSpec
 from mdb.genome import forward
 from mdb.messages import Perception
@@ -73,10 +75,7 @@ class Imagination:
         stm = self.models.slots[spec.id].x
         if not self.clamp_to_support or stm.shape[0] == 0 or stm.shape[1] != x.shape[1]:
             return x
-        sensor = self._sensor_inputs[spec.id]
-        lo = np.where(sensor, stm.min(0), -np.inf)
-        hi = np.where(sensor, stm.max(0), np.inf)
-        return np.clip(x, lo, hi).astype(np.float32)
+        return within_support(x, stm.min(0), stm.max(0), ~self._sensor_inputs[spec.id])
 
     def ready(self) -> bool:
         """There is a satisfaction model to imagine with (its target may still be out of view)."""

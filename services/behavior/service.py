@@ -78,7 +78,8 @@ class BehaviorConfig(Config):
     follow_skills: bool = False
     # Ask the world and internal models only within the range each sensor input spans in
     # the model's newest STM snapshot, clamping the rest (services/behavior/imagination.py):
-    # in direct decisions; the controller islands of selection = "evolved" imagine unclamped.
+    # in direct decisions, and in the contexts the controller islands of selection =
+    # "evolved" imagine controllers in (each model's range travels with it).
     clamp_to_support: bool = False
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
@@ -123,7 +124,8 @@ class Behavior:
                                          conf.undecided)
         self.lockstep = rt.context.lockstep
         evolved = conf.selection == "evolved"
-        self.controllers = Controllers(self.division, self.models, conf.actuator, conf.controller) if evolved else None
+        self.controllers = Controllers(self.division, self.models, conf.actuator, conf.controller,
+                                       conf.clamp_to_support) if evolved else None
         self.barrier = LockstepBarrier(sorted(self.division.models), needs_satisfaction=evolved,
                                        behavior=self.controllers.behavior if evolved else "",
                                        needs_motivation=conf.follow_skills)
