@@ -4,7 +4,10 @@ For each seed (the deployment in lockstep on the services' own code, as bench/le
 at every checkpoint whose competence is below 0.8 after an earlier competent one, each
 model in turn is swapped back to the one of the last competent checkpoint and competence
 is measured again. A model whose swap alone restores competence (>= 0.8) is the one that
-broke the set.
+broke the set. Beside the swaps, the truth: competence with the learned satisfaction model
+replaced by the DMS's satisfaction function on the imagined perceptions (the world models
+kept). Restored by the truth: the satisfaction model broke the set; not restored: (also)
+the world models.
 
     python bench/fallback.py [--quick] [--seeds A-B] [--iterations N] [--config FILE] [--json PATH]
 """
@@ -30,11 +33,12 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
         episodes, _ = _episodes(config)
         b = run.behavior
 
-        def competence(models) -> float:
+        def competence(models, truth: bool = False) -> float:
+            motivation = b.selection.imagination.motivation or run.dms.dms.dominant()
             return ref.competence(episodes, frozen_controller(models, b.division, b.selection.actions,
                                                               b.selection.other_actions, b.conf.actuator, seed,
-                                                              b.selection.imagination.motivation,
-                                                              model_support(b)))
+                                                              motivation, model_support(b),
+                                                              run.dms.conf if truth else None))
         try:
             good: tuple[int, dict] | None = None
             for k in range(1, iterations + 1):
@@ -45,8 +49,11 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
                 curve[k] = competence(models)
                 if curve[k] < COMPETENT and good is not None:
                     swapped = {m: competence({**models, m: good[1][m]}) for m in sorted(models)}
+                    truth = competence(models, truth=True)
                     falls.append({"at": k, "from": good[0], "competence": curve[k], "swapped": swapped,
-                                  "restored_by": [m for m, c in swapped.items() if c >= COMPETENT]})
+                                  "restored_by": [m for m, c in swapped.items() if c >= COMPETENT],
+                                  "with_true_satisfaction": truth,
+                                  "restored_by_true_satisfaction": truth >= COMPETENT})
                 elif curve[k] >= COMPETENT:
                     good = (k, models)
         finally:
@@ -78,16 +85,20 @@ def main(argv: list[str] | None = None) -> int:
     models = sorted({m for f in falls for m in f["swapped"]})
     restored = {m: sum(m in f["restored_by"] for f in falls) for m in models}
     print(f"Fall-back attribution, {ns.config}: {len(seeds)} seed(s) x {iterations} iterations")
-    print(f"{'seed':>4} {'at':>4} {'from':>4} {'competence':>10} " + "".join(f"{m:>16}" for m in models))
+    by_truth = sum(f["restored_by_true_satisfaction"] for f in falls)
+    print(f"{'seed':>4} {'at':>4} {'from':>4} {'competence':>10} " + "".join(f"{m:>16}" for m in models)
+          + f"{'true satisfaction':>18}")
     for r in per_seed:
         for f in r["falls"]:
             print(f"{r['seed']:>4} {f['at']:>4} {f['from']:>4} {f['competence']:>10.2f} "
-                  + "".join(f"{f['swapped'][m]:>16.2f}" for m in models))
+                  + "".join(f"{f['swapped'][m]:>16.2f}" for m in models) + f"{f['with_true_satisfaction']:>18.2f}")
     print(f"{len(falls)} fall(s); restored by swapping back one model: "
-          + (", ".join(f"{m} {n}" for m, n in restored.items()) or "-") + f" ({time.perf_counter() - t0:.0f} s)")
+          + (", ".join(f"{m} {n}" for m, n in restored.items()) or "-")
+          + f"; by the true satisfaction function: {by_truth} ({time.perf_counter() - t0:.0f} s)")
     if ns.json:
         write_json(ns.json, {"config": ns.config, "seeds": seeds, "iterations": iterations, "checkpoints": checkpoints,
-                             "falls": len(falls), "restored_by_model_count": restored, "per_seed": per_seed,
+                             "falls": len(falls), "restored_by_model_count": restored,
+                             "restored_by_true_satisfaction_count": by_truth, "per_seed": per_seed,
                              "wall_s": round(time.perf_counter() - t0, 1)})
     return 0
 

@@ -11,9 +11,13 @@ import pytest
 from mdb.config import resolve_path
 from mdb.deployment import load_deployment
 from mdb.lab import InProcessRun
-from mdb.lab.evaluation import BEARING_DEG, DISTANCE_M, Reference, held_from, placements
+from mdb.genome import Genome
+from mdb.lab.evaluation import (BEARING_DEG, DISTANCE_M, Reference, TrueSatisfaction, frozen_controller, held_from,
+                                placements)
 from mdb.localbus import BusStalled, LocalBus
 from mdb.transport import Reply
+from services.dms.core import DmsConfig, satisfaction
+from tests.test_behavior_logic import ACTIONS, DIVISION, perception, perfect_models
 
 
 def test_local_bus_delivers_in_publication_order_to_every_matching_subscriber():
@@ -304,3 +308,23 @@ def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modell
         assert {"ball_distance", "ball_angle", "dock_distance", "dock_angle"} <= set(b.controller_inputs)
         assert len(slot.x) and starts.shape == (len(slot.x), len(b.controller_inputs))
         assert np.array_equal(starts, slot.x)
+
+
+def test_the_true_satisfaction_function_replaces_a_wrong_satisfaction_model():
+    models = perfect_models()
+    # A satisfaction model that likes the ball to the side: +|bearing|.
+    wrong = Genome.from_vector([2, 2, 1], np.array([0, 0, 1, -1, 0, 0, 1, 1, 0.0]), activation="relu")
+    frozen = {m: s.current for m, s in models.slots.items()} | {"s_satisfaction": wrong}
+    p = perception(0.2)
+
+    def decide(truth: DmsConfig | None) -> float:
+        return frozen_controller(frozen, DIVISION, ACTIONS, {}, "angular_speed", 0, "play",
+                                 true_satisfaction=truth)(None, p)
+
+    assert decide(None) < 0                          # the learned model turns it away from a ball on its left
+    assert decide(DmsConfig()) == pytest.approx(0.25)   # the truth turns it towards it
+    # The truth's rating is the DMS's satisfaction of each predicted perception.
+    im = TrueSatisfaction(DIVISION, models, "angular_speed", False, DmsConfig(), "play").imagine(p, ACTIONS, {})
+    i = 3
+    seen = perception(float(im.predicted["ball_angle"][i]), float(im.predicted["ball_distance"][i]))
+    assert im.satisfaction[i] == pytest.approx(satisfaction("play", seen, DmsConfig()))

@@ -31,6 +31,7 @@ from mdb.robot_config import RobotConfig
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
 from services.behavior.selection import NO_EXPLORATION, ActionSelection
+from services.dms.core import DmsConfig, satisfaction
 from services.memory.core import make_sample
 from services.memory.pairs import Pair
 from services.robot_gateway.executor import ReactiveExecutor
@@ -99,13 +100,34 @@ def random_controller(seed: int) -> Controller:
     return control
 
 
+class TrueSatisfaction(Imagination):
+    """Imagination whose satisfaction model is the truth: the DMS's own satisfaction
+    function applied to each candidate's predicted perception (the target's visibility
+    taken as it is now). With the learned world models it tells whether a set of models
+    that drives badly does so because of its satisfaction model or its world models."""
+
+    def __init__(self, division: Division, models: CurrentModels, actuator: str, clamp_to_support: bool,
+                 dms: DmsConfig, motivation: str) -> None:
+        super().__init__(division, models, actuator, clamp_to_support)
+        self.dms, self.truth_of = dms, motivation
+
+    def score(self, p: Perception, predicted: dict[str, np.ndarray]) -> np.ndarray:
+        n = len(next(iter(predicted.values())))
+        return np.array([satisfaction(self.truth_of, Perception(seq=p.seq, stamp=p.stamp, visible=p.visible,
+                                                                 sensors={k: float(v[i]) for k, v in predicted.items()}),
+                                      self.dms) for i in range(n)])
+
+
 def frozen_controller(models: dict[str, object], division: Division, actions: np.ndarray,
                       other_actions: dict[str, float], actuator: str = "angular_speed",
-                      seed: int = 0, motivation: str = "", support: dict[str, np.ndarray] | None = None) -> Controller:
+                      seed: int = 0, motivation: str = "", support: dict[str, np.ndarray] | None = None,
+                      true_satisfaction: DmsConfig | None = None) -> Controller:
     """The behaviour's own decision code on frozen models, exploration off; ``motivation``:
     the one the satisfaction model was learned under (it says which inputs it reads);
     ``support``: per world model, the inputs of its newest STM snapshot, to clamp to
-    (the behaviour's ``clamp_to_support``; None: unclamped)."""
+    (the behaviour's ``clamp_to_support``; None: unclamped); ``true_satisfaction``: the
+    DMS configuration whose satisfaction function, under ``motivation``, replaces the
+    learned satisfaction model (:class:`TrueSatisfaction`; None: the learned one)."""
     frozen = CurrentModels.of(division)
     for model, genome in models.items():
         if genome is not None:
@@ -113,8 +135,9 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
         frozen.slots[model].motivation = motivation
     for model, x in (support or {}).items():
         frozen.slots[model].x = np.asarray(x, np.float32).copy()
-    selection = ActionSelection(Imagination(division, frozen, actuator, support is not None), actions, other_actions,
-                                NO_EXPLORATION, np.random.default_rng(seed))
+    imagination = Imagination(division, frozen, actuator, support is not None) if true_satisfaction is None else \
+        TrueSatisfaction(division, frozen, actuator, support is not None, true_satisfaction, motivation)
+    selection = ActionSelection(imagination, actions, other_actions, NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value
 
 

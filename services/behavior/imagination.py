@@ -38,6 +38,7 @@ class Imagined:
     actions: np.ndarray            # (K,) candidate values of the actuator
     satisfaction: np.ndarray       # (K,) predicted, in the satisfaction's own units
     predicted: dict[str, np.ndarray]  # sensor -> (K,) predicted values, real units
+    perception: Perception | None = None   # what the candidates were imagined from
 
     @property
     def best(self) -> int:
@@ -98,12 +99,15 @@ class Imagination:
                 return None
             for j, name in enumerate(spec.outputs):   # one sensor, or a group model's several
                 predicted[name] = self.division.denormalize(name, np.clip(y[:, j], -1, 1))
-        s = self.satisfaction
-        if not all(p.visible.get(t, False) for t in s.needs_visible_t1):
+        if not all(p.visible.get(t, False) for t in self.satisfaction.needs_visible_t1):
             return None
-        x = self._satisfaction_inputs(predicted)
-        sat = forward(self.models.get(s.id), x)[:, 0]
-        return Imagined(actions, self.division.denormalize(s.target, np.clip(sat, -1, 1)), predicted)
+        return Imagined(actions, self.score(p, predicted), predicted, p)
+
+    def score(self, p: Perception, predicted: dict[str, np.ndarray]) -> np.ndarray:
+        """The satisfaction model's rating of each candidate's predicted perception, in the
+        satisfaction's own units (``p``: the perception the candidates start from)."""
+        sat = forward(self.models.get(self.satisfaction.id), self._satisfaction_inputs(predicted))[:, 0]
+        return self.division.denormalize(self.satisfaction.target, np.clip(sat, -1, 1))
 
     def _satisfaction_inputs(self, predicted: dict[str, np.ndarray]) -> np.ndarray:
         names = self.satisfaction.inputs
