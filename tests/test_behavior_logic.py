@@ -132,6 +132,36 @@ def test_novelty_exploration_goes_where_the_satisfaction_model_has_no_samples():
         ExplorationConfig(mode="curious")
 
 
+def test_world_novelty_tries_the_turn_the_world_models_have_not_seen_in_such_a_state():
+    models = perfect_models()
+    a, d = 0.2, DIVISION.normalize("ball_distance", 1.0)
+    a_n, w_lo, w_hi = DIVISION.normalize("ball_angle", a), DIVISION.normalize("angular_speed", -0.25), \
+        DIVISION.normalize("angular_speed", 0.25)
+    # Only ever turned at the limits, from states like this one.
+    seen = np.array([[d, a_n + e, w] for e in (-0.05, 0.05) for w in (w_lo, w_hi)], np.float32)
+    for m in ("w_ball_distance", "w_ball_angle"):
+        models.slots[m].x = seen
+    imagination = Imagination(DIVISION, models, "angular_speed")
+    always = dict(explore_iterations=10, epsilon_start=1.0, epsilon_end=1.0, mode="novelty")
+    world = ActionSelection(imagination, ACTIONS, {}, ExplorationConfig(**always, novelty_of="world"),
+                            np.random.default_rng(0))
+    assert {world.decide(perception(a)).value for _ in range(5)} == {0.0}   # midway between the tried turns
+    # Per candidate: the distance to the nearest sample, summed over both world models.
+    n = imagination.world_novelty(perception(a), ACTIONS, {})
+    w = np.array([DIVISION.normalize("angular_speed", v) for v in ACTIONS])
+    expected = np.sqrt(0.05 ** 2 + np.minimum(w - w_lo, w_hi - w) ** 2)
+    np.testing.assert_allclose(n, 2 * expected, atol=1e-5)
+    # Both: the satisfaction model's novelty added (it has no STM here, so the world's alone).
+    both = ActionSelection(imagination, ACTIONS, {}, ExplorationConfig(**always, novelty_of="both"),
+                           np.random.default_rng(0))
+    assert both.decide(perception(a)).value == 0.0
+    # Nothing seen yet, or the target out of view: no novelty (random exploration).
+    assert Imagination(DIVISION, perfect_models(), "angular_speed").world_novelty(perception(a), ACTIONS, {}) is None
+    assert imagination.world_novelty(perception(a, visible=False), ACTIONS, {}) is None
+    with pytest.raises(ValueError, match="novelty_of"):
+        ExplorationConfig(novelty_of="everything")
+
+
 def test_with_a_huber_snapshot_a_model_that_ignores_one_outlier_beats_one_that_bends_to_it():
     x = np.linspace(-1, 1, 20, dtype=np.float32)[:, None]
     y = 0.5 * x

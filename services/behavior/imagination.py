@@ -121,6 +121,26 @@ class Imagination:
         """The motivation the satisfaction model's newest STM snapshot was taken under."""
         return self.models.slots[self.satisfaction.id].motivation if self.satisfaction else ""
 
+    def world_novelty(self, p: Perception, actions: np.ndarray, other_actions: dict[str, float]) -> np.ndarray | None:
+        """Per candidate: the distance (normalized units) from each world or internal
+        model's input (the perception ``p`` and the candidate action) to the nearest sample
+        of that model's STM, summed over the models that can run; None without samples."""
+        now = {k: np.full(len(actions), v) for k, v in p.sensors.items()}
+        total, any_stm = np.zeros(len(actions)), False
+        for spec in self.dynamics:
+            stm = self.models.slots[spec.id].x
+            if not len(stm) or not all(p.visible.get(t, False) for t in spec.needs_visible_t):
+                continue
+            try:
+                x = self._inputs(spec, now, actions, other_actions)
+            except KeyError:
+                continue
+            if x.shape[1] != stm.shape[1]:
+                continue
+            total += np.sqrt(((x[:, None, :] - stm[None, :, :]) ** 2).sum(-1)).min(1)
+            any_stm = True
+        return total if any_stm else None
+
     def novelty(self, imagined: Imagined) -> np.ndarray | None:
         """Per candidate: the distance (normalized units) from its imagined satisfaction-model
         input to the nearest sample of the satisfaction model's STM; None without samples."""

@@ -18,6 +18,7 @@ from services.behavior.imagination import Imagination, Imagined
 
 
 EXPLORATION_MODES = ("random", "novelty")
+NOVELTY_OF = ("satisfaction", "world", "both")
 UNDECIDED_MODES = ("random", "scan")
 
 
@@ -32,6 +33,13 @@ class ExplorationConfig(Config):
     from a few samples instead of extrapolating one side's slope. Novelty steers only the
     first ``explore_iterations`` decisions; exploring after them is random.
 
+    ``novelty_of`` says whose data the novelty is measured against: ``satisfaction`` (the
+    above), ``world``: the candidate whose input to the world and internal models (the
+    perception now and the candidate action) lies farthest from their STMs' samples, summed
+    over the models that can run (the robot tries the action it has not tried in a state
+    like this one: a robot that only ever turned at its limits has world models that guess
+    every gentler turn), or ``both``: the sum of the two distances.
+
     ``hold`` > 1 makes exploration temporally extended (as in Dabney et al.'s
     epsilon-z-greedy): an exploring action is kept for ``hold`` decisions while the models
     can decide. Single random turns are a random walk, and a robot whose turn per
@@ -43,9 +51,11 @@ class ExplorationConfig(Config):
     epsilon_end: float = 0.05
     mode: str = "random"
     hold: int = 1
+    novelty_of: str = "satisfaction"
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(EXPLORATION_MODES))
+        check_choice("novelty_of", self.novelty_of, list(NOVELTY_OF))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("epsilon_start", self.epsilon_start, 0.0, 1.0)
         check_range("epsilon_end", self.epsilon_end, 0.0, 1.0)
@@ -151,11 +161,19 @@ class ActionSelection:
             self.scan_direction = float(self.rng.choice([-1.0, 1.0]))
         return float(self.actions.max() if self.scan_direction > 0 else self.actions.min())
 
+    def _novelty(self, imagined: Imagined) -> np.ndarray | None:
+        of = self.exploration.novelty_of
+        parts = [self.imagination.novelty(imagined) if of in ("satisfaction", "both") else None,
+                 self.imagination.world_novelty(imagined.perception, self.actions, self.other_actions)
+                 if of in ("world", "both") else None]
+        parts = [n for n in parts if n is not None]
+        return np.sum(parts, axis=0) if parts else None
+
     def _exploring(self, imagined: Imagined) -> float:
         # Novelty while the models are young (the schedule's decay); the residual epsilon
         # after it is random, so that a competent robot is not sent to the edges of what it knows.
         if self.exploration.mode == "novelty" and self.decisions <= self.exploration.explore_iterations:
-            novelty = self.imagination.novelty(imagined)
+            novelty = self._novelty(imagined)
             if novelty is not None:
                 top = np.flatnonzero(novelty >= novelty.max() - 1e-6)
                 return float(self.actions[self.rng.choice(top)])

@@ -39,7 +39,8 @@ from services.behavior.barrier import LockstepBarrier
 from services.behavior.controllers import ControllerConfig, Controllers, Probation
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
-from services.behavior.selection import EXPLORATION_MODES, ActionSelection, ExplorationConfig, UndecidedConfig
+from services.behavior.selection import (EXPLORATION_MODES, NOVELTY_OF, ActionSelection, ExplorationConfig,
+                                        UndecidedConfig)
 
 NAME = "behavior"
 DECISION_KINDS = ("imagined", "explore", "search", "no_model", "controller", "skill")
@@ -66,6 +67,7 @@ class BehaviorConfig(Config):
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
+    exploration_novelty: str = "satisfaction"     # novelty of: satisfaction | world | both (ExplorationConfig.novelty_of)
     explore_hold: int = 1                         # decisions an exploring action is kept for
     undecided: UndecidedConfig = UndecidedConfig()  # [behavior.undecided]: when the models cannot tell
     controller: ControllerConfig = ControllerConfig()
@@ -89,6 +91,7 @@ class BehaviorConfig(Config):
         check_range("candidates", self.candidates, 2, 1001)
         check_range("model_window", self.model_window, 0, 100_000)
         check_choice("exploration_mode", self.exploration_mode, list(EXPLORATION_MODES))
+        check_choice("exploration_novelty", self.exploration_novelty, list(NOVELTY_OF))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("explore_hold", self.explore_hold, 1, 1000)
         check_range("stall_report_s", self.stall_report_s, 0.01)
@@ -101,7 +104,8 @@ class BehaviorConfig(Config):
     @property
     def exploration(self) -> ExplorationConfig:
         return ExplorationConfig(explore_iterations=self.explore_iterations, epsilon_start=self.epsilon_start,
-                                 epsilon_end=self.epsilon_end, mode=self.exploration_mode, hold=self.explore_hold)
+                                 epsilon_end=self.epsilon_end, mode=self.exploration_mode, hold=self.explore_hold,
+                                 novelty_of=self.exploration_novelty)
 
 
 class Behavior:
