@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mdb.messages import Perception
-from services.dms.core import Dms, DmsConfig, SkillConfig, satisfaction
+from services.dms.core import DriveConfig, Dms, DmsConfig, SkillConfig, satisfaction
 from services.dms.store import QStore
 
 
@@ -158,3 +158,24 @@ def test_every_ended_skill_run_is_tallied_with_its_reward_under_any_policy():
     assert total == pytest.approx(sum(changes)) and total < 0   # play grows while nothing is caught
     tallied = record.summary(dms)["skill_rewards"]["play"]["chase_ball"]
     assert tallied == {"runs": runs, "mean_reward": pytest.approx(total / runs), "mean_iterations": 2.0}
+
+
+def test_the_oracle_takes_the_skill_named_for_a_motivation_unless_it_is_blocked():
+    plain = Dms(DmsConfig(policy="oracle"))
+    assert plain.oracle("rest") == "rest" and plain.oracle("energy") == "recharge"
+    chases = Dms(DmsConfig(policy="oracle", oracle_skills={"rest": "chase_ball", "play": "recharge"}))
+    assert chases.oracle("rest") == "chase_ball" and chases.oracle("energy") == "recharge"
+    assert chases.oracle("play", blocked={"recharge"}) == "chase_ball"   # a full battery: the default
+    # Rested (no drive presses), the oracle policy chases.
+    dms = Dms(DmsConfig(policy="oracle", oracle_skills={"rest": "chase_ball"},
+                        drives=[DriveConfig(name="play", target="ball", initial=0.0),
+                                DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]))
+    skill, _ = dms.step(perception(1, battery=1.0))
+    assert dms.dominant() == "rest" and skill.name == "chase_ball"
+
+
+@pytest.mark.parametrize("oracle_skills, what", [({"sleep": "rest"}, "'sleep' is no motivation"),
+                                                 ({"rest": "dance"}, "oracle_skills.rest: 'dance' is no skill")])
+def test_an_oracle_skill_that_does_not_exist_is_a_clear_config_error(oracle_skills, what):
+    with pytest.raises(ValueError, match=what):
+        DmsConfig(oracle_skills=oracle_skills)

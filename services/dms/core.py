@@ -13,8 +13,8 @@ battery). Every ``decision_every`` iterations, or at once when the dominant moti
 changes (the active skill is interrupted), the policy chooses the next skill among those
 not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
 executed skill's value with reward = change of wellbeing since it was chosen. ``random``
-(uniform over skills) and ``oracle`` (the skill of the dominant motivation) are the
-baselines the DMS benchmark compares it with.
+(uniform over skills) and ``oracle`` (the skill of the dominant motivation, or the one
+``oracle_skills`` names for it) are the baselines the DMS benchmark compares it with.
 
 The active skill's motivation defines the satisfaction published for every iteration, so
 a change of motivation changes only the satisfaction signal the MDB's satisfaction model
@@ -122,6 +122,9 @@ class DmsConfig(Config):
     drives: list[DriveConfig] = msgspec.field(default_factory=_default_drives)
     skills: list[SkillConfig] = msgspec.field(default_factory=_default_skills)
     policy: str = "q"                 # q: object Q-learning; random, oracle: baselines
+    # The oracle's skill per motivation where it is not the motivation's own (e.g. {rest =
+    # "chase_ball"}: chase whenever no drive presses); a blocked one gives way to the default.
+    oracle_skills: dict[str, str] = {}
     fixed_motivation: str = ""        # paper-faithful: no drives, no learning, only this satisfaction
     motivation_schedule: list[ScheduleEntry] = []   # scripted motivation by iteration (experiments)
     catch_distance: float = 0.35      # m: a target this close and in front counts as caught
@@ -160,6 +163,12 @@ class DmsConfig(Config):
                                  f"got {e.motivation!r}")
         if self.fixed_motivation:
             check_choice("fixed_motivation", self.fixed_motivation, motivations)
+        skills = sorted({s.name for s in self.skills})
+        for motivation, skill in self.oracle_skills.items():
+            if motivation not in motivations:
+                raise ValueError(f"oracle_skills: {motivation!r} is no motivation (expected one of {motivations})")
+            if skill not in skills:
+                raise ValueError(f"oracle_skills.{motivation}: {skill!r} is no skill (expected one of {skills})")
 
     @property
     def motivations(self) -> list[str]:
@@ -297,7 +306,11 @@ class Dms:
                 if any(p.sensors.get(sensor, -np.inf) >= v for sensor, v in limits.items())}
 
     def oracle(self, motivation: str, blocked: set[str] = frozenset()) -> str:
-        """The hand-written policy: the skill of the dominant motivation (rest otherwise)."""
+        """The hand-written policy: the skill of the dominant motivation (rest otherwise), or
+        the one ``oracle_skills`` names for it."""
+        chosen = self.config.oracle_skills.get(motivation)
+        if chosen is not None and chosen not in blocked:
+            return chosen
         for s in self.skills:
             if s.motivation == motivation and s.name not in blocked:
                 return s.name
