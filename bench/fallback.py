@@ -63,7 +63,7 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="seed 5 (which falls back early), 40 iterations, 6 placements (under a minute)")
+    ap.add_argument("--quick", action="store_true", help="seed 10 (which falls back at k = 20 in the paper experiment), 40 iterations, 6 placements (under a minute)")
     ap.add_argument("--seeds", default=None, help="seeds, e.g. 0-5 (default 0-5; --quick 5)")
     ap.add_argument("--iterations", type=int, default=None, help="iterations per seed (default 120; --quick 40)")
     ap.add_argument("--placement-seed", type=int, default=1000)
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
-    seeds = parse_seeds(ns.seeds or ("5" if ns.quick else "0-5"))
+    seeds = parse_seeds(ns.seeds or ("10" if ns.quick else "0-5"))
     iterations = ns.iterations or (40 if ns.quick else 120)
     checkpoints = [k for k in (QUICK_CHECKPOINTS if ns.quick else CHECKPOINTS) if k <= iterations]
     t0 = time.perf_counter()
