@@ -346,8 +346,7 @@ def _check_support(where: str, m: ContextModel) -> None:
         if len(bound) != len(m.inputs):
             raise ValueError(f"{where} ({m.model}).{name}: {len(bound)} values for {len(m.inputs)} inputs")
         for i, v in enumerate(bound):
-            if not math.isfinite(v):
-                raise ValueError(f"{where} ({m.model}).{name}[{i}]: must be finite, got {v}")
+            _finite(f"{where} ({m.model}).{name}[{i}]", v)
     for i, (lo, hi) in enumerate(zip(m.low, m.high)):
         if lo > hi:
             raise ValueError(f"{where} ({m.model}).low[{i}]: {lo} is above high[{i}] ({hi})")

@@ -38,7 +38,6 @@ class Imagined:
     actions: np.ndarray            # (K,) candidate values of the actuator
     satisfaction: np.ndarray       # (K,) predicted, in the satisfaction's own units
     predicted: dict[str, np.ndarray]  # sensor -> (K,) predicted values, real units
-    perception: Perception | None = None   # what the candidates were imagined from
 
     @property
     def best(self) -> int:
@@ -101,7 +100,7 @@ class Imagination:
                 predicted[name] = self.division.denormalize(name, np.clip(y[:, j], -1, 1))
         if not all(p.visible.get(t, False) for t in self.satisfaction.needs_visible_t1):
             return None
-        return Imagined(actions, self.score(p, predicted), predicted, p)
+        return Imagined(actions, self.score(p, predicted), predicted)
 
     def score(self, p: Perception, predicted: dict[str, np.ndarray]) -> np.ndarray:
         """The satisfaction model's rating of each candidate's predicted perception, in the
@@ -137,7 +136,7 @@ class Imagination:
                 continue
             if x.shape[1] != stm.shape[1]:
                 continue
-            total += np.sqrt(((x[:, None, :] - stm[None, :, :]) ** 2).sum(-1)).min(1)
+            total += _nearest(x, stm)
             any_stm = True
         return total if any_stm else None
 
@@ -148,4 +147,9 @@ class Imagination:
         if not len(stm):
             return None
         x = self._satisfaction_inputs(imagined.predicted)
-        return np.sqrt(((x[:, None, :] - stm[None, :, :]) ** 2).sum(-1)).min(1)
+        return _nearest(x, stm)
+
+
+def _nearest(x: np.ndarray, stm: np.ndarray) -> np.ndarray:
+    """Per row of ``x``: the Euclidean distance to the nearest row of ``stm``."""
+    return np.sqrt(((x[:, None, :] - stm[None, :, :]) ** 2).sum(-1)).min(1)

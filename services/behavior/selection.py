@@ -132,7 +132,7 @@ class ActionSelection:
         elif imagined is None or (scan and self._tied(imagined)):
             decision = Decision(self._scan(), "search", imagined)
         elif explore:
-            decision = Decision(self._held_or_exploring(imagined), "explore", imagined)
+            decision = Decision(self._held_or_exploring(p, imagined), "explore", imagined)
             if self.undecided.turn_back and decision.value != 0.0:
                 self.scan_direction = -float(np.sign(decision.value))
         else:
@@ -144,11 +144,11 @@ class ActionSelection:
         self.last = decision
         return decision
 
-    def _held_or_exploring(self, imagined: Imagined) -> float:
+    def _held_or_exploring(self, p: Perception, imagined: Imagined) -> float:
         if self.held is not None:
             value, left = self.held
         else:
-            value, left = self._exploring(imagined), self.exploration.hold
+            value, left = self._exploring(p, imagined), self.exploration.hold
         self.held = (value, left - 1) if left > 1 else None
         return value
 
@@ -161,19 +161,19 @@ class ActionSelection:
             self.scan_direction = float(self.rng.choice([-1.0, 1.0]))
         return float(self.actions.max() if self.scan_direction > 0 else self.actions.min())
 
-    def _novelty(self, imagined: Imagined) -> np.ndarray | None:
+    def _novelty(self, p: Perception, imagined: Imagined) -> np.ndarray | None:
         of = self.exploration.novelty_of
         parts = [self.imagination.novelty(imagined) if of in ("satisfaction", "both") else None,
-                 self.imagination.world_novelty(imagined.perception, self.actions, self.other_actions)
+                 self.imagination.world_novelty(p, self.actions, self.other_actions)
                  if of in ("world", "both") else None]
         parts = [n for n in parts if n is not None]
         return np.sum(parts, axis=0) if parts else None
 
-    def _exploring(self, imagined: Imagined) -> float:
+    def _exploring(self, p: Perception, imagined: Imagined) -> float:
         # Novelty while the models are young (the schedule's decay); the residual epsilon
         # after it is random, so that a competent robot is not sent to the edges of what it knows.
         if self.exploration.mode == "novelty" and self.decisions <= self.exploration.explore_iterations:
-            novelty = self._novelty(imagined)
+            novelty = self._novelty(p, imagined)
             if novelty is not None:
                 top = np.flatnonzero(novelty >= novelty.max() - 1e-6)
                 return float(self.actions[self.rng.choice(top)])
