@@ -4,7 +4,8 @@ A controller reads the normalized sensors of its inputs and gives a normalized a
 [-1, 1]. Its worth is the mean satisfaction the models predict over ``horizon`` imagined
 steps from start states taken from the STM: at each step the controller acts, the world
 and internal models whose outputs are among its inputs predict the next state, and the
-satisfaction model scores it. The behaviour service builds the :class:`ImaginedWorld` from
+satisfaction model scores it. A model that reads the action of the iteration before
+(``previous_<actuator>``) gets the controller's action of the step before. The behaviour service builds the :class:`ImaginedWorld` from
 the models it holds current and sends it to the controller islands (evolvers of a
 behaviour id), which evolve controllers on it; the behaviour re-scores what they send on
 the models current when it arrives, so both judge by this one function.
@@ -28,6 +29,7 @@ import numpy as np
 
 from mdb.genome import ACTIVATIONS, Genome, forward, unpack
 from mdb.messages import BehaviorContext
+from mdb.robot_config import previous_action
 
 
 def within_support(x: np.ndarray, low: np.ndarray, high: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -96,18 +98,24 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
     total = np.zeros((p, s))
     sat = world.satisfaction
     free = [np.array([n == world.actuator for n in m.inputs]) for m in world.dynamics]   # the actuator
+    before = previous_action(world.actuator)
+    previous = None
     with np.errstate(all="ignore"):
         for _ in range(horizon):
             actions = np.clip(_batched_forward(layers, population, z)[..., 0], -1, 1)   # (P, S)
+            # A model reading the action of the iteration before sees, at the first step,
+            # the controller's own action: a controller drives the robot all along.
+            previous = actions if previous is None else previous
             nxt = z.copy()
             for m, actuator in zip(world.dynamics, free):
-                x = np.stack([actions if n == world.actuator else z[..., index[n]] for n in m.inputs], -1)
+                x = np.stack([actions if n == world.actuator else previous if n == before else z[..., index[n]]
+                              for n in m.inputs], -1)
                 if m.support is not None:
                     x = within_support(x, *m.support, actuator)
                 y = np.clip(forward(m.genome, x), -1, 1)
                 for j, name in enumerate(m.outputs):
                     nxt[..., index[name]] = y[..., j]
-            z = nxt
+            z, previous = nxt, actions
             x = np.stack([z[..., index[n]] for n in sat.inputs], -1)
             total += forward(sat.genome, x)[..., 0]
     value = (total / horizon).mean(1)

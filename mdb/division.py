@@ -8,7 +8,8 @@ distance, ball angle, angular speed)(t), and the same for the dock. With
 (the paper's other division: ``w_ball`` predicts ball distance and angle at once), for
 robots whose groups are not single values. Each internal sensor
 (``internal = true`` in the robot file, e.g. battery) gets an internal model from itself
-and the action. One satisfaction model maps the world models' outputs (at t+1) to the
+and the action. With ``previous_actions`` the world models read the actions of the
+iteration before as well. One satisfaction model maps the world models' outputs (at t+1) to the
 satisfaction at t+1. An experiment can override any of this with explicit model lists.
 
 A sample enters a model's STM only when its inputs are valid: for a group's sensors that
@@ -27,7 +28,7 @@ import numpy as np
 
 from mdb.config import Config
 from mdb.keys import check_segment
-from mdb.robot_config import RobotConfig
+from mdb.robot_config import RobotConfig, previous_action
 
 SATISFACTION = "satisfaction"
 ModelKind = Literal["world", "internal", "satisfaction"]
@@ -73,6 +74,10 @@ class DivisionConfig(Config):
     # kept out of that world model's STM.
     max_change: dict[str, float] = {}
     satisfaction_range: tuple[float, float] = (0.0, 1.0)
+    # The world models also read the actions of the iteration before (the gateway's
+    # previous_<actuator>): a legged body still answers its last command, so what a turn
+    # does to a target's bearing depends on the turn before it too.
+    previous_actions: bool = False
 
 
 @dataclass(frozen=True)
@@ -138,7 +143,8 @@ class Division:
     def world_mirror_signs(self, names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Per world or internal model that reads one of ``names`` (sensors and actions whose
         sign flips in the mirror image of the robot's world: the target's bearing and the
-        turn), the signs of its inputs and of its outputs in a sample's mirror image;
+        turn; an action's ``previous_<actuator>`` with it), the signs of its inputs and of
+        its outputs in a sample's mirror image;
         ``ValueError`` naming a name no such model reads or predicts, or one whose range is
         not symmetric about 0."""
         dynamics = [s for s in self.models.values() if s.kind in ("world", "internal")]
@@ -148,6 +154,8 @@ class Division:
                 raise ValueError(f"world_mirror: {name!r} is no input or output of a world or internal model "
                                  f"(expected one of {sorted(known)})")
             self._check_symmetric("world_mirror", name, "value")
+        # A mirrored action's value of the iteration before is mirrored with it.
+        names = [*names, *(previous_action(n) for n in names if n in self.actions)]
         sign = lambda ns: np.array([-1.0 if n in names else 1.0 for n in ns], np.float32)  # noqa: E731
         return {s.id: (sign(s.inputs), sign(s.outputs)) for s in dynamics if any(n in names for n in s.inputs)}
 
@@ -238,6 +246,9 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
                 raise ValueError(f"models[{spec.id!r}]: unknown sensor {name!r}")
         models[spec.id] = spec
 
+    if conf.models and conf.previous_actions:
+        raise ValueError("previous_actions: with explicit models, list the previous_<actuator> a model reads "
+                         "in its inputs instead")
     if conf.models:
         for m in conf.models:
             vis_t = tuple(sorted({t for n in m.inputs if (t := _target_of(n, all_targets))}))
@@ -249,6 +260,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
         return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
+    world_actions = (*actions, *(previous_action(a) for a in actions)) if conf.previous_actions else actions
     world_outputs: list[str] = []
     of_group = [tuple(sorted({t for n in group if (t := _target_of(n, all_targets))})) for group in groups]
     for group, group_targets in zip(groups, of_group):
@@ -256,10 +268,11 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             # Named after its target when no other group shares that target.
             alone = len(group_targets) == 1 and of_group.count(group_targets) == 1
             name = group_targets[0] if alone else "_".join(group)
-            add(ModelSpec(f"w_{name}", "world", (*group, *actions), tuple(group), group_targets, group_targets))
+            add(ModelSpec(f"w_{name}", "world", (*group, *world_actions), tuple(group), group_targets, group_targets))
         else:
             for sensor in group:
-                add(ModelSpec(f"w_{sensor}", "world", (*group, *actions), (sensor,), group_targets, group_targets))
+                add(ModelSpec(f"w_{sensor}", "world", (*group, *world_actions), (sensor,), group_targets,
+                              group_targets))
         world_outputs.extend(group)
     if conf.internal:
         for sensor in robot.internal_sensors():

@@ -16,6 +16,7 @@ import msgspec
 import numpy as np
 
 from mdb.genome import Genome
+from mdb.robot_config import previous_action
 
 DEFAULT_MAX_PAYLOAD = 4 * 1024 * 1024
 
@@ -386,10 +387,11 @@ class BehaviorContext(Message):
                 raise ValueError(f"{where} ({m.model}): network {m.genome.layers} for {len(m.inputs)} inputs -> "
                                  f"{len(m.outputs)} outputs")
             _check_support(where, m)
-            readable = set(self.inputs) | ({self.actuator} if where != "satisfaction" else set())
+            readable = set(self.inputs) | ({self.actuator, previous_action(self.actuator)}
+                                           if where != "satisfaction" else set())
             if not set(m.inputs) <= readable:
                 raise ValueError(f"{where} ({m.model}): reads {sorted(set(m.inputs) - readable)}, neither "
-                                 "inputs nor the actuator")
+                                 "inputs nor the actuator (or its previous value)")
             if where != "satisfaction" and not set(m.outputs) <= set(self.inputs):
                 raise ValueError(f"{where} ({m.model}): predicts {sorted(set(m.outputs) - set(self.inputs))}, "
                                  "which are not inputs")

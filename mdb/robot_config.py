@@ -4,7 +4,9 @@ One TOML file per robot model (``deploy/robots/*.toml``), read by the gateway (T
 perception, ranges), and by the deliberative services (model division, normalization).
 The sensor names on the bus are the raw sensors of the robot plus, for every coloured
 target, the perception package's ``<target>_distance``, ``<target>_angle`` and
-``<target>_visible`` (1 or 0), and ``<target>_unseen`` (iterations since last seen).
+``<target>_visible`` (1 or 0), and ``<target>_unseen`` (iterations since last seen), and
+for every actuator the gateway's ``previous_<actuator>``: the value it applied in the
+iteration before (the actuator's default before the first).
 """
 
 from __future__ import annotations
@@ -15,6 +17,11 @@ from pathlib import Path
 from mdb.config import Config, check_choice, check_range, load
 
 CHANNELS = {"r": 0, "g": 1, "b": 2}
+
+
+def previous_action(actuator: str) -> str:
+    """The perception's name for the value ``actuator`` had in the iteration before."""
+    return f"previous_{actuator}"
 
 
 class Ratio(Config):
@@ -143,6 +150,11 @@ class RobotConfig(Config):
             raise ValueError("robots: at least one robot id is needed")
         if not self.actuators:
             raise ValueError("actuators: at least one actuator is needed")
+        derived = {previous_action(a.name) for a in self.actuators} | {
+            f"{t.name}_{what}" for t in self.targets for what in ("distance", "angle", "visible", "unseen")}
+        clash = sorted(derived & {s.name for s in self.sensors})
+        if clash:
+            raise ValueError(f"sensors: {clash} are names the gateway gives its perception's own values")
 
     def raw_ranges(self) -> dict[str, tuple[float, float]]:
         """Ranges of the sensors a robot sends in its frames."""
@@ -156,6 +168,8 @@ class RobotConfig(Config):
             out[f"{t.name}_angle"] = (-math.pi, math.pi)
             out[f"{t.name}_visible"] = (0.0, 1.0)
             out[f"{t.name}_unseen"] = (0.0, 1000.0)
+        for a in self.actuators:
+            out[previous_action(a.name)] = (a.min, a.max)
         return out
 
     def internal_sensors(self) -> list[str]:

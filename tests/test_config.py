@@ -200,3 +200,13 @@ def test_bad_evolver_settings_are_rejected_by_name(tmp_path, line, message):
 
     with pytest.raises(cfg.ConfigError, match=message):
         cfg.load(_write(tmp_path, f'[evolver]\nmodel = "w_ball_angle"\n{line}\n'), EvolverConfig, "evolver")
+
+
+@pytest.mark.parametrize("name", ["previous_angular_speed", "ball_angle"])
+def test_a_robot_sensor_named_like_a_value_the_gateway_derives_is_refused(tmp_path, name):
+    from mdb.robot_config import RobotConfig
+
+    text = (REPO / "deploy/robots/aibo.toml").read_text()
+    path = _write(tmp_path, text + f'\n[[sensors]]\nname = "{name}"\nmin = -1.0\nmax = 1.0\n')
+    with pytest.raises(cfg.ConfigError, match=rf"key 'sensors': \['{name}'\] are names the gateway gives"):
+        cfg.load(path, RobotConfig)

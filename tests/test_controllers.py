@@ -72,6 +72,43 @@ def test_the_batched_rollout_is_each_controller_imagined_on_its_own():
         assert batched[i] == pytest.approx(float(np.mean(total / 3)), abs=1e-5)
 
 
+def test_a_model_reading_the_previous_action_gets_the_controllers_action_of_the_step_before():
+    """At the first imagined step a controller has been driving all along (its own action is
+    the previous one); later the previous step's action. The context says so on the wire."""
+    from mdb.controllers import ImaginedModel
+
+    rng = np.random.default_rng(3)
+    names = ("ball_distance", "ball_angle", "angular_speed", "previous_angular_speed")
+    distance = Genome.from_vector([4, 3, 1], rng.uniform(-1, 1, 19).astype(np.float32))
+    bearing = Genome.from_vector([4, 3, 1], rng.uniform(-1, 1, 19).astype(np.float32))
+    satisfaction = Genome.from_vector([2, 3, 1], rng.uniform(-1, 1, 13).astype(np.float32))
+    world = ImaginedWorld(("ball_distance", "ball_angle"), "angular_speed",
+                          (ImaginedModel(distance, names, ("ball_distance",)),
+                           ImaginedModel(bearing, names, ("ball_angle",))),
+                          ImaginedModel(satisfaction, ("ball_distance", "ball_angle"), ("satisfaction",)))
+    layers = [2, 4, 1]
+    population = rng.uniform(-2, 2, (4, 17)).astype(np.float32)
+    starts = _starts(6)
+    batched = rollout(world, layers, population, starts, 3)
+    for i, vector in enumerate(population):
+        g = Genome.from_vector(layers, vector)
+        z, total, before = starts.copy(), 0.0, None
+        for _ in range(3):
+            a = np.clip(forward(g, z)[:, 0], -1, 1)
+            before = a if before is None else before
+            x = np.column_stack([z[:, 0], z[:, 1], a, before])
+            z = np.column_stack([np.clip(forward(distance, x), -1, 1)[:, 0],
+                                 np.clip(forward(bearing, x), -1, 1)[:, 0]]).astype(np.float32)
+            before = a
+            total = total + forward(satisfaction, z)[:, 0]
+        assert batched[i] == pytest.approx(float(np.mean(total / 3)), abs=1e-5)
+    ctx = _controllers().context(1, _starts())
+    reads_previous = [msgspec.structs.replace(m, inputs=list(names), genome=g)
+                      for m, g in zip(ctx.dynamics, (distance, bearing))]
+    decoded = decode(BehaviorContext, encode(msgspec.structs.replace(ctx, dynamics=reads_previous)))
+    assert ImaginedWorld.of(decoded).dynamics[1].inputs == names
+
+
 def test_the_same_context_and_seed_give_the_same_controllers():
     def run() -> np.ndarray:
         island = ControllerIsland(ControllerIslandConfig(), 2)

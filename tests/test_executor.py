@@ -276,3 +276,28 @@ def test_go_aheads_for_a_controller_that_never_comes_are_held_in_bounded_number(
 def test_a_go_ahead_naming_a_negative_controller_version_is_refused():
     with pytest.raises(ValueError, match="behavior_version"):
         Command(seq=1, actuators={}, behavior_version=-1)
+
+
+def test_the_perception_reports_the_action_applied_in_the_iteration_before():
+    """previous_<actuator>: the defaults before the first action, then what the link
+    applied (its command), or what an evaluation reports it drove the robot with."""
+    from mdb.config import resolve_path
+    from mdb.robot_config import load_robot
+    from services.robot_gateway.link import RobotLink
+    from sim.world import World, WorldConfig
+
+    robot = load_robot(resolve_path("deploy/robots/aibo.toml"))
+    perceived: list[Perception] = []
+    link = RobotLink("aibo", robot, perceived.append, lambda a: None, command_timeout_s=60.0)
+    with World(WorldConfig()) as world:
+        f = world.reset(0)
+        link.put_command(Command(seq=f.seq, actuators={"angular_speed": 0.25}))
+        assert link.iteration(f.seq, f.time, f.image, f.sensors)[0]["angular_speed"] == 0.25
+        f = world.step({"angular_speed": 0.25})
+        link.put_command(Command(seq=f.seq, actuators={"angular_speed": -0.1}))
+        link.iteration(f.seq, f.time, f.image, f.sensors)
+        link.applied({"angular_speed": 0.05})
+        f = world.step({"angular_speed": 0.05})
+        link.sense(f.seq, f.time, f.image, f.sensors)
+    previous = [(p.sensors["previous_angular_speed"], p.sensors["previous_linear_speed"]) for p in perceived]
+    assert previous == [(0.0, 0.1), (0.25, 0.1), (0.05, 0.1)]

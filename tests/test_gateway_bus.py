@@ -119,7 +119,9 @@ def test_iteration_without_command_acts_on_time_with_the_fallback(session, gatew
     p = perceptions.items[0]
     assert p.visible == {"ball": False}
     assert set(p.sensors) == {"head_angle", "battery", "bump", "ball_distance", "ball_angle",
-                              "ball_visible", "ball_unseen"}
+                              "ball_visible", "ball_unseen", "previous_angular_speed", "previous_linear_speed"}
+    # Before the first action the previous one is the actuators' defaults.
+    assert (p.sensors["previous_angular_speed"], p.sensors["previous_linear_speed"]) == (0.0, 0.1)
     assert actions.items[0].source == "hold"
     robot.close()
 

@@ -43,8 +43,20 @@ def test_explicit_models_override_the_division():
     assert list(d.models) == ["w_turn"] and d.models["w_turn"].needs_visible_t == ("ball",)
 
 
+def test_world_models_can_read_the_previous_action_too():
+    d = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], previous_actions=True))
+    m = d.models
+    assert m["w_ball_angle"].inputs == ("ball_distance", "ball_angle", "angular_speed", "previous_angular_speed")
+    assert m["i_battery"].inputs == ("battery", "angular_speed")
+    assert m["s_satisfaction"].inputs == ("ball_distance", "ball_angle", "dock_distance", "dock_angle")
+    assert d.ranges["previous_angular_speed"] == d.ranges["angular_speed"]
+
+
 @pytest.mark.parametrize("conf, message", [
     (DivisionConfig(action_inputs=["jump"]), "action_inputs: 'jump' is not an actuator"),
+    (DivisionConfig(previous_actions=True, models=[ModelOverride(id="w", kind="world", inputs=["ball_angle"],
+                                                                 target="ball_angle")]),
+     "previous_actions: with explicit models, list the previous_<actuator>"),
     (DivisionConfig(targets=["cat"]), "targets: 'cat' is not a target"),
     (DivisionConfig(models=[ModelOverride(id="x", kind="world", inputs=["sonar"], target="ball_angle")]),
      "unknown sensor 'sonar'"),
@@ -471,6 +483,22 @@ def test_world_mirror_stores_each_world_sample_with_its_mirror_image(tmp_path):
     distance = m.snapshot("w_ball_distance")
     np.testing.assert_allclose(distance.targets.array()[:2, 0], [d, d], rtol=1e-6)
     assert m.stms["s_satisfaction"].size == 3   # the satisfaction's samples are not mirrored
+
+
+def test_a_world_sample_reads_the_previous_action_of_its_perception_and_mirrors_it(tmp_path):
+    """With previous_actions the gateway's previous_angular_speed of perception t is an input
+    of the world samples (normalized as the turn is), negated with the turn in the mirror."""
+    m = Memory(MemoryConfig(division=DivisionConfig(
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]},
+        previous_actions=True), world_mirror=["ball_angle", "angular_speed"]), ROBOT, Ltm(tmp_path / "p.sqlite"))
+    for seq, (angle, turn, before) in enumerate([(0.3, 0.2, -0.1), (0.1, 0.0, 0.2)]):
+        p = _perception(seq, d=1.2, a=angle)
+        m.add_perception(Perception(seq=p.seq, stamp=p.stamp, visible=p.visible,
+                                    sensors={**p.sensors, "previous_angular_speed": before}))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": turn, "linear_speed": 0.1}))
+    d = 2 * 1.2 / 6 - 1
+    np.testing.assert_allclose(m.snapshot("w_ball_angle").inputs.array(), [[d, 0.3, 0.8, -0.4], [d, -0.3, -0.8, 0.4]],
+                               rtol=1e-6)
 
 
 @pytest.mark.parametrize("names, match", [

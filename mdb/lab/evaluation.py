@@ -202,8 +202,9 @@ class Episodes:
             if fresh is not None and previous is not None:
                 fresh.pairs.append(Pair(previous[0].seq, previous[0], previous[1], p))
             w = controller(self.world, p)
-            previous = (p, Action(seq=p.seq, stamp=p.stamp, actuators={"angular_speed": w, "linear_speed":
-                                                                        self.world.config.linear_speed}))
+            applied = {"angular_speed": w, "linear_speed": self.world.config.linear_speed}
+            link.applied(applied)
+            previous = (p, Action(seq=p.seq, stamp=p.stamp, actuators=applied))
             frame = self.world.step({"angular_speed": w})
             events = {e.kind for e in self.world.events}
             if "catch" in events:

@@ -29,7 +29,7 @@ from mdb.division import DivisionConfig, check_division, divide
 from mdb.genome import forward
 from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Motivation, Perception,
                           Satisfaction, StmIngested, StmSnapshot, StmVersion)
-from mdb.robot_config import load_robot
+from mdb.robot_config import load_robot, previous_action
 from mdb.runtime import Runtime
 from mdb.transport import Request
 from mdb.contract import Port
@@ -117,7 +117,11 @@ class Behavior:
         if conf.actuator not in self.actuator_ranges:
             raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
         lo, hi = self.actuator_ranges[conf.actuator]
-        self.required = set(robot.perception_ranges())
+        # The previous actions only where a model reads them: a gateway older than them
+        # does not send them, and the behaviour of a division without them does not need them.
+        read = {n for spec in self.division.models.values() for n in spec.inputs}
+        previous = {previous_action(a) for a in self.actuator_ranges}
+        self.required = set(robot.perception_ranges()) - (previous - read)
         self.models = CurrentModels.of(self.division, conf.model_window,
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}

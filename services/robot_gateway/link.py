@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from mdb.messages import Action, BehaviorCurrent, Command, Perception
-from mdb.robot_config import RobotConfig
+from mdb.robot_config import RobotConfig, previous_action
 from services.robot_gateway.executor import ReactiveExecutor
 from services.robot_gateway.mailbox import ANSWERED, CommandMailbox
 from services.robot_gateway.perception import Camera, TargetReading, perceive
@@ -67,6 +67,9 @@ class RobotLink:
         self._publish_perception, self._publish_action, self._trace = publish_perception, publish_action, trace
         self._on_wait, self._abort = on_wait, abort
         self._unseen = {t.name: 0 for t in config.targets}
+        # What the robot was told to do in the iteration before: the perception reports it
+        # (previous_<actuator>), since a legged body still answers its last command.
+        self._applied = config.actuator_defaults()
         self._sensed: tuple[Perception, np.ndarray, dict[str, TargetReading]] | None = None
         self.stats = LinkStats()
         self._lock = threading.Lock()
@@ -128,6 +131,8 @@ class RobotLink:
             values[f"{name}_visible"] = 1.0 if r.visible else 0.0
             values[f"{name}_unseen"] = float(min(self._unseen[name], 1000))
             visible[name] = r.visible
+        with self._lock:
+            values.update({previous_action(a): v for a, v in self._applied.items()})
         perception = Perception(seq=seq, stamp=stamp, sensors=values, visible=visible)
         self._sensed = (perception, rgb, readings)
         self._publish_perception(perception)
@@ -170,6 +175,7 @@ class RobotLink:
         perception = self._sensed[0]
         with self._lock:
             actuators, source = self.executor.decide(perception, command)
+            self._applied = {a: actuators.get(a, v) for a, v in self._applied.items()}
             s = self.stats
             s.iterations += 1
             s.last_seq = seq
@@ -180,6 +186,12 @@ class RobotLink:
         if send is not None:
             send(actuators, source)   # the robot first: publishing and tracing are off its path
         return actuators, source
+
+    def applied(self, actuators: dict[str, float]) -> None:
+        """The robot was driven with ``actuators`` by something other than :meth:`act` (an
+        evaluation's controller): the next perception reports them as the previous action."""
+        with self._lock:
+            self._applied = {a: float(actuators.get(a, v)) for a, v in self._applied.items()}
 
     def _publish(self, seq: int, actuators: dict[str, float], source: str) -> None:
         perception, rgb, readings = self._sensed
