@@ -514,3 +514,27 @@ def test_bad_world_mirror_is_named(tmp_path, names, match):
         check_memory(config)
     with pytest.raises(ValueError, match=match):
         Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+
+
+def test_a_ball_that_leaves_the_view_sideways_teaches_the_bearing_model_the_edge(tmp_path):
+    """[memory] view_exit_samples: seen at 0.4 rad (the outer half of the 30-degree half
+    view) and gone after a turn away, the bearing model gets (inputs at t -> the edge,
+    +0.52 rad); the distance model nothing; a ball gone from near the centre (caught, or
+    under the camera) gives no sample, and without the option neither does the exit."""
+    def run(option: bool, angle: float) -> Memory:
+        m = Memory(MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"],
+                                                        internal=False, ranges={"ball_angle": [-1.0, 1.0]}),
+                                view_exit_samples=option), ROBOT, Ltm(tmp_path / f"v{option}{angle}.sqlite"))
+        m.add_perception(_perception(0, d=1.2, a=angle))
+        m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": -0.25, "linear_speed": 0.1}))
+        m.add_perception(_perception(1, d=0.0, a=0.0, visible=False))
+        return m
+
+    m = run(True, 0.4)
+    np.testing.assert_allclose(m.snapshot("w_ball_angle").inputs.array(), [[2 * 1.2 / 6 - 1, 0.4, -1.0]], rtol=1e-6)
+    np.testing.assert_allclose(m.snapshot("w_ball_angle").targets.array(), [[np.radians(30)]], rtol=1e-6)
+    assert m.stms["w_ball_distance"].size == 0 and m.counters["invalid.w_ball_distance"] == 1
+    assert run(True, 0.1).stms["w_ball_angle"].size == 0
+    assert run(False, 0.4).stms["w_ball_angle"].size == 0
+    m = run(True, -0.4)
+    np.testing.assert_allclose(m.snapshot("w_ball_angle").targets.array(), [[-np.radians(30)]], rtol=1e-6)

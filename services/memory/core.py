@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -65,6 +66,11 @@ class MemoryConfig(Config):
     # that turns alike both ways). Each sample of a model reading one of them is also stored
     # mirrored, so that what a turn does on one side is known on the other.
     world_mirror: list[str] = []
+    # A target seen off-centre at t and gone at t+1 left the camera's view on that side:
+    # the bearing model then gets the sample "it went at least to the edge" (the edge's
+    # bearing as target). Without it a young model that turns each new ball out of view
+    # gets no sample that says so, and keeps doing it.
+    view_exit_samples: bool = False
 
     def __post_init__(self) -> None:
         check_range("ltm_max_per_model", self.ltm_max_per_model, 1)
@@ -94,19 +100,49 @@ class Ingest:
     completed: list[int]
 
 
-def make_sample(d: Division, spec: ModelSpec, pair: Pair) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+@dataclass(frozen=True)
+class View:
+    """Where the camera sees: its pan sensor and half its horizontal field of view (rad)."""
+
+    pan_sensor: str
+    half_fov: float
+
+    def exit_side(self, spec: ModelSpec, pair: Pair) -> float:
+        """+1 or -1 when ``spec`` is a world model of one target's bearing, that target was
+        seen in the outer half of the view at t (on the left: +1) and not at t+1 (it left
+        the view on that side); 0 otherwise. A target near the centre that vanishes did not
+        leave sideways (the teacher took it, or it went under the camera)."""
+        if spec.kind != "world" or len(spec.outputs) != 1 or len(spec.needs_visible_t1) != 1:
+            return 0.0
+        target = spec.needs_visible_t1[0]
+        if spec.outputs[0] != f"{target}_angle" or not pair.before.visible.get(target, False) or \
+                pair.after.visible.get(target, False):
+            return 0.0
+        off = pair.before.sensors[spec.outputs[0]] - pair.before.sensors.get(self.pan_sensor, 0.0)
+        return float(np.sign(off)) if abs(off) >= self.half_fov / 2 else 0.0
+
+
+def make_sample(d: Division, spec: ModelSpec, pair: Pair,
+                view: View | None = None) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
     """A model's sample (normalized inputs, targets: one per output) from one pair, or (None, why not):
     ``invalid`` when a target it needs was not seen, ``implausible`` when a sensor the world
     model reads or predicts changed more than one iteration can change it (``max_change``:
     the teacher moved the ball). The whole transition is then not the action's doing: a
     re-placed ball's new bearing is as arbitrary as its new distance, and one such sample
-    in a 20-sample STM bends the bearing model. Raises ``KeyError`` naming a sensor or
-    actuator the pair does not have."""
-    if not all(pair.before.visible.get(t, False) for t in spec.needs_visible_t) or \
-            not all(pair.after.visible.get(t, False) for t in spec.needs_visible_t1):
+    in a 20-sample STM bends the bearing model. With ``view``, a target that left the view
+    sideways gives its bearing model the edge of the view as target (:meth:`View.exit_side`).
+    Raises ``KeyError`` naming a sensor or actuator the pair does not have."""
+    exit_side = 0.0 if view is None else view.exit_side(spec, pair)
+    if not exit_side and (not all(pair.before.visible.get(t, False) for t in spec.needs_visible_t) or
+                          not all(pair.after.visible.get(t, False) for t in spec.needs_visible_t1)):
         return None, "invalid"
     source_x = pair.after.sensors if spec.kind == "satisfaction" else pair.before.sensors
     xs = [d.normalize(n, pair.action.actuators[n] if n in d.actions else source_x[n]) for n in spec.inputs]
+    if exit_side:
+        # The bearing went at least to the edge: a bound, taken as the value (the sample
+        # teaches which way the turn moved it, not how far). No max_change: t+1 has no reading.
+        edge = pair.before.sensors.get(view.pan_sensor, 0.0) + exit_side * view.half_fov
+        return (np.array(xs, np.float32), np.array([d.normalize(spec.outputs[0], edge)], np.float32)), ""
     if spec.kind == "satisfaction":
         y = [d.normalize(spec.target, pair.satisfaction.value)]
     else:
@@ -144,6 +180,8 @@ class Memory:
                        if self.config.satisfaction_mirror else None)
         self.world_mirror = (self.division.world_mirror_signs(self.config.world_mirror)
                              if self.config.world_mirror else {})
+        camera = self.robot.camera
+        self.view = View(camera.pan_sensor, math.radians(camera.hfov_deg) / 2) if self.config.view_exit_samples else None
         self.stms = {m: Stm(self.config.stm_models.get(m, self.config.stm), spec.n_inputs, spec.n_outputs)
                      for m, spec in self.division.models.items()}
         unknown = sorted(set(self.config.stm_models) - set(self.stms))
@@ -254,7 +292,7 @@ class Memory:
 
     def _sample(self, spec: ModelSpec, pair: Pair) -> tuple[np.ndarray, float] | None:
         try:
-            sample, why = make_sample(self.division, spec, pair)
+            sample, why = make_sample(self.division, spec, pair, self.view)
         except KeyError as exc:
             self.counters["missing_sensor"] += 1
             raise MemoryInputError(f"seq {pair.seq}: model {spec.id} needs {exc.args[0]!r}, "
