@@ -150,9 +150,7 @@ class RobotConfig(Config):
             raise ValueError("robots: at least one robot id is needed")
         if not self.actuators:
             raise ValueError("actuators: at least one actuator is needed")
-        derived = {previous_action(a.name) for a in self.actuators} | {
-            f"{t.name}_{what}" for t in self.targets for what in ("distance", "angle", "visible", "unseen")}
-        clash = sorted(derived & {s.name for s in self.sensors})
+        clash = sorted(set(self._derived_ranges()) & {s.name for s in self.sensors})
         if clash:
             raise ValueError(f"sensors: {clash} are names the gateway gives its perception's own values")
 
@@ -162,7 +160,11 @@ class RobotConfig(Config):
 
     def perception_ranges(self) -> dict[str, tuple[float, float]]:
         """Every sensor name published in ``Perception.sensors``, with its range."""
-        out = dict(self.raw_ranges())
+        return {**self.raw_ranges(), **self._derived_ranges()}
+
+    def _derived_ranges(self) -> dict[str, tuple[float, float]]:
+        """The values the gateway adds to the robot's own sensors, with their ranges."""
+        out: dict[str, tuple[float, float]] = {}
         for t in self.targets:
             out[f"{t.name}_distance"] = (0.0, t.max_distance)
             out[f"{t.name}_angle"] = (-math.pi, math.pi)

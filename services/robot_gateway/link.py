@@ -175,7 +175,7 @@ class RobotLink:
         perception = self._sensed[0]
         with self._lock:
             actuators, source = self.executor.decide(perception, command)
-            self._applied = {a: actuators.get(a, v) for a, v in self._applied.items()}
+            self._note_applied(actuators)
             s = self.stats
             s.iterations += 1
             s.last_seq = seq
@@ -191,7 +191,11 @@ class RobotLink:
         """The robot was driven with ``actuators`` by something other than :meth:`act` (an
         evaluation's controller): the next perception reports them as the previous action."""
         with self._lock:
-            self._applied = {a: float(actuators.get(a, v)) for a, v in self._applied.items()}
+            self._note_applied(actuators)
+
+    def _note_applied(self, actuators: dict[str, float]) -> None:
+        # Under the lock; an actuator left out keeps its value.
+        self._applied = {a: float(actuators.get(a, v)) for a, v in self._applied.items()}
 
     def _publish(self, seq: int, actuators: dict[str, float], source: str) -> None:
         perception, rgb, readings = self._sensed
