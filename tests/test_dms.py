@@ -7,6 +7,7 @@ import pytest
 
 from mdb.messages import Perception
 from services.dms.core import DriveConfig, Dms, DmsConfig, SkillConfig, satisfaction
+from services.dms.qlearning import QConfig
 from services.dms.store import QStore
 
 
@@ -44,6 +45,23 @@ def test_recharge_is_blocked_with_a_full_battery():
         skill, _ = dms.step(perception(seq, battery=1.0))
         assert skill.name != "recharge"
         assert dms.states["recharge"] == "blocked"
+
+
+@pytest.mark.parametrize("includes_blocked", [False, True])
+def test_a_skill_blocked_at_the_choices_lends_no_value_to_what_is_learned(includes_blocked):
+    """Recharging has paid in every state (its Q values high), but the battery is full: the
+    skills chosen now learn what they earn, not what the blocked recharge once did."""
+    dms = Dms(DmsConfig(decision_every=1, q=QConfig(initial_q=0.0, replay_sweeps=1,
+                                                     value_includes_blocked=includes_blocked)))
+    recharge = dms.actions["dock"].index("recharge")
+    dms.q.q["dock"][:, recharge] = 5.0
+    for seq in range(12):
+        dms.step(perception(seq, battery=1.0))
+    learned = [dms.q.q[t][:, a] for t in dms.targets for a in range(len(dms.actions[t]))
+               if (t, a) != ("dock", recharge)]
+    borrowed = max(float(np.abs(v).max()) for v in learned)
+    assert (borrowed > 1.0) == includes_blocked     # 0.9 x 5 only when the blocked skill counts
+    assert includes_blocked or all(recharge not in t[6]["dock"] for t in dms.q.transitions)
 
 
 def test_catching_relieves_the_play_drive():

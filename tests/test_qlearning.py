@@ -150,6 +150,40 @@ def test_replay_keeps_the_newest_transitions_and_stops_when_exploiting():
     assert [t[4] for t in ql2.transitions] == [0.3, 0.4, 0.5]
 
 
+@pytest.mark.parametrize("initial_q, preferred", [(1.0, "untried"), (0.0, "chase")])
+def test_values_initialised_above_what_a_skill_earns_make_the_greedy_choice_the_untried_one(initial_q, preferred):
+    """Seed 001 starts every Q value at 1. The DMS's rewards are changes of wellbeing of a few
+    hundredths, so a skill that earned +0.05 is valued (1 - a) 1 + a (0.05 + 0.9 * 1) < 1, below
+    every skill not tried yet: with about 35 choices a run for 36 values, most are untried and
+    the greedy policy is "what was tried least". Started at 0, the skill that paid is preferred."""
+    ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=0.9, alpha_decay=1.0, initial_q=initial_q),
+                         {"ball": 1}, {"ball": 3})
+    chase, rest, untried = 0, 1, 2
+    s = {"ball": 0}
+    ql.update("ball", chase, s, s, 0.05)
+    ql.update("ball", rest, s, s, -0.04)
+    assert ql.greedy(s) == ("ball", {"chase": chase, "untried": untried}[preferred])
+
+
+@pytest.mark.parametrize("includes_blocked, preferred", [(True, "rest"), (False, "chase")])
+def test_a_blocked_skill_does_not_lend_its_value_to_the_state(includes_blocked, preferred):
+    """With a full battery, recharging is blocked, but its table still holds what a recharge
+    once earned in that state. Valued over every action, resting there (which leaves the
+    battery full) borrows that value and beats a chase not tried yet, run after run; valued
+    over the actions available, resting is worth what it earns, below the untried chase."""
+    ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=0.9, alpha_decay=1.0, initial_q=0.0,
+                                 value_includes_blocked=includes_blocked), {"dock": 1, "ball": 1},
+                         {"dock": 2, "ball": 1})
+    recharge, rest, chase = 0, 1, 0
+    s = {"dock": 0, "ball": 0}
+    ql.q["dock"][0, recharge] = 0.5                          # a recharge paid here before
+    full = {"dock": [rest], "ball": [chase]}                 # now the battery is full
+    for _ in range(3):
+        ql.update("dock", rest, s, s, -0.02, allowed=full, next_allowed=full)
+    rest_value, chase_value = ql.q["dock"][0, rest], ql.q["ball"][0, chase]
+    assert (rest_value > chase_value) == (preferred == "rest")
+
+
 @pytest.mark.parametrize("over, rest_share", [("pairs", 2 / 3), ("skills", 1 / 2)])
 def test_a_skill_both_tables_hold_is_drawn_once_over_skills(over, rest_share):
     """Rest is an action of the ball's table and of the dock's: drawn over pairs it has two

@@ -223,6 +223,7 @@ class Decision:
     state: dict[str, int]
     wellbeing: float
     iteration: int
+    allowed: dict[str, list[int]] | None = None   # per target, the actions not blocked at the choice
 
 
 @dataclass
@@ -345,13 +346,13 @@ class Dms:
             if self.config.policy == "q":
                 target = self.active.skill.target
                 self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
-                              reward)
+                              reward, self.active.allowed, self._allowed(blocked))
         skill = self._choose(state, motivation, blocked)
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:
             self.motivation_changes += 1
-        self.active = Decision(skill, state, self.wellbeing(), self.iteration)
+        self.active = Decision(skill, state, self.wellbeing(), self.iteration, self._allowed(blocked))
         self.motivation_at_choice = motivation
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
@@ -375,12 +376,16 @@ class Dms:
             names = sorted({s.name for s in self.skills if s.name not in blocked})
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
-        allowed = {t: [i for i, name in enumerate(self.actions[t]) if name not in blocked] for t in self.targets}
+        allowed = self._allowed(blocked)
         by_skill = {name: [(t, a) for t in self.targets for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
         target, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))
         name = self.actions[target][action]
         return next(s for s in self.skills if s.name == name and s.target == target)
+
+    def _allowed(self, blocked: set[str]) -> dict[str, list[int]]:
+        """Per target, the indices of its actions that are not blocked."""
+        return {t: [i for i, name in enumerate(self.actions[t]) if name not in blocked] for t in self.targets}
 
     def greedy(self, state: dict[str, int], blocked: set[str] = frozenset()) -> str:
         """The skill the Q tables value most in ``state`` (no exploration)."""

@@ -51,6 +51,14 @@ class QConfig(Config):
     # runs tens of iterations: about 35 choices in 1,000). 0: seed 001's single update.
     replay_sweeps: int = 0
     replay_capacity: int = 200    # the newest transitions kept for replay
+    # The value of a state (V, and each side of the collateral term) is the best of the
+    # actions available there: a blocked skill (recharging with a full battery) is no
+    # potential action (seed 001: "potential actions are restricted by that state"). True:
+    # the best of every action, blocked or not, as before. Measured (README, "The DMS"): with
+    # Q values from 0 a recharge valued in a state with a full battery made resting there
+    # look worth the recharge it could not do, and the robot rested under play for 700+
+    # iterations on 3 of 12 held-out seeds.
+    value_includes_blocked: bool = False
 
     def __post_init__(self) -> None:
         check_range("gamma", self.gamma, 0.0, 1.0)
@@ -75,8 +83,9 @@ class ObjectQLearning:
     alpha: float = 0.0
     temperature: float = 0.0
     updates: int = 0
-    # (target, action, state, next state, reward) of the newest updates, for replay.
-    transitions: list[tuple[str, int, dict[str, int], dict[str, int], float]] = field(default_factory=list)
+    # (target, action, state, next state, reward, allowed, next allowed) of the newest
+    # updates, for replay.
+    transitions: list[tuple] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for target in self.n_states:
@@ -86,17 +95,23 @@ class ObjectQLearning:
         self.temperature = self.temperature or self.config.temperature
 
     def update(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
-               reward: float) -> float:
-        """Algorithm 3.1 for one executed (target, action); returns the new Q value."""
+               reward: float, allowed: dict[str, list[int]] | None = None,
+               next_allowed: dict[str, list[int]] | None = None) -> float:
+        """Algorithm 3.1 for one executed (target, action); returns the new Q value.
+        ``allowed`` and ``next_allowed``: per target, the actions available in ``state`` and
+        in ``next_state`` (None: every action), over which their values are taken."""
         if not math.isfinite(reward):
             raise ValueError(f"reward: must be finite, got {reward}")
         c = self.config
+        if c.value_includes_blocked:
+            allowed = next_allowed = None
         if self.exploiting:
             new_q = self.q[target][state[target], action]
         else:
-            new_q = self._apply(target, action, state, next_state, reward)
+            new_q = self._apply(target, action, state, next_state, reward, allowed, next_allowed)
             if c.replay_sweeps:
-                self.transitions.append((target, action, dict(state), dict(next_state), float(reward)))
+                self.transitions.append((target, action, dict(state), dict(next_state), float(reward),
+                                         allowed, next_allowed))
                 del self.transitions[:-c.replay_capacity]
                 for _ in range(c.replay_sweeps):
                     for t in self.transitions:
@@ -109,18 +124,27 @@ class ObjectQLearning:
         return float(new_q)
 
     def _apply(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
-               reward: float) -> float:
+               reward: float, allowed: dict[str, list[int]] | None = None,
+               next_allowed: dict[str, list[int]] | None = None) -> float:
         """Equation 3.9 with the collateral effects, at the current alpha."""
         collateral = 0.0
-        for other, table in self.q.items():
+        for other in self.q:
             if other == target:
                 continue
-            collateral += table[next_state[other]].max() - table[state[other]].max()
-        value = self.q[target][next_state[target]].max() + collateral
+            collateral += self._value(other, next_state, next_allowed) - self._value(other, state, allowed)
+        value = self._value(target, next_state, next_allowed) + collateral
         q = self.q[target][state[target], action]
         new_q = (1 - self.alpha) * q + self.alpha * (reward + self.config.gamma * value)
         self.q[target][state[target], action] = new_q
         return float(new_q)
+
+    def _value(self, target: str, state: dict[str, int], allowed: dict[str, list[int]] | None) -> float:
+        """max_a Q_target(state, a) over the available actions (0 where none is)."""
+        row = self.q[target][state[target]]
+        if allowed is None:
+            return float(row.max())
+        actions = allowed.get(target, range(len(row)))
+        return float(row[list(actions)].max()) if len(actions) else 0.0
 
     @property
     def exploiting(self) -> bool:
