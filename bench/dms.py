@@ -16,8 +16,8 @@ battery; the greedy Q policy in each visited state against the oracle's choice
 
 ``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
-Q-learning (``--set dms.q.FIELD=...``), which the two baselines do not use; any other
-setting must be the same as in PATH.
+Q-learning (``--set dms.q.FIELD=...``, ``--set dms.state_in_view=...``), which the two
+baselines do not use; any other setting must be the same as in PATH.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--baselines", metavar="PATH", action="append",
-                    help="reuse the random and oracle runs of this result (for --set dms.q.* variants; repeatable)")
+                    help="reuse the random and oracle runs of this result (for --set dms.q.* and dms.state_in_view variants; repeatable)")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-5"))
     iterations = ns.iterations or (150 if ns.quick else 1000)
@@ -109,8 +109,13 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+# Settings only the learned policy reads: the random and oracle runs are the same to the digit
+# under any value of them (checked for state_in_view, which shapes the Q state alone).
+LEARNED_ONLY = ("dms.q.", "dms.state_in_view=")
+
+
 def _not_q(settings: list[str] | None) -> list[str]:
-    return sorted(x for x in settings or [] if not x.strip().startswith("dms.q."))
+    return sorted(x for x in settings or [] if not x.strip().startswith(LEARNED_ONLY))
 
 
 def load_baselines(paths: list[str], config: str, iterations: int, seeds: list[int],
@@ -127,7 +132,7 @@ def load_baselines(paths: list[str], config: str, iterations: int, seeds: list[i
             raise SystemExit(f"--baselines {path}: {exc}") from None
         mismatch = [f"{what} {theirs!r} (here {ours!r})" for what, theirs, ours in [
             ("config", old.get("config"), config), ("iterations", old.get("iterations"), iterations),
-            ("settings other than dms.q.*", _not_q(old.get("settings")), _not_q(settings))] if theirs != ours]
+            ("settings other than dms.q.* and dms.state_in_view", _not_q(old.get("settings")), _not_q(settings))] if theirs != ours]
         if mismatch:
             raise SystemExit(f"--baselines {path}: not the same experiment: " + "; ".join(mismatch))
         by_seed.update({r["seed"]: r for r in old.get("per_seed", [])})
