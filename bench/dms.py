@@ -114,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
 LEARNED_ONLY = ("dms.q.", "dms.state_in_view=")
 
 
-def _not_q(settings: list[str] | None) -> list[str]:
+def _compared_settings(settings: list[str] | None) -> list[str]:
+    """The settings that must match for the random and oracle runs to be reused."""
     return sorted(x for x in settings or [] if not x.strip().startswith(LEARNED_ONLY))
 
 
@@ -132,7 +133,8 @@ def load_baselines(paths: list[str], config: str, iterations: int, seeds: list[i
             raise SystemExit(f"--baselines {path}: {exc}") from None
         mismatch = [f"{what} {theirs!r} (here {ours!r})" for what, theirs, ours in [
             ("config", old.get("config"), config), ("iterations", old.get("iterations"), iterations),
-            ("settings other than dms.q.* and dms.state_in_view", _not_q(old.get("settings")), _not_q(settings))] if theirs != ours]
+            (f"settings other than {', '.join(LEARNED_ONLY)}", _compared_settings(old.get("settings")),
+             _compared_settings(settings))] if theirs != ours]
         if mismatch:
             raise SystemExit(f"--baselines {path}: not the same experiment: " + "; ".join(mismatch))
         by_seed.update({r["seed"]: r for r in old.get("per_seed", [])})

@@ -337,6 +337,7 @@ class Dms:
         if not (due or interrupted or (self.active and self.active.skill.name in blocked)):
             return self.active.skill, False
         state = self.state(p, motivation)
+        allowed = self._allowed(blocked)
         if self.active is not None:
             reward = self.wellbeing() - self.active.wellbeing
             tally = self.outcomes.setdefault((self.motivation_at_choice, self.active.skill.name), [0, 0.0, 0])
@@ -346,13 +347,13 @@ class Dms:
             if self.config.policy == "q":
                 target = self.active.skill.target
                 self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
-                              reward, self.active.allowed, self._allowed(blocked))
+                              reward, self.active.allowed, allowed)
         skill = self._choose(state, motivation, blocked)
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:
             self.motivation_changes += 1
-        self.active = Decision(skill, state, self.wellbeing(), self.iteration, self._allowed(blocked))
+        self.active = Decision(skill, state, self.wellbeing(), self.iteration, allowed)
         self.motivation_at_choice = motivation
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"

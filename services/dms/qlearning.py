@@ -72,6 +72,11 @@ class QConfig(Config):
         check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
 
 
+Allowed = dict[str, list[int]]   # per target, the indices of the actions available in a state
+# (target, action, state, next state, reward, allowed, next allowed): one update, for replay.
+Transition = tuple[str, int, dict[str, int], dict[str, int], float, Allowed | None, Allowed | None]
+
+
 @dataclass
 class ObjectQLearning:
     """Q tables ``q[target]`` of shape ``(n_states[target], n_actions[target])``."""
@@ -83,9 +88,7 @@ class ObjectQLearning:
     alpha: float = 0.0
     temperature: float = 0.0
     updates: int = 0
-    # (target, action, state, next state, reward, allowed, next allowed) of the newest
-    # updates, for replay.
-    transitions: list[tuple] = field(default_factory=list)
+    transitions: list[Transition] = field(default_factory=list)   # the newest updates, for replay
 
     def __post_init__(self) -> None:
         for target in self.n_states:
@@ -95,8 +98,8 @@ class ObjectQLearning:
         self.temperature = self.temperature or self.config.temperature
 
     def update(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
-               reward: float, allowed: dict[str, list[int]] | None = None,
-               next_allowed: dict[str, list[int]] | None = None) -> float:
+               reward: float, allowed: Allowed | None = None,
+               next_allowed: Allowed | None = None) -> float:
         """Algorithm 3.1 for one executed (target, action); returns the new Q value.
         ``allowed`` and ``next_allowed``: per target, the actions available in ``state`` and
         in ``next_state`` (None: every action), over which their values are taken."""
@@ -124,8 +127,8 @@ class ObjectQLearning:
         return float(new_q)
 
     def _apply(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
-               reward: float, allowed: dict[str, list[int]] | None = None,
-               next_allowed: dict[str, list[int]] | None = None) -> float:
+               reward: float, allowed: Allowed | None = None,
+               next_allowed: Allowed | None = None) -> float:
         """Equation 3.9 with the collateral effects, at the current alpha."""
         collateral = 0.0
         for other in self.q:
@@ -138,7 +141,7 @@ class ObjectQLearning:
         self.q[target][state[target], action] = new_q
         return float(new_q)
 
-    def _value(self, target: str, state: dict[str, int], allowed: dict[str, list[int]] | None) -> float:
+    def _value(self, target: str, state: dict[str, int], allowed: Allowed | None) -> float:
         """max_a Q_target(state, a) over the available actions (0 where none is)."""
         row = self.q[target][state[target]]
         if allowed is None:
@@ -153,7 +156,7 @@ class ObjectQLearning:
         return c.exploit_at_min and self.updates > c.alpha_hold_updates and self.alpha <= c.alpha_min
 
     def choose(self, state: dict[str, int], rng: np.random.Generator,
-               allowed: dict[str, list[int]] | None = None,
+               allowed: Allowed | None = None,
                skills: list[list[tuple[str, int]]] | None = None) -> tuple[str, int]:
         """A (target, action) by Boltzmann exploration over every target's actions, or
         (``boltzmann_over = "skills"`` and ``skills``, each skill's (target, action) pairs)
