@@ -16,7 +16,7 @@ battery; the greedy Q policy in each visited state against the oracle's choice
 
 ``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
-Q-learning (``--set dms.q.FIELD=...``, ``--set dms.state_in_view=...``), which the two
+Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``, ``dms.reward_exponent=...``), which the two
 baselines do not use; any other setting must be the same as in PATH.
 """
 
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
 # Settings only the learned policy reads: the random and oracle runs are the same to the digit
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
-LEARNED_ONLY = ("dms.q.", "dms.state_in_view=")
+LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.reward_exponent=")
 
 
 def _compared_settings(settings: list[str] | None) -> list[str]:

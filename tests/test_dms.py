@@ -197,3 +197,32 @@ def test_the_oracle_takes_the_skill_named_for_a_motivation_unless_it_is_blocked(
 def test_an_oracle_skill_that_does_not_exist_is_a_clear_config_error(oracle_skills, what):
     with pytest.raises(ValueError, match=what):
         DmsConfig(oracle_skills=oracle_skills)
+
+
+@pytest.mark.parametrize("exponent", [1.0, 2.0])
+def test_the_reward_is_the_fall_of_the_drives_raised_to_the_reward_exponent(exponent):
+    """The same drain of the battery, once from nearly full and once from nearly flat: the
+    change of wellbeing is the same; with a convex drive (exponent 2) the deeper deficit
+    costs more. Wellbeing, what is published and scored, is linear either way."""
+    def reward_of_drain(start: float) -> float:
+        dms = Dms(DmsConfig(policy="oracle", decision_every=1, reward_exponent=exponent,
+                            drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
+                                    DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]))
+        dms.step(perception(1, battery=start))
+        wellbeing = dms.wellbeing()
+        dms.step(perception(2, battery=start - 0.1))
+        assert dms.wellbeing() == pytest.approx(wellbeing - 0.05)   # (0.1 of one of two drives)
+        (_, total, _), = dms.outcomes.values()
+        return total
+
+    shallow, deep = reward_of_drain(0.9), reward_of_drain(0.2)
+    if exponent == 1.0:
+        assert shallow == pytest.approx(-0.05) and deep == pytest.approx(-0.05)
+    else:
+        # 1 - battery from 0.1 to 0.2 and from 0.8 to 0.9, squared, over two drives.
+        assert shallow == pytest.approx(-(0.2**2 - 0.1**2) / 2) and deep == pytest.approx(-(0.9**2 - 0.8**2) / 2)
+
+
+def test_a_reward_exponent_below_one_is_a_clear_config_error():
+    with pytest.raises(ValueError, match="reward_exponent"):
+        DmsConfig(reward_exponent=0.5)

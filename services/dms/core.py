@@ -12,7 +12,8 @@ is ``ready``, ``activated`` or ``blocked`` (its preconditions fail: recharging w
 battery). Every ``decision_every`` iterations, or at once when the dominant motivation
 changes (the active skill is interrupted), the policy chooses the next skill among those
 not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
-executed skill's value with reward = change of wellbeing since it was chosen. ``random``
+executed skill's value with reward = change of wellbeing since it was chosen (or, with
+``reward_exponent`` > 1, of a convex function of the drives). ``random``
 (uniform over skills) and ``oracle`` (the skill of the dominant motivation, or the one
 ``oracle_skills`` names for it) are the baselines the DMS benchmark compares it with.
 
@@ -137,6 +138,12 @@ class DmsConfig(Config):
     state_in_view: bool = True
     max_distance: float = 3.0         # m: satisfaction 0 this far or farther
     max_angle: float = 1.5708         # rad: satisfaction 0 at this bearing or more
+    # The Q update's reward is the fall of the weighted mean of the drives raised to this
+    # power while the skill ran (homeostatic reinforcement learning, Keramati & Gutkin 2014:
+    # a convex drive makes a deficit cost more the deeper it is). 1: the change of wellbeing
+    # (seed 001). Wellbeing itself, what the DMS publishes and the benchmark scores, stays the
+    # linear 1 - mean drive whatever this is.
+    reward_exponent: float = 1.0
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
 
@@ -144,6 +151,7 @@ class DmsConfig(Config):
         check_choice("policy", self.policy, POLICIES)
         check_range("decision_every", self.decision_every, 1)
         check_range("rest_below", self.rest_below, 0.0, 1.0)
+        check_range("reward_exponent", self.reward_exponent, 1.0)
         names = [d.name for d in self.drives]
         if len(set(names)) != len(names):
             raise ValueError(f"drives: duplicate names {names}")
@@ -221,7 +229,7 @@ class Skill:
 class Decision:
     skill: Skill
     state: dict[str, int]
-    wellbeing: float
+    comfort: float          # :meth:`Dms.comfort` at the choice: what the reward is the change from
     iteration: int
     allowed: dict[str, list[int]] | None = None   # per target, the actions not blocked at the choice
 
@@ -265,6 +273,18 @@ class Dms:
         if total <= 0:
             return 1.0
         return float(1.0 - sum(weights[k] * v for k, v in self.drives.items()) / total)
+
+    def comfort(self) -> float:
+        """1 - the weighted mean of the drives raised to ``reward_exponent``: what the Q
+        update's reward is the change of (the wellbeing itself at exponent 1)."""
+        n = self.config.reward_exponent
+        if n == 1.0:
+            return self.wellbeing()
+        weights = {d.name: d.weight for d in self.config.drives}
+        total = sum(weights.values())
+        if total <= 0:
+            return 1.0
+        return float(1.0 - sum(weights[k] * v ** n for k, v in self.drives.items()) / total)
 
     def dominant(self, seq: int | None = None) -> str:
         scripted = self.config.scripted(self.iteration if seq is None else seq)
@@ -328,7 +348,7 @@ class Dms:
             changed = previous is not None and previous.motivation != skill.motivation
             self.motivation_changes += changed
             if previous != skill:
-                self.active = Decision(skill, self.state(p, motivation), self.wellbeing(), self.iteration)
+                self.active = Decision(skill, self.state(p, motivation), self.comfort(), self.iteration)
             self.states = {s.name: ("activated" if s.name == skill.name else "ready") for s in self.skills}
             return skill, changed
         blocked = self._blocked(p)
@@ -339,7 +359,7 @@ class Dms:
         state = self.state(p, motivation)
         allowed = self._allowed(blocked)
         if self.active is not None:
-            reward = self.wellbeing() - self.active.wellbeing
+            reward = self.comfort() - self.active.comfort
             tally = self.outcomes.setdefault((self.motivation_at_choice, self.active.skill.name), [0, 0.0, 0])
             tally[0] += 1
             tally[1] += reward
@@ -353,7 +373,7 @@ class Dms:
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:
             self.motivation_changes += 1
-        self.active = Decision(skill, state, self.wellbeing(), self.iteration, allowed)
+        self.active = Decision(skill, state, self.comfort(), self.iteration, allowed)
         self.motivation_at_choice = motivation
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
