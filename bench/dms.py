@@ -209,7 +209,8 @@ def report(result: dict) -> None:
           f"{fmt(result['median_policy_agreement'], '.2f')}; flat-battery iterations (all seeds) "
           + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
           + f" ({result.get('wall_s', '-')} s)")
-    print("reward (change of wellbeing) per ended skill run, all seeds: runs, mean reward, mean length")
+    print("reward (the Q update's: the change of wellbeing, or of the drives' powers with dms.reward_exponent) "
+          "per ended skill run, all seeds: runs, mean reward, mean length")
     for policy, rewards in result["skill_rewards"].items():
         print(f"  {policy:>6}: " + "; ".join(
             f"{m}/{s} {r['runs']} {r['mean_reward']:+.3f} {r['mean_iterations']:.0f}it"

@@ -72,7 +72,7 @@ class DmsRecord:
                 "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
                 "greedy_policy": policy, "policy_agreement": agreement,
-                # The reward (change of wellbeing) of each skill run that ended, by the
+                # The reward (Dms.comfort's change) of each skill run that ended, by the
                 # motivation it was chosen under: what Q-learning learns from.
                 "skill_rewards": rewards}
 
