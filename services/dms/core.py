@@ -267,24 +267,21 @@ class Dms:
 
     # --- drives ---------------------------------------------------------------------
 
-    def wellbeing(self) -> float:
+    def _drives_met(self, power: float) -> float:
+        """1 - the weighted mean of the drives raised to ``power``."""
         weights = {d.name: d.weight for d in self.config.drives}
         total = sum(weights.values())
         if total <= 0:
             return 1.0
-        return float(1.0 - sum(weights[k] * v for k, v in self.drives.items()) / total)
+        return float(1.0 - sum(weights[k] * v ** power for k, v in self.drives.items()) / total)
+
+    def wellbeing(self) -> float:
+        return self._drives_met(1.0)
 
     def comfort(self) -> float:
-        """1 - the weighted mean of the drives raised to ``reward_exponent``: what the Q
-        update's reward is the change of (the wellbeing itself at exponent 1)."""
-        n = self.config.reward_exponent
-        if n == 1.0:
-            return self.wellbeing()
-        weights = {d.name: d.weight for d in self.config.drives}
-        total = sum(weights.values())
-        if total <= 0:
-            return 1.0
-        return float(1.0 - sum(weights[k] * v ** n for k, v in self.drives.items()) / total)
+        """What the Q update's reward is the change of: the drives raised to
+        ``reward_exponent`` (the wellbeing itself at 1)."""
+        return self._drives_met(self.config.reward_exponent)
 
     def dominant(self, seq: int | None = None) -> str:
         scripted = self.config.scripted(self.iteration if seq is None else seq)
