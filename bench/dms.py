@@ -16,8 +16,9 @@ battery; the greedy Q policy in each visited state against the oracle's choice
 
 ``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
-Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``, ``dms.reward_exponent=...``), which the two
-baselines do not use; any other setting must be the same as in PATH.
+Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``,
+``dms.reward_exponent=...``), which the two baselines do not use; any other setting must be
+the same as in PATH.
 """
 
 from __future__ import annotations
@@ -72,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--baselines", metavar="PATH", action="append",
-                    help="reuse the random and oracle runs of this result (for --set dms.q.* and dms.state_in_view variants; repeatable)")
+                    help="reuse the random and oracle runs of this result (for --set variants of "
+                         f"{', '.join(LEARNED_ONLY)}; repeatable)")
     ns = ap.parse_args(argv)
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-5"))
     iterations = ns.iterations or (150 if ns.quick else 1000)

@@ -365,7 +365,7 @@ class Dms:
                 target = self.active.skill.target
                 self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
                               reward, self.active.allowed, allowed)
-        skill = self._choose(state, motivation, blocked)
+        skill = self._choose(state, motivation, blocked, allowed)
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:
@@ -385,7 +385,8 @@ class Dms:
             return True
         return "caught" in skill.ends_on and self._caught(p, skill.target)
 
-    def _choose(self, state: dict[str, int], motivation: str, blocked: set[str]) -> Skill:
+    def _choose(self, state: dict[str, int], motivation: str, blocked: set[str],
+                allowed: dict[str, list[int]]) -> Skill:
         policy = self.config.policy
         if policy == "oracle":
             name = self.oracle(motivation, blocked)
@@ -394,7 +395,6 @@ class Dms:
             names = sorted({s.name for s in self.skills if s.name not in blocked})
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
-        allowed = self._allowed(blocked)
         by_skill = {name: [(t, a) for t in self.targets for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
         target, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))
