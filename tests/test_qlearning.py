@@ -203,3 +203,28 @@ def test_a_skill_both_tables_hold_is_drawn_once_over_skills(over, rest_share):
 def test_an_unknown_boltzmann_choice_is_refused():
     with pytest.raises(ValueError, match="boltzmann_over"):
         QConfig(boltzmann_over="targets")
+
+
+@pytest.mark.parametrize("scale", [0.01, 1.0, 100.0])
+def test_a_relative_temperature_draws_alike_whatever_the_rewards_scale(scale):
+    """Relative: the best skill is drawn exp(1 / temperature) times as often as the worst,
+    whether the values are hundredths apart or hundreds; absolute, hundredths are near
+    random."""
+    def shares(relative: bool) -> np.ndarray:
+        ql = ObjectQLearning(QConfig(temperature=0.5, temperature_relative=relative), {"ball": 1}, {"ball": 3})
+        ql.q["ball"][0] = np.array([1.0, 0.5, 0.0]) * scale
+        rng = np.random.default_rng(0)
+        picks = [ql.choose({"ball": 0}, rng)[1] for _ in range(4000)]
+        return np.bincount(picks, minlength=3) / len(picks)
+
+    expected = np.exp(np.array([1.0, 0.5, 0.0]) / 0.5)
+    assert shares(True) == pytest.approx(expected / expected.sum(), abs=0.03)
+    if scale == 0.01:
+        assert shares(False) == pytest.approx([1 / 3] * 3, abs=0.04)
+
+
+def test_a_relative_temperature_draws_equal_values_alike():
+    ql = ObjectQLearning(QConfig(temperature_relative=True, initial_q=0.0), {"ball": 1}, {"ball": 2})
+    rng = np.random.default_rng(0)
+    picks = [ql.choose({"ball": 0}, rng)[1] for _ in range(2000)]
+    assert sum(picks) / len(picks) == pytest.approx(0.5, abs=0.04)

@@ -38,6 +38,12 @@ class QConfig(Config):
     temperature: float = 0.2      # Boltzmann temperature
     temperature_min: float = 0.02
     temperature_decay: float = 0.999
+    # False: Boltzmann over the Q values divided by the temperature, which then is in the
+    # rewards' units. True: over the Q values divided by the temperature times their spread
+    # in the state (best minus worst candidate), so that the temperature says how much more
+    # often the best skill is drawn than the worst (exp(1 / temperature) times) whatever the
+    # scale of the rewards; equal values are drawn alike.
+    temperature_relative: bool = False
     # What Boltzmann exploration draws from: every skill once, valued at its best (target,
     # action) pair, so that a skill every target's table holds (rest) is not drawn once per
     # target; or ("pairs") every pair. Measured (README, "The DMS"): 12 seeds x 1,000
@@ -169,10 +175,18 @@ class ObjectQLearning:
         if not groups:
             raise ValueError("choose: no action is allowed")
         best = [max(g, key=lambda ta: self.q[ta[0]][state[ta[0]], ta[1]]) for g in groups]
-        v = np.array([self.q[t][state[t], a] for t, a in best]) / self.temperature
-        p = np.exp(v - v.max())
+        v = np.array([self.q[t][state[t], a] for t, a in best])
+        v = (v - v.max()) / (self.temperature * self._scale(v))
+        p = np.exp(v)
         p /= p.sum()
         return best[int(rng.choice(len(best), p=p))]
+
+    def _scale(self, values: np.ndarray) -> float:
+        """What the temperature is a fraction of: 1, or the values' spread (relative)."""
+        if not self.config.temperature_relative:
+            return 1.0
+        spread = float(values.max() - values.min())
+        return spread if spread > 1e-12 else math.inf
 
     def greedy(self, state: dict[str, int]) -> tuple[str, int]:
         best = max(((t, a, table[state[t], a]) for t, table in self.q.items() for a in range(table.shape[1])),
