@@ -228,3 +228,22 @@ def test_a_relative_temperature_draws_equal_values_alike():
     rng = np.random.default_rng(0)
     picks = [ql.choose({"ball": 0}, rng)[1] for _ in range(2000)]
     assert sum(picks) / len(picks) == pytest.approx(0.5, abs=0.04)
+
+
+@pytest.mark.parametrize("average", [False, True])
+def test_averaged_replay_counts_an_unlucky_run_as_one_among_its_kind(average):
+    """Recharging paid 0 three times, then a search that never found the dock cost 0.1;
+    resting costs 0.05 each time. Replayed one after the other at a high alpha, the recharge
+    is worth about its last run (below resting); averaged, about the mean of its runs."""
+    ql = ObjectQLearning(QConfig(gamma=0.0, alpha_start=0.9, alpha_hold_updates=100, initial_q=0.0,
+                                 replay_sweeps=10, replay_average=average), {"dock": 1}, {"dock": 2})
+    s = {"dock": 0}
+    recharge, rest = 0, 1
+    for reward in (0.0, 0.0, 0.0, -0.1):
+        ql.update("dock", recharge, s, s, reward)
+        ql.update("dock", rest, s, s, -0.05)
+    if average:
+        assert ql.q["dock"][0, recharge] == pytest.approx(-0.025, abs=1e-6)
+        assert ql.q["dock"][0, recharge] > ql.q["dock"][0, rest]
+    else:
+        assert ql.q["dock"][0, recharge] < ql.q["dock"][0, rest]

@@ -57,6 +57,13 @@ class QConfig(Config):
     # runs tens of iterations: about 35 choices in 1,000). 0: seed 001's single update.
     replay_sweeps: int = 0
     replay_capacity: int = 200    # the newest transitions kept for replay
+    # False: each sweep applies the stored transitions one after the other, so at a high
+    # alpha a (state, action)'s value is about its newest run's. True: each sweep moves
+    # every stored (target, state, action) towards the mean of its stored runs' targets
+    # (r + gamma V), so that one unlucky run (a recharge that never found the dock) counts
+    # as one run among its kind's, not as the last word (fitted Q iteration on the replay
+    # buffer, Ernst et al. 2005).
+    replay_average: bool = False
     # The value of a state (V, and each side of the collateral term) is the best of the
     # actions available there: a blocked skill (recharging with a full battery) is no
     # potential action (seed 001: "potential actions are restricted by that state"). True:
@@ -123,8 +130,11 @@ class ObjectQLearning:
                                          allowed, next_allowed))
                 del self.transitions[:-c.replay_capacity]
                 for _ in range(c.replay_sweeps):
-                    for t in self.transitions:
-                        self._apply(*t)
+                    if c.replay_average:
+                        self._sweep_average()
+                    else:
+                        for t in self.transitions:
+                            self._apply(*t)
                 new_q = self.q[target][state[target], action]
         self.updates += 1
         if self.updates > c.alpha_hold_updates:
@@ -136,16 +146,31 @@ class ObjectQLearning:
                reward: float, allowed: Allowed | None = None,
                next_allowed: Allowed | None = None) -> float:
         """Equation 3.9 with the collateral effects, at the current alpha."""
+        q = self.q[target][state[target], action]
+        new_q = (1 - self.alpha) * q + self.alpha * self._target(target, state, next_state, reward, allowed,
+                                                                  next_allowed)
+        self.q[target][state[target], action] = new_q
+        return float(new_q)
+
+    def _target(self, target: str, state: dict[str, int], next_state: dict[str, int], reward: float,
+                allowed: Allowed | None, next_allowed: Allowed | None) -> float:
+        """r + gamma V, V being the next state's value plus the collateral effects."""
         collateral = 0.0
         for other in self.q:
             if other == target:
                 continue
             collateral += self._value(other, next_state, next_allowed) - self._value(other, state, allowed)
-        value = self._value(target, next_state, next_allowed) + collateral
-        q = self.q[target][state[target], action]
-        new_q = (1 - self.alpha) * q + self.alpha * (reward + self.config.gamma * value)
-        self.q[target][state[target], action] = new_q
-        return float(new_q)
+        return reward + self.config.gamma * (self._value(target, next_state, next_allowed) + collateral)
+
+    def _sweep_average(self) -> None:
+        """One replay sweep of ``replay_average``: every stored (target, state, action) moves
+        towards the mean target of its stored transitions, all from the same Q values."""
+        targets: dict[tuple[str, int, int], list[float]] = {}
+        for target, action, state, next_state, reward, allowed, next_allowed in self.transitions:
+            targets.setdefault((target, state[target], action), []).append(
+                self._target(target, state, next_state, reward, allowed, next_allowed))
+        for (target, s, a), ys in targets.items():
+            self.q[target][s, a] = (1 - self.alpha) * self.q[target][s, a] + self.alpha * float(np.mean(ys))
 
     def _value(self, target: str, state: dict[str, int], allowed: Allowed | None) -> float:
         """max_a Q_target(state, a) over the available actions (0 where none is)."""
