@@ -223,6 +223,27 @@ def test_the_reward_is_the_fall_of_the_drives_raised_to_the_reward_exponent(expo
         assert shallow == pytest.approx(-(0.2**2 - 0.1**2) / 2) and deep == pytest.approx(-(0.9**2 - 0.8**2) / 2)
 
 
+def test_a_cost_reward_is_minus_the_discounted_deficits_of_the_run():
+    """reward = "cost": each iteration the skill ran adds its deficit (here 0.45: play 0.5,
+    energy 0.4), discounted by gamma per decision_every iterations and counted in units of
+    decision_every; a run of one period at a constant deficit costs its discounted mean."""
+    period, gamma = 10, 0.9
+    dms = Dms(DmsConfig(policy="oracle", decision_every=period, reward="cost", q=QConfig(gamma=gamma),
+                        drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
+                                DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]))
+    for seq in range(1, period + 2):      # the choice, then one period
+        dms.step(perception(seq, battery=0.6, ball=(2.0, 1.0)))
+    (runs, total, iterations), = dms.outcomes.values()
+    assert (runs, iterations) == (1, period)
+    assert total == pytest.approx(-0.45 * sum(gamma ** (k / period) for k in range(period)) / period)
+    assert dms._reward(dms.active) == (0.0, 1.0)   # the next run has not run yet: no cost, no discount
+
+
+def test_an_unknown_reward_is_a_clear_config_error():
+    with pytest.raises(ValueError, match="reward"):
+        DmsConfig(reward="level")
+
+
 def test_a_reward_exponent_below_one_is_a_clear_config_error():
     with pytest.raises(ValueError, match="reward_exponent"):
         DmsConfig(reward_exponent=0.5)

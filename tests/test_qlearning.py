@@ -247,3 +247,15 @@ def test_averaged_replay_counts_an_unlucky_run_as_one_among_its_kind(average):
         assert ql.q["dock"][0, recharge] > ql.q["dock"][0, rest]
     else:
         assert ql.q["dock"][0, recharge] < ql.q["dock"][0, rest]
+
+
+def test_a_semi_markov_discount_replaces_gamma_for_one_update_and_its_replays():
+    """A skill that ran two periods passes gamma squared: the next state's value counts
+    that much, in the update and each time the transition is replayed."""
+    ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=1.0, alpha_hold_updates=100, initial_q=0.0,
+                                 replay_sweeps=3), {"ball": 2}, {"ball": 1})
+    ql.q["ball"][1, 0] = -1.0                                # the next state's value
+    assert ql.update("ball", 0, {"ball": 0}, {"ball": 1}, -0.1, discount=0.81) == pytest.approx(-0.1 - 0.81)
+    assert ql.update("ball", 0, {"ball": 0}, {"ball": 1}, -0.1) == pytest.approx(-0.1 - 0.9)  # gamma again
+    with pytest.raises(ValueError, match="discount"):
+        ql.update("ball", 0, {"ball": 0}, {"ball": 1}, -0.1, discount=1.5)

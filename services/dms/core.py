@@ -13,7 +13,8 @@ battery). Every ``decision_every`` iterations, or at once when the dominant moti
 changes (the active skill is interrupted), the policy chooses the next skill among those
 not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
 executed skill's value with reward = change of wellbeing since it was chosen (or, with
-``reward_exponent`` > 1, of a convex function of the drives). ``random``
+``reward_exponent`` > 1, of a convex function of the drives; or, ``reward = "cost"``,
+minus the discounted deficits of the iterations it ran, a semi-Markov update). ``random``
 (uniform over skills) and ``oracle`` (the skill of the dominant motivation, or the one
 ``oracle_skills`` names for it) are the baselines the DMS benchmark compares it with.
 
@@ -39,6 +40,7 @@ from services.dms.qlearning import ObjectQLearning, QConfig
 
 REST = "rest"
 POLICIES = ("q", "random", "oracle")
+REWARDS = ("change", "cost")
 DriveKind = Literal["growing", "deficit"]
 SkillState = Literal["ready", "activated", "blocked"]
 
@@ -144,11 +146,23 @@ class DmsConfig(Config):
     # (seed 001). Wellbeing itself, what the DMS publishes and the benchmark scores, stays the
     # linear 1 - mean drive whatever this is.
     reward_exponent: float = 1.0
+    # "change": the reward above, over the skill's run, and the next state's value discounted
+    # by gamma per choice (seed 001). "cost": a semi-Markov reward (Bradtke and Duff 1995),
+    # minus the deficit (1 - comfort: the weighted mean of the drives raised to
+    # reward_exponent) of every iteration the skill ran, discounted by gamma per
+    # decision_every iterations and counted in units of decision_every iterations, and the
+    # next state's value discounted by gamma to the power of the run's length in those
+    # units. With the Q state the motivation alone, a change of drive leaves every state
+    # worth about what it can gain back (a deep deficit looks as good as a met one), so the
+    # skills' values differ by about (1 - gamma) of their effect; a cost ranks them by the
+    # deficits that follow each.
+    reward: str = "change"
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
 
     def __post_init__(self) -> None:
         check_choice("policy", self.policy, POLICIES)
+        check_choice("reward", self.reward, REWARDS)
         check_range("decision_every", self.decision_every, 1)
         check_range("rest_below", self.rest_below, 0.0, 1.0)
         check_range("reward_exponent", self.reward_exponent, 1.0)
@@ -232,6 +246,7 @@ class Decision:
     comfort: float          # :meth:`Dms.comfort` at the choice: what the reward is the change from
     iteration: int
     allowed: dict[str, list[int]] | None = None   # per target, the actions not blocked at the choice
+    cost: float = 0.0       # reward = "cost": the discounted deficits of the iterations it ran
 
 
 @dataclass
@@ -338,6 +353,8 @@ class Dms:
         """One iteration: update drives; learn and choose when due. (active skill, changed)."""
         self.iteration += 1
         self._update_drives(p)
+        if self.active is not None:
+            self._accrue(self.active)
         motivation = self.dominant(p.seq)
         if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
             skill = next(s for s in self.skills if s.motivation == motivation)
@@ -356,7 +373,7 @@ class Dms:
         state = self.state(p, motivation)
         allowed = self._allowed(blocked)
         if self.active is not None:
-            reward = self.comfort() - self.active.comfort
+            reward, discount = self._reward(self.active)
             tally = self.outcomes.setdefault((self.motivation_at_choice, self.active.skill.name), [0, 0.0, 0])
             tally[0] += 1
             tally[1] += reward
@@ -364,7 +381,7 @@ class Dms:
             if self.config.policy == "q":
                 target = self.active.skill.target
                 self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
-                              reward, self.active.allowed, allowed)
+                              reward, self.active.allowed, allowed, discount)
         skill = self._choose(state, motivation, blocked, allowed)
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation
@@ -375,6 +392,23 @@ class Dms:
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
         return skill, changed
+
+    def _periods(self, active: Decision) -> float:
+        """How long ``active`` has run, in units of ``decision_every`` iterations."""
+        return (self.iteration - active.iteration) / self.config.decision_every
+
+    def _accrue(self, active: Decision) -> None:
+        """Add this iteration's deficit, discounted from the choice on, to the run's cost."""
+        if self.config.reward == "cost":
+            ran = self._periods(active) - 1.0 / self.config.decision_every   # 0 at the first iteration
+            active.cost += (1.0 - self.comfort()) * self.config.q.gamma ** ran / self.config.decision_every
+
+    def _reward(self, active: Decision) -> tuple[float, float | None]:
+        """The Q update's reward for the run of ``active`` that ends now, and the discount of
+        the next state's value (None: gamma, one choice)."""
+        if self.config.reward == "cost":
+            return -active.cost, self.config.q.gamma ** self._periods(active)
+        return self.comfort() - active.comfort, None
 
     def _ended(self, active: Decision, p: Perception) -> bool:
         """The active skill's working mode says it is done (see :class:`SkillConfig`)."""

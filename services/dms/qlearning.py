@@ -86,8 +86,9 @@ class QConfig(Config):
 
 
 Allowed = dict[str, list[int]]   # per target, the indices of the actions available in a state
-# (target, action, state, next state, reward, allowed, next allowed): one update, for replay.
-Transition = tuple[str, int, dict[str, int], dict[str, int], float, Allowed | None, Allowed | None]
+# (target, action, state, next state, reward, allowed, next allowed, discount): one update,
+# for replay.
+Transition = tuple[str, int, dict[str, int], dict[str, int], float, Allowed | None, Allowed | None, float]
 
 
 @dataclass
@@ -112,22 +113,27 @@ class ObjectQLearning:
 
     def update(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
                reward: float, allowed: Allowed | None = None,
-               next_allowed: Allowed | None = None) -> float:
+               next_allowed: Allowed | None = None, discount: float | None = None) -> float:
         """Algorithm 3.1 for one executed (target, action); returns the new Q value.
         ``allowed`` and ``next_allowed``: per target, the actions available in ``state`` and
-        in ``next_state`` (None: every action), over which their values are taken."""
+        in ``next_state`` (None: every action), over which their values are taken.
+        ``discount``: what the next state's value is discounted by (None: ``gamma``; a
+        semi-Markov update passes gamma to the power of the action's duration)."""
         if not math.isfinite(reward):
             raise ValueError(f"reward: must be finite, got {reward}")
         c = self.config
+        discount = c.gamma if discount is None else discount
+        if not 0.0 <= discount <= 1.0:
+            raise ValueError(f"discount: must be in [0, 1], got {discount}")
         if c.value_includes_blocked:
             allowed = next_allowed = None
         if self.exploiting:
             new_q = self.q[target][state[target], action]
         else:
-            new_q = self._apply(target, action, state, next_state, reward, allowed, next_allowed)
+            new_q = self._apply(target, action, state, next_state, reward, allowed, next_allowed, discount)
             if c.replay_sweeps:
                 self.transitions.append((target, action, dict(state), dict(next_state), float(reward),
-                                         allowed, next_allowed))
+                                         allowed, next_allowed, discount))
                 del self.transitions[:-c.replay_capacity]
                 for _ in range(c.replay_sweeps):
                     if c.replay_average:
@@ -144,31 +150,33 @@ class ObjectQLearning:
 
     def _apply(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
                reward: float, allowed: Allowed | None = None,
-               next_allowed: Allowed | None = None) -> float:
+               next_allowed: Allowed | None = None, discount: float | None = None) -> float:
         """Equation 3.9 with the collateral effects, at the current alpha."""
         q = self.q[target][state[target], action]
         new_q = (1 - self.alpha) * q + self.alpha * self._target(target, state, next_state, reward, allowed,
-                                                                  next_allowed)
+                                                                  next_allowed, discount)
         self.q[target][state[target], action] = new_q
         return float(new_q)
 
     def _target(self, target: str, state: dict[str, int], next_state: dict[str, int], reward: float,
-                allowed: Allowed | None, next_allowed: Allowed | None) -> float:
-        """r + gamma V, V being the next state's value plus the collateral effects."""
+                allowed: Allowed | None, next_allowed: Allowed | None, discount: float | None = None) -> float:
+        """r + gamma V, V being the next state's value plus the collateral effects (gamma:
+        ``discount`` where one is given)."""
         collateral = 0.0
         for other in self.q:
             if other == target:
                 continue
             collateral += self._value(other, next_state, next_allowed) - self._value(other, state, allowed)
-        return reward + self.config.gamma * (self._value(target, next_state, next_allowed) + collateral)
+        gamma = self.config.gamma if discount is None else discount
+        return reward + gamma * (self._value(target, next_state, next_allowed) + collateral)
 
     def _sweep_average(self) -> None:
         """One replay sweep of ``replay_average``: every stored (target, state, action) moves
         towards the mean target of its stored transitions, all from the same Q values."""
         targets: dict[tuple[str, int, int], list[float]] = {}
-        for target, action, state, next_state, reward, allowed, next_allowed in self.transitions:
+        for target, action, state, next_state, reward, allowed, next_allowed, discount in self.transitions:
             targets.setdefault((target, state[target], action), []).append(
-                self._target(target, state, next_state, reward, allowed, next_allowed))
+                self._target(target, state, next_state, reward, allowed, next_allowed, discount))
         for (target, s, a), ys in targets.items():
             self.q[target][s, a] = (1 - self.alpha) * self.q[target][s, a] + self.alpha * float(np.mean(ys))
 
