@@ -152,10 +152,10 @@ class DmsConfig(Config):
     # reward_exponent) of every iteration the skill ran, discounted by gamma per
     # decision_every iterations and counted in units of decision_every iterations, and the
     # next state's value discounted by gamma to the power of the run's length in those
-    # units. With the Q state the motivation alone, a change of drive leaves every state
-    # worth about what it can gain back (a deep deficit looks as good as a met one), so the
-    # skills' values differ by about (1 - gamma) of their effect; a cost ranks them by the
-    # deficits that follow each.
+    # units. With the Q state the motivation alone, a change of drive leaves a state with a
+    # deficit worth about what relieving it brings back, which takes back most of the
+    # skills' difference there; a cost ranks them by the deficits that follow each.
+    # Measured (README, "The DMS"): worse from Q values of 0, which make short runs look cheap.
     reward: str = "change"
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
