@@ -239,6 +239,23 @@ def test_a_cost_reward_is_minus_the_discounted_deficits_of_the_run():
     assert dms._reward(dms.active) == (0.0, 1.0)   # the next run has not run yet: no cost, no discount
 
 
+def test_an_excess_cost_counts_only_the_deficit_above_the_mean_so_far():
+    """reward = "excess_cost": a run at the deficit the robot has always had costs nothing;
+    one that drains the battery below it costs what it adds above that mean."""
+    period = 10
+    dms = Dms(DmsConfig(policy="oracle", decision_every=period, reward="excess_cost",
+                        drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
+                                DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]))
+    for seq in range(1, period + 2):
+        dms.step(perception(seq, battery=0.6, ball=(2.0, 1.0)))
+    (_, total, _), = dms.outcomes.values()
+    assert total == pytest.approx(0.0, abs=1e-12)
+    for seq in range(period + 2, 2 * period + 2):
+        dms.step(perception(seq, battery=0.4, ball=(2.0, 1.0)))
+    (_, total, _), = dms.outcomes.values()
+    assert total < 0.0
+
+
 def test_an_unknown_reward_is_a_clear_config_error():
     with pytest.raises(ValueError, match="reward"):
         DmsConfig(reward="level")

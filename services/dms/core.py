@@ -40,7 +40,7 @@ from services.dms.qlearning import ObjectQLearning, QConfig
 
 REST = "rest"
 POLICIES = ("q", "random", "oracle")
-REWARDS = ("change", "cost")
+REWARDS = ("change", "cost", "excess_cost")
 DriveKind = Literal["growing", "deficit"]
 SkillState = Literal["ready", "activated", "blocked"]
 
@@ -156,6 +156,9 @@ class DmsConfig(Config):
     # deficit worth about what relieving it brings back, which takes back most of the
     # skills' difference there; a cost ranks them by the deficits that follow each.
     # Measured (README, "The DMS"): worse from Q values of 0, which make short runs look cheap.
+    # "excess_cost": the same with each iteration's deficit counted above the mean deficit of
+    # every iteration so far (as in average-reward semi-Markov learning, Das et al. 1999),
+    # so that the values are near 0 and a short run is not cheap for being short.
     reward: str = "change"
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
@@ -262,6 +265,7 @@ class Dms:
     motivation_changes: int = 0
     motivation_at_choice: str = ""    # the dominant motivation when the active skill was chosen
     catches: int = 0
+    deficits: list[float] = field(default_factory=lambda: [0.0, 0.0])   # sum of every iteration's, count
     # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
     # iterations]: what each skill earned, under every policy (the Q update's reward).
     outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
@@ -355,6 +359,8 @@ class Dms:
         self._update_drives(p)
         if self.active is not None:
             self._accrue(self.active)
+        self.deficits[0] += 1.0 - self.comfort()
+        self.deficits[1] += 1
         motivation = self.dominant(p.seq)
         if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
             skill = next(s for s in self.skills if s.motivation == motivation)
@@ -399,14 +405,17 @@ class Dms:
 
     def _accrue(self, active: Decision) -> None:
         """Add this iteration's deficit, discounted from the choice on, to the run's cost."""
-        if self.config.reward == "cost":
+        if self.config.reward in ("cost", "excess_cost"):
             ran = self._periods(active) - 1.0 / self.config.decision_every   # 0 at the first iteration
-            active.cost += (1.0 - self.comfort()) * self.config.q.gamma ** ran / self.config.decision_every
+            deficit = 1.0 - self.comfort()
+            if self.config.reward == "excess_cost" and self.deficits[1]:
+                deficit -= self.deficits[0] / self.deficits[1]
+            active.cost += deficit * self.config.q.gamma ** ran / self.config.decision_every
 
     def _reward(self, active: Decision) -> tuple[float, float | None]:
         """The Q update's reward for the run of ``active`` that ends now, and the discount of
         the next state's value (None: gamma, one choice)."""
-        if self.config.reward == "cost":
+        if self.config.reward in ("cost", "excess_cost"):
             return -active.cost, self.config.q.gamma ** self._periods(active)
         return self.comfort() - active.comfort, None
 
