@@ -265,7 +265,7 @@ class Dms:
     motivation_changes: int = 0
     motivation_at_choice: str = ""    # the dominant motivation when the active skill was chosen
     catches: int = 0
-    deficits: list[float] = field(default_factory=lambda: [0.0, 0.0])   # sum of every iteration's, count
+    deficit_sum: float = 0.0          # 1 - comfort, summed over every iteration so far
     # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
     # iterations]: what each skill earned, under every policy (the Q update's reward).
     outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
@@ -359,8 +359,7 @@ class Dms:
         self._update_drives(p)
         if self.active is not None:
             self._accrue(self.active)
-        self.deficits[0] += 1.0 - self.comfort()
-        self.deficits[1] += 1
+        self.deficit_sum += 1.0 - self.comfort()
         motivation = self.dominant(p.seq)
         if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
             skill = next(s for s in self.skills if s.motivation == motivation)
@@ -408,8 +407,8 @@ class Dms:
         if self.config.reward in ("cost", "excess_cost"):
             ran = self._periods(active) - 1.0 / self.config.decision_every   # 0 at the first iteration
             deficit = 1.0 - self.comfort()
-            if self.config.reward == "excess_cost" and self.deficits[1]:
-                deficit -= self.deficits[0] / self.deficits[1]
+            if self.config.reward == "excess_cost" and self.iteration > 1:
+                deficit -= self.deficit_sum / (self.iteration - 1)   # the mean of the iterations before
             active.cost += deficit * self.config.q.gamma ** ran / self.config.decision_every
 
     def _reward(self, active: Decision) -> tuple[float, float | None]:
