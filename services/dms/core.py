@@ -265,7 +265,7 @@ class Dms:
     motivation_changes: int = 0
     motivation_at_choice: str = ""    # the dominant motivation when the active skill was chosen
     catches: int = 0
-    deficit_sum: float = 0.0          # 1 - comfort, summed over every iteration so far
+    deficit_sum: float = 0.0          # 1 - comfort, summed over every iteration so far (cost rewards)
     # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
     # iterations]: what each skill earned, under every policy (the Q update's reward).
     outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
@@ -357,9 +357,11 @@ class Dms:
         """One iteration: update drives; learn and choose when due. (active skill, changed)."""
         self.iteration += 1
         self._update_drives(p)
-        if self.active is not None:
-            self._accrue(self.active)
-        self.deficit_sum += 1.0 - self.comfort()
+        if self.config.reward != "change":
+            deficit = 1.0 - self.comfort()
+            if self.active is not None:
+                self._accrue(self.active, deficit)
+            self.deficit_sum += deficit
         motivation = self.dominant(p.seq)
         if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
             skill = next(s for s in self.skills if s.motivation == motivation)
@@ -402,19 +404,17 @@ class Dms:
         """How long ``active`` has run, in units of ``decision_every`` iterations."""
         return (self.iteration - active.iteration) / self.config.decision_every
 
-    def _accrue(self, active: Decision) -> None:
+    def _accrue(self, active: Decision, deficit: float) -> None:
         """Add this iteration's deficit, discounted from the choice on, to the run's cost."""
-        if self.config.reward in ("cost", "excess_cost"):
-            ran = self._periods(active) - 1.0 / self.config.decision_every   # 0 at the first iteration
-            deficit = 1.0 - self.comfort()
-            if self.config.reward == "excess_cost" and self.iteration > 1:
-                deficit -= self.deficit_sum / (self.iteration - 1)   # the mean of the iterations before
-            active.cost += deficit * self.config.q.gamma ** ran / self.config.decision_every
+        ran = self._periods(active) - 1.0 / self.config.decision_every   # 0 at the first iteration
+        if self.config.reward == "excess_cost" and self.iteration > 1:
+            deficit -= self.deficit_sum / (self.iteration - 1)   # the mean of the iterations before
+        active.cost += deficit * self.config.q.gamma ** ran / self.config.decision_every
 
     def _reward(self, active: Decision) -> tuple[float, float | None]:
         """The Q update's reward for the run of ``active`` that ends now, and the discount of
         the next state's value (None: gamma, one choice)."""
-        if self.config.reward in ("cost", "excess_cost"):
+        if self.config.reward != "change":
             return -active.cost, self.config.q.gamma ** self._periods(active)
         return self.comfort() - active.comfort, None
 

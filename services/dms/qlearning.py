@@ -149,8 +149,7 @@ class ObjectQLearning:
         return float(new_q)
 
     def _apply(self, target: str, action: int, state: dict[str, int], next_state: dict[str, int],
-               reward: float, allowed: Allowed | None = None,
-               next_allowed: Allowed | None = None, discount: float | None = None) -> float:
+               reward: float, allowed: Allowed | None, next_allowed: Allowed | None, discount: float) -> float:
         """Equation 3.9 with the collateral effects, at the current alpha."""
         q = self.q[target][state[target], action]
         new_q = (1 - self.alpha) * q + self.alpha * self._target(target, state, next_state, reward, allowed,
@@ -159,16 +158,14 @@ class ObjectQLearning:
         return float(new_q)
 
     def _target(self, target: str, state: dict[str, int], next_state: dict[str, int], reward: float,
-                allowed: Allowed | None, next_allowed: Allowed | None, discount: float | None = None) -> float:
-        """r + gamma V, V being the next state's value plus the collateral effects (gamma:
-        ``discount`` where one is given)."""
+                allowed: Allowed | None, next_allowed: Allowed | None, discount: float) -> float:
+        """r + discount V, V being the next state's value plus the collateral effects."""
         collateral = 0.0
         for other in self.q:
             if other == target:
                 continue
             collateral += self._value(other, next_state, next_allowed) - self._value(other, state, allowed)
-        gamma = self.config.gamma if discount is None else discount
-        return reward + gamma * (self._value(target, next_state, next_allowed) + collateral)
+        return reward + discount * (self._value(target, next_state, next_allowed) + collateral)
 
     def _sweep_average(self) -> None:
         """One replay sweep of ``replay_average``: every stored (target, state, action) moves
