@@ -230,6 +230,30 @@ def test_a_relative_temperature_draws_equal_values_alike():
     assert sum(picks) / len(picks) == pytest.approx(0.5, abs=0.04)
 
 
+def test_the_exploitation_temperature_sharpens_the_draw_only_once_the_q_values_are_final():
+    """Values a hundredth apart: drawn near random while exploring (temperature 0.2 in the
+    rewards' units), and the best nearly always once alpha is at its minimum."""
+    ql = ObjectQLearning(QConfig(alpha_hold_updates=0, alpha_decay=0.5, alpha_min=0.05, initial_q=0.0,
+                                 exploitation_temperature=0.1), {"ball": 1}, {"ball": 2})
+    s = {"ball": 0}
+
+    def share_of_best() -> float:
+        ql.q["ball"][0] = [0.01, 0.0]
+        rng = np.random.default_rng(0)
+        return sum(ql.choose(s, rng)[1] == 0 for _ in range(2000)) / 2000
+
+    assert not ql.exploiting
+    assert share_of_best() == pytest.approx(np.exp(0.05) / (1 + np.exp(0.05)), abs=0.04)
+    while not ql.exploiting:
+        ql.update("ball", 1, s, s, 0.0)
+    assert share_of_best() > 0.99
+
+
+def test_a_negative_exploitation_temperature_is_refused():
+    with pytest.raises(ValueError, match="exploitation_temperature"):
+        QConfig(exploitation_temperature=-0.1)
+
+
 @pytest.mark.parametrize("average", [False, True])
 def test_averaged_replay_counts_an_unlucky_run_as_one_among_its_kind(average):
     """Recharging paid 0 three times, then a search that never found the dock cost 0.1;

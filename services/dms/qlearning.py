@@ -44,6 +44,11 @@ class QConfig(Config):
     # often the best skill is drawn than the worst (exp(1 / temperature) times) whatever the
     # scale of the rewards; equal values are drawn alike.
     temperature_relative: bool = False
+    # Once the exploitation phase has begun (``exploit_at_min``: the Q values are final), the
+    # skills are drawn at this temperature relative to the values' spread in the state (the
+    # best exp(1 / temperature) times as often as the worst), so that what was learned is
+    # used while nothing more is learned from exploring. 0: the exploration's draw goes on.
+    exploitation_temperature: float = 0.0
     # What Boltzmann exploration draws from: every skill once, valued at its best (target,
     # action) pair, so that a skill every target's table holds (rest) is not drawn once per
     # target; or ("pairs") every pair. Measured (README, "The DMS"): 12 seeds x 1,000
@@ -80,6 +85,7 @@ class QConfig(Config):
         check_range("alpha_hold_updates", self.alpha_hold_updates, 0)
         check_range("alpha_decay", self.alpha_decay, 0.0, 1.0)
         check_range("temperature", self.temperature, 1e-6)
+        check_range("exploitation_temperature", self.exploitation_temperature, 0.0)
         check_range("replay_sweeps", self.replay_sweeps, 0)
         check_range("replay_capacity", self.replay_capacity, 1)
         check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
@@ -206,15 +212,21 @@ class ObjectQLearning:
             raise ValueError("choose: no action is allowed")
         best = [max(g, key=lambda ta: self.q[ta[0]][state[ta[0]], ta[1]]) for g in groups]
         v = np.array([self.q[t][state[t], a] for t, a in best])
-        v = (v - v.max()) / (self.temperature * self._scale(v))
+        if self.exploiting and self.config.exploitation_temperature > 0:
+            v = (v - v.max()) / (self.config.exploitation_temperature * self._spread(v))
+        else:
+            v = (v - v.max()) / (self.temperature * self._scale(v))
         p = np.exp(v)
         p /= p.sum()
         return best[int(rng.choice(len(best), p=p))]
 
     def _scale(self, values: np.ndarray) -> float:
         """What the temperature is a fraction of: 1, or the values' spread (relative)."""
-        if not self.config.temperature_relative:
-            return 1.0
+        return self._spread(values) if self.config.temperature_relative else 1.0
+
+    @staticmethod
+    def _spread(values: np.ndarray) -> float:
+        """Best minus worst value; infinite when they are equal, so that they are drawn alike."""
         spread = float(values.max() - values.min())
         return spread if spread > 1e-12 else math.inf
 
