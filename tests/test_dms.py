@@ -178,6 +178,22 @@ def test_every_ended_skill_run_is_tallied_with_its_reward_under_any_policy():
     assert tallied == {"runs": runs, "mean_reward": pytest.approx(total / runs), "mean_iterations": 2.0}
 
 
+def test_the_record_says_from_which_iteration_the_q_values_were_final():
+    from services.dms.record import DmsRecord
+
+    q = QConfig(alpha_hold_updates=1, alpha_decay=0.5, alpha_min=0.2, initial_q=0.0)
+    dms = Dms(DmsConfig(decision_every=2, q=q), seed=3)
+    record = DmsRecord()
+    seen = []
+    for seq in range(1, 20):
+        skill, _ = dms.step(perception(seq, battery=0.9))
+        record.add(dms, dms.dominant(), skill.name, dms.state(perception(seq), dms.dominant()), 0.9)
+        seen.append(dms.q.exploiting)
+    # alpha 0.9 for one update, then 0.45, 0.225, 0.2: final after the fourth update.
+    assert record.summary(dms)["exploiting_from_iteration"] == seen.index(True) + 1
+    assert DmsRecord().summary(Dms(DmsConfig(), seed=0))["exploiting_from_iteration"] is None
+
+
 def test_the_oracle_takes_the_skill_named_for_a_motivation_unless_it_is_blocked():
     plain = Dms(DmsConfig(policy="oracle"))
     assert plain.oracle("rest") == "rest" and plain.oracle("energy") == "recharge"

@@ -19,6 +19,7 @@ class DmsRecord:
     switches: int = 0
     flat_battery: int = 0
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
+    exploiting_from: int | None = None    # the iteration the exploitation phase began (Q values final)
     _sums: list[float] = field(default_factory=list)
     _last_skill: str | None = None
 
@@ -34,6 +35,8 @@ class DmsRecord:
         if battery is not None and battery <= self.flat_below:
             self.flat_battery += 1
         self.visited[tuple(sorted(state.items()))] = motivation
+        if self.exploiting_from is None and dms.q.exploiting:
+            self.exploiting_from = self.iterations
 
     def mean_wellbeing(self, start: float, end: float) -> float | None:
         """Mean wellbeing over the fraction [start, end) of the run, at block resolution."""
@@ -71,6 +74,7 @@ class DmsRecord:
                 "flat_battery_iterations": self.flat_battery,
                 "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
+                "exploiting_from_iteration": self.exploiting_from,
                 "greedy_policy": policy, "policy_agreement": agreement,
                 # The reward (Dms.comfort's change) of each skill run that ended, by the
                 # motivation it was chosen under: what Q-learning learns from.
