@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                          "battery_end": {p: by[p]["battery_end"] for p in POLICIES},
                          "skills_per_motivation": by["q"]["skills_per_motivation"],
                          "greedy_policy": by["q"]["greedy_policy"],
-                         "exploiting_from_iteration": by["q"].get("exploiting_from_iteration"),
+                         "exploiting_from_iteration": by["q"]["exploiting_from_iteration"],
                          "skill_rewards": {p: by[p]["skill_rewards"] for p in POLICIES},
                          "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
     result = {"config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations,

@@ -213,10 +213,10 @@ class ObjectQLearning:
         best = [max(g, key=lambda ta: self.q[ta[0]][state[ta[0]], ta[1]]) for g in groups]
         v = np.array([self.q[t][state[t], a] for t, a in best])
         if self.exploiting and self.config.exploitation_temperature > 0:
-            v = (v - v.max()) / (self.config.exploitation_temperature * self._spread(v))
+            temperature, scale = self.config.exploitation_temperature, self._spread(v)
         else:
-            v = (v - v.max()) / (self.temperature * self._scale(v))
-        p = np.exp(v)
+            temperature, scale = self.temperature, self._scale(v)
+        p = np.exp((v - v.max()) / (temperature * scale))
         p /= p.sum()
         return best[int(rng.choice(len(best), p=p))]
 
