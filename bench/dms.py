@@ -17,8 +17,8 @@ battery; the greedy Q policy in each visited state against the oracle's choice
 ``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
 Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``,
-``dms.reward_exponent=...``, ``dms.reward=...``), which the two baselines do not use; any other setting must be
-the same as in PATH.
+``dms.reward_exponent=...``, ``dms.reward=...``, ``dms.deficit_cost=...``), which the two
+baselines do not use; any other setting must be the same as in PATH.
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
 
 # Settings only the learned policy reads: the random and oracle runs are the same to the digit
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
-LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.reward_exponent=", "dms.reward=")
+LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.reward_exponent=", "dms.reward=", "dms.deficit_cost=")
 
 
 def _compared_settings(settings: list[str] | None) -> list[str]:
@@ -213,7 +213,7 @@ def report(result: dict) -> None:
           + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
           + f" ({result.get('wall_s', '-')} s)")
     print("reward (the Q update's: the change of wellbeing, or of the drives' powers with dms.reward_exponent, "
-          "or minus their deficits with dms.reward=\"cost\") "
+          "minus dms.deficit_cost times their deficits, or minus the deficits alone with dms.reward=\"cost\") "
           "per ended skill run, all seeds: runs, mean reward, mean length")
     for policy, rewards in result["skill_rewards"].items():
         print(f"  {policy:>6}: " + "; ".join(

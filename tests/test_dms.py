@@ -272,6 +272,50 @@ def test_an_excess_cost_counts_only_the_deficit_above_the_mean_so_far():
     assert total < 0.0
 
 
+@pytest.mark.parametrize("deficit_cost", [0.0, 0.2])
+def test_a_deficit_cost_charges_a_lasting_deficit_every_run_the_change_alone_charges_once(deficit_cost):
+    """A flat battery that nothing changes: every run after the first earns no change of the
+    drives, so the change reward alone charges the state once; with a deficit cost each run
+    also costs the deficits of the iterations it ran, counted as the "cost" reward counts them."""
+    period, gamma = 10, 0.9
+    dms = Dms(DmsConfig(policy="oracle", decision_every=period, deficit_cost=deficit_cost, q=QConfig(gamma=gamma),
+                        drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
+                                DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]))
+    for seq in range(1, 2 * period + 2):      # the choice, then two periods on a flat battery
+        dms.step(perception(seq, battery=0.0, ball=(2.0, 1.0)))
+    (runs, total, iterations), = dms.outcomes.values()
+    assert (runs, iterations) == (2, 2 * period)
+    # The first iteration already sensed the flat battery, so no run changed the drives.
+    per_run = 0.75 * sum(gamma ** (k / period) for k in range(period)) / period   # play 0.5, energy 1.0
+    assert total == pytest.approx(-2 * deficit_cost * per_run)
+    # Discounted, as the costs are, by the time the run took: the next run has not run yet.
+    assert dms._reward(dms.active) == ((0.0, 1.0) if deficit_cost else (0.0, None))
+
+
+def test_a_deficit_cost_leaves_the_change_of_the_drives_in_the_reward():
+    """A battery charged from 0.6 to 0.8 in one run: the change of wellbeing (+0.1) minus the
+    deficit cost of the run's iterations."""
+    period = 10
+    config = DmsConfig(policy="oracle", decision_every=period, deficit_cost=0.5,
+                       drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
+                               DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")])
+    dms = Dms(config)
+    dms.step(perception(1, battery=0.6, ball=(2.0, 1.0)))
+    for seq in range(2, period + 2):
+        dms.step(perception(seq, battery=0.8, ball=(2.0, 1.0)))
+    (_, total, _), = dms.outcomes.values()
+    gamma = config.q.gamma
+    deficits = 0.35 * sum(gamma ** (k / period) for k in range(period)) / period   # play 0.5, energy 0.2
+    assert total == pytest.approx(0.1 - 0.5 * deficits)
+
+
+@pytest.mark.parametrize("settings, what", [({"deficit_cost": -0.1}, "deficit_cost"),
+                                            ({"deficit_cost": 0.1, "reward": "cost"}, "deficit_cost: adds")])
+def test_a_deficit_cost_below_zero_or_beside_a_cost_reward_is_a_clear_config_error(settings, what):
+    with pytest.raises(ValueError, match=what):
+        DmsConfig(**settings)
+
+
 def test_an_unknown_reward_is_a_clear_config_error():
     with pytest.raises(ValueError, match="reward"):
         DmsConfig(reward="level")

@@ -14,7 +14,8 @@ changes (the active skill is interrupted), the policy chooses the next skill amo
 not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
 executed skill's value with reward = change of wellbeing since it was chosen (or, with
 ``reward_exponent`` > 1, of a convex function of the drives; or, ``reward = "cost"``,
-minus the discounted deficits of the iterations it ran, a semi-Markov update). ``random``
+minus the discounted deficits of the iterations it ran, a semi-Markov update; or the
+change minus ``deficit_cost`` times those deficits). ``random``
 (uniform over skills) and ``oracle`` (the skill of the dominant motivation, or the one
 ``oracle_skills`` names for it) are the baselines the DMS benchmark compares it with.
 
@@ -160,6 +161,16 @@ class DmsConfig(Config):
     # every iteration so far (as in average-reward semi-Markov learning, Das et al. 1999),
     # so that the values are near 0 and a short run is not cheap for being short.
     reward: str = "change"
+    # reward = "change" only: minus this multiple of the deficits of the iterations the skill
+    # ran (counted and discounted as the "cost" reward counts them). The change of the drives
+    # alone is a shaping term (Ng et al. 1999) of a task with no reward of its own: its
+    # discounted sum is about the last comfort minus the first, so a state of lasting deficit
+    # (a flat battery, where no skill changes anything) costs once, on the way in, however
+    # long the robot stays. The deficit term is the task's own reward, what the benchmark
+    # scores (the mean wellbeing over time); the change term still tells at once which run
+    # relieved a drive. The next state's value is then discounted by the run's length, as for
+    # a cost. 0: seed 001's change alone. Measured (README, "The DMS"): not shipped.
+    deficit_cost: float = 0.0
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
 
@@ -169,6 +180,10 @@ class DmsConfig(Config):
         check_range("decision_every", self.decision_every, 1)
         check_range("rest_below", self.rest_below, 0.0, 1.0)
         check_range("reward_exponent", self.reward_exponent, 1.0)
+        check_range("deficit_cost", self.deficit_cost, 0.0)
+        if self.deficit_cost and self.reward != "change":
+            raise ValueError(f"deficit_cost: adds the deficits to the change reward only; reward = "
+                             f"{self.reward!r} is made of them already")
         names = [d.name for d in self.drives]
         if len(set(names)) != len(names):
             raise ValueError(f"drives: duplicate names {names}")
@@ -357,7 +372,7 @@ class Dms:
         """One iteration: update drives; learn and choose when due. (active skill, changed)."""
         self.iteration += 1
         self._update_drives(p)
-        if self.config.reward != "change":
+        if self._accrues:
             deficit = 1.0 - self.comfort()
             if self.active is not None:
                 self._accrue(self.active, deficit)
@@ -416,7 +431,18 @@ class Dms:
         the next state's value (None: gamma, one choice)."""
         if self.config.reward != "change":
             return -active.cost, self.config.q.gamma ** self._periods(active)
+        if self.config.deficit_cost:
+            # A reward charged per iteration is discounted per iteration too (the semi-Markov
+            # update): discounted per choice, a skill that ends early would see the deficits
+            # of the choices after it discounted as if a whole period had passed.
+            return (self.comfort() - active.comfort - self.config.deficit_cost * active.cost,
+                    self.config.q.gamma ** self._periods(active))
         return self.comfort() - active.comfort, None
+
+    @property
+    def _accrues(self) -> bool:
+        """Whether the reward counts the deficits of the iterations a skill runs."""
+        return self.config.reward != "change" or self.config.deficit_cost > 0
 
     def _ended(self, active: Decision, p: Perception) -> bool:
         """The active skill's working mode says it is done (see :class:`SkillConfig`)."""
