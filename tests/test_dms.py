@@ -92,6 +92,24 @@ def test_q_tables_survive_a_restart(tmp_path):
     for t in dms.q.q:
         np.testing.assert_array_equal(again.q.q[t], dms.q.q[t])
     assert (again.q.alpha, again.q.updates) == pytest.approx((dms.q.alpha, dms.q.updates))
+    for t in dms.q.visits:   # what the count bonus of exploration reads
+        np.testing.assert_array_equal(again.q.visits[t], dms.q.visits[t])
+    assert sum(int(n.sum()) for n in again.q.visits.values()) == dms.q.updates
+
+
+def test_a_q_store_written_before_visits_were_kept_loads_with_counts_of_zero(tmp_path):
+    import sqlite3
+
+    db = sqlite3.connect(str(tmp_path / "old.sqlite"))
+    db.executescript("CREATE TABLE q (target TEXT, state INTEGER, action INTEGER, value REAL, "
+                     "PRIMARY KEY (target, state, action)); CREATE TABLE meta (key TEXT PRIMARY KEY, value REAL);"
+                     "INSERT INTO q VALUES ('ball', 0, 0, 0.25); INSERT INTO meta VALUES ('updates', 7);")
+    db.commit()
+    db.close()
+    dms = Dms(DmsConfig())
+    assert QStore(tmp_path / "old.sqlite").load(dms.q)
+    assert dms.q.q["ball"][0, 0] == 0.25 and dms.q.updates == 7
+    assert all(int(n.sum()) == 0 for n in dms.q.visits.values())
 
 
 def _only(skill: SkillConfig) -> DmsConfig:

@@ -249,6 +249,37 @@ def test_the_exploitation_temperature_sharpens_the_draw_only_once_the_q_values_a
     assert share_of_best() > 0.99
 
 
+@pytest.mark.parametrize("bonus", [0.0, 0.3])
+def test_a_count_bonus_draws_a_skill_judged_on_one_run_again_until_its_value_is_final(bonus):
+    """Skill 1 was judged on one unlucky run (0.2 below skill 0, tried 24 times): without a
+    bonus it is drawn about exp(-1) as often as skill 0 at temperature 0.2; with one, its few
+    updates raise it nearly to par. Once the values are final the bonus is gone."""
+    ql = ObjectQLearning(QConfig(alpha_hold_updates=1000, initial_q=0.0, count_bonus=bonus),
+                         {"dock": 1}, {"dock": 2})
+    s = {"dock": 0}
+    ql.visits["dock"][0] = [24, 1]
+    ql.q["dock"][0] = [0.0, -0.2]
+
+    def share_of_the_unlucky_one() -> float:
+        rng = np.random.default_rng(0)
+        return sum(ql.choose(s, rng)[1] == 1 for _ in range(4000)) / 4000
+
+    raised = bonus / np.sqrt(2) - bonus / np.sqrt(25)
+    expected = np.exp((-0.2 + raised) / 0.2)
+    assert share_of_the_unlucky_one() == pytest.approx(expected / (1 + expected), abs=0.03)
+    ql.update("dock", 1, s, s, -0.2)
+    assert ql.visits["dock"][0].tolist() == [24, 2]   # every update is counted
+    ql.config = QConfig(alpha_hold_updates=0, alpha_min=0.9, count_bonus=bonus)   # alpha at its minimum
+    ql.q["dock"][0] = [0.0, -0.2]
+    assert ql.exploiting
+    assert share_of_the_unlucky_one() == pytest.approx(np.exp(-1) / (1 + np.exp(-1)), abs=0.03)
+
+
+def test_a_negative_count_bonus_is_refused():
+    with pytest.raises(ValueError, match="count_bonus"):
+        QConfig(count_bonus=-0.1)
+
+
 def test_a_negative_exploitation_temperature_is_refused():
     with pytest.raises(ValueError, match="exploitation_temperature"):
         QConfig(exploitation_temperature=-0.1)

@@ -49,6 +49,12 @@ class QConfig(Config):
     # best exp(1 / temperature) times as often as the worst), so that what was learned is
     # used while nothing more is learned from exploring. 0: the exploration's draw goes on.
     exploitation_temperature: float = 0.0
+    # While the Q values still change, each skill is drawn at its value plus this bonus over
+    # the square root of 1 + the updates its (target, state, action) has had (count-based
+    # exploration, as in MBIE-EB, Strehl and Littman 2008), so that a skill judged on one
+    # unlucky run (a dock search that never found the dock) is tried again before its value
+    # is final. 0: the draw sees the values alone (seed 001).
+    count_bonus: float = 0.0
     # What Boltzmann exploration draws from: every skill once, valued at its best (target,
     # action) pair, so that a skill every target's table holds (rest) is not drawn once per
     # target; or ("pairs") every pair. Measured (README, "The DMS"): 12 seeds x 1,000
@@ -86,6 +92,7 @@ class QConfig(Config):
         check_range("alpha_decay", self.alpha_decay, 0.0, 1.0)
         check_range("temperature", self.temperature, 1e-6)
         check_range("exploitation_temperature", self.exploitation_temperature, 0.0)
+        check_range("count_bonus", self.count_bonus, 0.0)
         check_range("replay_sweeps", self.replay_sweeps, 0)
         check_range("replay_capacity", self.replay_capacity, 1)
         check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
@@ -109,11 +116,15 @@ class ObjectQLearning:
     temperature: float = 0.0
     updates: int = 0
     transitions: list[Transition] = field(default_factory=list)   # the newest updates, for replay
+    visits: dict[str, np.ndarray] = field(default_factory=dict)    # updates per (state, action), per target
 
     def __post_init__(self) -> None:
         for target in self.n_states:
+            shape = (self.n_states[target], self.n_actions[target])
             if target not in self.q:
-                self.q[target] = np.full((self.n_states[target], self.n_actions[target]), self.config.initial_q)
+                self.q[target] = np.full(shape, self.config.initial_q)
+            if target not in self.visits:
+                self.visits[target] = np.zeros(shape, dtype=np.int64)
         self.alpha = self.alpha or self.config.alpha_start
         self.temperature = self.temperature or self.config.temperature
 
@@ -148,6 +159,7 @@ class ObjectQLearning:
                         for t in self.transitions:
                             self._apply(*t)
                 new_q = self.q[target][state[target], action]
+        self.visits[target][state[target], action] += 1
         self.updates += 1
         if self.updates > c.alpha_hold_updates:
             self.alpha = max(c.alpha_min, self.alpha * c.alpha_decay)
@@ -212,6 +224,8 @@ class ObjectQLearning:
             raise ValueError("choose: no action is allowed")
         best = [max(g, key=lambda ta: self.q[ta[0]][state[ta[0]], ta[1]]) for g in groups]
         v = np.array([self.q[t][state[t], a] for t, a in best])
+        if self.config.count_bonus and not self.exploiting:
+            v = v + self.config.count_bonus / np.sqrt(1.0 + np.array([self.visits[t][state[t], a] for t, a in best]))
         if self.exploiting and self.config.exploitation_temperature > 0:
             temperature, scale = self.config.exploitation_temperature, self._spread(v)
         else:

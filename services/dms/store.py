@@ -11,6 +11,8 @@ SCHEMA = """
 CREATE TABLE IF NOT EXISTS q (target TEXT, state INTEGER, action INTEGER, value REAL,
                               PRIMARY KEY (target, state, action));
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value REAL);
+CREATE TABLE IF NOT EXISTS visits (target TEXT, state INTEGER, action INTEGER, n INTEGER,
+                                   PRIMARY KEY (target, state, action));
 """
 
 
@@ -27,6 +29,9 @@ class QStore:
         with self.db:
             self.db.execute("BEGIN")
             self.db.executemany("INSERT OR REPLACE INTO q VALUES (?,?,?,?)", rows)
+            self.db.executemany("INSERT OR REPLACE INTO visits VALUES (?,?,?,?)",
+                                [(t, s, a, int(n[s, a])) for t, n in ql.visits.items()
+                                 for s in range(n.shape[0]) for a in range(n.shape[1])])
             self.db.executemany("INSERT OR REPLACE INTO meta VALUES (?,?)",
                                 [("alpha", ql.alpha), ("temperature", ql.temperature), ("updates", ql.updates)])
             self.db.execute("COMMIT")
@@ -40,6 +45,11 @@ class QStore:
             table = ql.q.get(t)
             if table is not None and s < table.shape[0] and a < table.shape[1]:
                 table[s, a] = v
+        # A database written before visits were kept has none: every count starts at 0.
+        for t, s, a, n in self.db.execute("SELECT target, state, action, n FROM visits").fetchall():
+            table = ql.visits.get(t)
+            if table is not None and s < table.shape[0] and a < table.shape[1]:
+                table[s, a] = n
         meta = dict(self.db.execute("SELECT key, value FROM meta").fetchall())
         ql.alpha = meta.get("alpha", ql.alpha)
         ql.temperature = meta.get("temperature", ql.temperature)
