@@ -169,7 +169,8 @@ class DmsConfig(Config):
     # long the robot stays. The deficit term is the task's own reward, what the benchmark
     # scores (the mean wellbeing over time); the change term still tells at once which run
     # relieved a drive. The next state's value is then discounted by the run's length, as for
-    # a cost. 0: seed 001's change alone. Measured (README, "The DMS"): not shipped.
+    # a cost. 0: seed 001's change alone. Measured (README, "The DMS"): the full experiment
+    # ships 0.2, with [dms.q] count_bonus.
     deficit_cost: float = 0.0
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
