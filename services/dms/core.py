@@ -265,7 +265,7 @@ class Decision:
     comfort: float          # :meth:`Dms.comfort` at the choice: what the reward is the change from
     iteration: int
     allowed: dict[str, list[int]] | None = None   # per target, the actions not blocked at the choice
-    cost: float = 0.0       # reward = "cost": the discounted deficits of the iterations it ran
+    cost: float = 0.0       # the discounted deficits of the iterations it ran (cost rewards, deficit_cost)
 
 
 @dataclass
@@ -281,7 +281,7 @@ class Dms:
     motivation_changes: int = 0
     motivation_at_choice: str = ""    # the dominant motivation when the active skill was chosen
     catches: int = 0
-    deficit_sum: float = 0.0          # 1 - comfort, summed over every iteration so far (cost rewards)
+    deficit_sum: float = 0.0          # 1 - comfort, summed over every iteration so far (excess_cost)
     # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
     # iterations]: what each skill earned, under every policy (the Q update's reward).
     outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
