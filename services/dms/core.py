@@ -430,15 +430,13 @@ class Dms:
     def _reward(self, active: Decision) -> tuple[float, float | None]:
         """The Q update's reward for the run of ``active`` that ends now, and the discount of
         the next state's value (None: gamma, one choice)."""
+        # A reward charged per iteration is discounted per iteration too (the semi-Markov
+        # update): discounted per choice, a skill that ends early would see the deficits of
+        # the choices after it discounted as if a whole period had passed.
+        discount = self.config.q.gamma ** self._periods(active) if self._accrues else None
         if self.config.reward != "change":
-            return -active.cost, self.config.q.gamma ** self._periods(active)
-        if self.config.deficit_cost:
-            # A reward charged per iteration is discounted per iteration too (the semi-Markov
-            # update): discounted per choice, a skill that ends early would see the deficits
-            # of the choices after it discounted as if a whole period had passed.
-            return (self.comfort() - active.comfort - self.config.deficit_cost * active.cost,
-                    self.config.q.gamma ** self._periods(active))
-        return self.comfort() - active.comfort, None
+            return -active.cost, discount
+        return self.comfort() - active.comfort - self.config.deficit_cost * active.cost, discount
 
     @property
     def _accrues(self) -> bool:
