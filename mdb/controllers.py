@@ -4,7 +4,8 @@ A controller reads the normalized sensors of its inputs and gives a normalized a
 [-1, 1]. Its worth is the mean satisfaction the models predict over ``horizon`` imagined
 steps from start states taken from the STM: at each step the controller acts, the world
 and internal models whose outputs are among its inputs predict the next state, and the
-satisfaction model scores it. A model that reads the action of the iteration before
+satisfaction model scores it (a model that predicts a sensor's change has it added to the
+state). A model that reads the action of the iteration before
 (``previous_<actuator>``) gets the controller's action of the step before. The behaviour service builds the :class:`ImaginedWorld` from
 the models it holds current and sends it to the controller islands (evolvers of a
 behaviour id), which evolve controllers on it; the behaviour re-scores what they send on
@@ -46,6 +47,8 @@ class ImaginedModel:
     # (low, high) per input: its range in the model's newest STM snapshot, to clamp the
     # sensor inputs to; None: asked as it is.
     support: tuple[np.ndarray, np.ndarray] | None = None
+    # The outputs it predicts as their change over a step (added to the imagined state).
+    predicts_change: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ class ImaginedWorld:
         """The world of a context (which validated its shapes and names on decoding)."""
         def model(m) -> ImaginedModel:
             support = (np.array(m.low, np.float32), np.array(m.high, np.float32)) if m.low else None
-            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs), support)
+            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs), support, tuple(m.predicts_change))
 
         return cls(tuple(context.inputs), context.actuator, tuple(model(m) for m in context.dynamics),
                    model(context.satisfaction))
@@ -114,7 +117,8 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
                     x = within_support(x, *m.support, actuator)
                 y = np.clip(forward(m.genome, x), -1, 1)
                 for j, name in enumerate(m.outputs):
-                    nxt[..., index[name]] = y[..., j]
+                    nxt[..., index[name]] = (np.clip(z[..., index[name]] + y[..., j], -1, 1)
+                                             if name in m.predicts_change else y[..., j])
             z, previous = nxt, actions
             x = np.stack([z[..., index[n]] for n in sat.inputs], -1)
             total += forward(sat.genome, x)[..., 0]

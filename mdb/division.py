@@ -20,7 +20,7 @@ means the target was visible at t (and at t+1 for its target). Values are normal
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from typing import Literal
 
@@ -78,6 +78,12 @@ class DivisionConfig(Config):
     # previous_<actuator>): a legged body still answers its last command, so what a turn
     # does to a target's bearing depends on the turn before it too.
     previous_actions: bool = False
+    # Sensors whose world or internal model predicts their change over the iteration
+    # (normalized units: value at t+1 minus value at t) instead of their value at t+1; the
+    # imagination adds the change to the perceived value. A young model fitted on a few
+    # samples then errs by the change's scale, not by the sensor's: one that predicts its
+    # STM's mean bearing wherever the target is turned the robot away from a dock it saw.
+    predict_change: list[str] = []
 
 
 @dataclass(frozen=True)
@@ -92,6 +98,9 @@ class ModelSpec:
     # Targets whose visibility gates the sample: (at t, at t+1).
     needs_visible_t: tuple[str, ...]
     needs_visible_t1: tuple[str, ...]
+    # The outputs it predicts as their change since t (DivisionConfig.predict_change); each
+    # is also an input, so the value at t is known wherever the model is asked.
+    predicts_change: tuple[str, ...] = ()
 
     @property
     def n_inputs(self) -> int:
@@ -257,7 +266,8 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             if m.kind == "satisfaction":  # inputs are predictions of t+1
                 vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
             add(ModelSpec(m.id, m.kind, tuple(m.inputs), outputs, vis_t, vis_t1))
-        return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
+        return Division(_with_change(models, conf), ranges, actions, dict(conf.max_change),
+                        _satisfaction_masks(models, conf))
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
     world_actions = (*actions, *(previous_action(a) for a in actions)) if conf.previous_actions else actions
@@ -285,7 +295,21 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     for name in conf.max_change:
         if name not in known:
             raise ValueError(f"max_change: unknown sensor {name!r}")
-    return Division(models, ranges, actions, dict(conf.max_change), _satisfaction_masks(models, conf))
+    return Division(_with_change(models, conf), ranges, actions, dict(conf.max_change),
+                    _satisfaction_masks(models, conf))
+
+
+def _with_change(models: dict[str, ModelSpec], conf: DivisionConfig) -> dict[str, ModelSpec]:
+    """``models`` with each world or internal model's outputs of ``conf.predict_change``
+    marked; ``ValueError`` naming a sensor no such model both predicts and reads."""
+    dynamics = [s for s in models.values() if s.kind in ("world", "internal")]
+    for name in conf.predict_change:
+        if not any(name in s.outputs and name in s.inputs for s in dynamics):
+            predicted = sorted({n for s in dynamics for n in s.outputs if n in s.inputs})
+            raise ValueError(f"predict_change: {name!r} is not a sensor a world or internal model predicts "
+                             f"from its own value (expected one of {predicted})")
+    return {m: replace(s, predicts_change=tuple(n for n in s.outputs if n in conf.predict_change))
+            if s.kind in ("world", "internal") else s for m, s in models.items()}
 
 
 def _satisfaction_masks(models: dict[str, ModelSpec], conf: DivisionConfig) -> dict[str, np.ndarray]:

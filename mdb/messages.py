@@ -338,6 +338,9 @@ class ContextModel(msgspec.Struct, kw_only=True, frozen=True):
     # ``clamp_to_support``). Empty: the model is asked as it is.
     low: list[float] = []
     high: list[float] = []
+    # The outputs it predicts as their change over a step ([division] predict_change),
+    # each also one of its inputs.
+    predicts_change: list[str] = []
 
 
 def _check_support(where: str, m: ContextModel) -> None:
@@ -387,6 +390,9 @@ class BehaviorContext(Message):
                 raise ValueError(f"{where} ({m.model}): network {m.genome.layers} for {len(m.inputs)} inputs -> "
                                  f"{len(m.outputs)} outputs")
             _check_support(where, m)
+            wrong = set(m.predicts_change) - (set(m.outputs) & set(m.inputs))
+            if wrong:
+                raise ValueError(f"{where} ({m.model}).predicts_change: {sorted(wrong)} are not outputs it also reads")
             readable = set(self.inputs) | ({self.actuator, previous_action(self.actuator)}
                                            if where != "satisfaction" else set())
             if not set(m.inputs) <= readable:

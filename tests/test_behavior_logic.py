@@ -49,6 +49,18 @@ def test_imagination_turns_toward_the_ball(angle, expected):
     assert im.predicted["ball_angle"][im.best] == pytest.approx(angle - 0.8 * expected, abs=1e-5)
 
 
+@pytest.mark.parametrize("angle, expected", [(0.2, 0.25), (-0.2, -0.25), (-0.04, -0.05)])
+def test_a_model_of_the_bearings_change_has_it_added_to_the_perceived_bearing(angle, expected):
+    """[division] predict_change: a bearing model that predicts only the turn's effect (the
+    change, -0.8 w) imagines the bearing the value model above imagines, wherever the ball is."""
+    division = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False,
+                                            predict_change=["ball_angle"]))
+    models = perfect_models(bearing=linear([0.0, 0.0, -K], 0.0))
+    im = Imagination(division, models, "angular_speed").imagine(perception(angle), ACTIONS, {})
+    assert ACTIONS[im.best] == pytest.approx(expected)
+    np.testing.assert_allclose(im.predicted["ball_angle"], angle - 0.8 * ACTIONS, atol=1e-5)
+
+
 def test_nothing_to_imagine_without_the_target_or_the_models():
     imag = Imagination(DIVISION, perfect_models(), "angular_speed")
     assert imag.imagine(perception(0.1, visible=False), ACTIONS, {}) is None

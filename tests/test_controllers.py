@@ -109,6 +109,26 @@ def test_a_model_reading_the_previous_action_gets_the_controllers_action_of_the_
     assert ImaginedWorld.of(decoded).dynamics[1].inputs == names
 
 
+def test_a_model_of_a_change_has_it_added_to_the_imagined_state_and_says_so_on_the_wire():
+    """[division] predict_change: a bearing model predicting the turn's effect alone (the
+    change) rates every controller as the value model predicting bearing + effect does."""
+    from mdb.division import DivisionConfig, divide
+    from tests.test_behavior_logic import K, ROBOT, linear
+
+    division = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False,
+                                            predict_change=["ball_angle"]))
+    change = Controllers(division, perfect_models(bearing=linear([0.0, 0.0, -K], 0.0)), "angular_speed",
+                         ControllerConfig(horizon=4))
+    ctx = decode(BehaviorContext, encode(change.context(1, _starts())))
+    assert [m.predicts_change for m in ctx.dynamics] == [[], ["ball_angle"]]
+    population = np.random.default_rng(5).uniform(-2, 2, (6, 9)).astype(np.float32)   # [2, 2, 1] controllers
+    np.testing.assert_allclose(rollout(ImaginedWorld.of(ctx), [2, 2, 1], population, _starts(), 4),
+                               rollout(_controllers().world(), [2, 2, 1], population, _starts(), 4), atol=1e-5)
+    wrong = msgspec.structs.replace(ctx.dynamics[0], predicts_change=["ball_angle"])   # not what it predicts
+    with pytest.raises(ValueError, match=r"dynamics\[0\] \(w_ball_distance\).predicts_change: \['ball_angle'\]"):
+        decode(BehaviorContext, encode(msgspec.structs.replace(ctx, dynamics=[wrong, ctx.dynamics[1]])))
+
+
 def test_the_same_context_and_seed_give_the_same_controllers():
     def run() -> np.ndarray:
         island = ControllerIsland(ControllerIslandConfig(), 2)

@@ -61,10 +61,24 @@ def test_world_models_can_read_the_previous_action_too():
     (DivisionConfig(models=[ModelOverride(id="x", kind="world", inputs=["sonar"], target="ball_angle")]),
      "unknown sensor 'sonar'"),
     (DivisionConfig(ranges={"ball_distance": [2.0, 1.0]}), "low must be below high"),
+    (DivisionConfig(predict_change=["satisfaction"]), "predict_change: 'satisfaction' is not a sensor a world"),
+    (DivisionConfig(predict_change=["ball_angle"], models=[ModelOverride(id="w", kind="world",
+                                                                         inputs=["ball_distance"], target="ball_angle")]),
+     r"predict_change: 'ball_angle' is not a sensor .* from its own value \(expected one of \[\]\)"),
 ])
 def test_bad_division(conf, message):
     with pytest.raises(ValueError, match=message):
         divide(ROBOT, conf)
+
+
+def test_a_division_marks_the_sensors_whose_change_is_predicted():
+    d = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], predict_change=["dock_angle", "battery"]))
+    assert d.models["w_dock_angle"].predicts_change == ("dock_angle",)
+    assert d.models["i_battery"].predicts_change == ("battery",)
+    assert d.models["w_dock_distance"].predicts_change == () and d.models["w_ball_angle"].predicts_change == ()
+    group = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], group_models=True,
+                                         predict_change=["ball_angle"]))
+    assert group.models["w_ball"].predicts_change == ("ball_angle",)   # one output of a group model
 
 
 def test_normalization_uses_the_ranges():
@@ -483,6 +497,24 @@ def test_world_mirror_stores_each_world_sample_with_its_mirror_image(tmp_path):
     distance = m.snapshot("w_ball_distance")
     np.testing.assert_allclose(distance.targets.array()[:2, 0], [d, d], rtol=1e-6)
     assert m.stms["s_satisfaction"].size == 3   # the satisfaction's samples are not mirrored
+
+
+def test_a_model_that_predicts_a_change_learns_the_change_and_its_mirror_image(tmp_path):
+    """[division] predict_change: the bearing model's target is the bearing at t+1 minus the
+    bearing at t (normalized), the distance model's still the distance at t+1; a mirror
+    image negates the change with the bearing."""
+    m = Memory(MemoryConfig(division=DivisionConfig(
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]},
+        predict_change=["ball_angle"]), world_mirror=["ball_angle", "angular_speed"]), ROBOT, Ltm(tmp_path / "c.sqlite"))
+    m.add_perception(_perception(0, d=1.2, a=0.3))
+    m.add_action(Action(seq=0, stamp=0.0, actuators={"angular_speed": 0.2, "linear_speed": 0.1}))
+    m.add_perception(_perception(1, d=1.1, a=0.1))
+    angle = m.snapshot("w_ball_angle")
+    np.testing.assert_allclose(angle.targets.array()[:, 0], [-0.2, 0.2], atol=1e-6)
+    assert angle.target_names == ["ball_angle(t+1)-ball_angle(t)"]
+    distance = m.snapshot("w_ball_distance")
+    np.testing.assert_allclose(distance.targets.array()[0, 0], 2 * 1.1 / 6 - 1, rtol=1e-6)
+    assert distance.target_names == ["ball_distance(t+1)"]
 
 
 def test_a_world_sample_reads_the_previous_action_of_its_perception_and_mirrors_it(tmp_path):

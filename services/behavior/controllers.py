@@ -119,7 +119,8 @@ class Controllers:
 
     def world(self) -> ImaginedWorld:
         def model(spec) -> ImaginedModel:
-            return ImaginedModel(self.models.get(spec.id), tuple(spec.inputs), tuple(spec.outputs), self.support(spec))
+            return ImaginedModel(self.models.get(spec.id), tuple(spec.inputs), tuple(spec.outputs), self.support(spec),
+                                 spec.predicts_change)
 
         return ImaginedWorld(tuple(self.inputs), self.actuator, tuple(model(s) for s in self.dynamics),
                              model(self.satisfaction))
@@ -131,7 +132,7 @@ class Controllers:
             low, high = ([float(v) for v in b] for b in support) if support else ([], [])
             return ContextModel(model=spec.id, genome=self.models.get(spec.id), inputs=list(spec.inputs),
                                 outputs=list(spec.outputs), stm_version=max(self.models.slots[spec.id].version, 0),
-                                low=low, high=high)
+                                low=low, high=high, predicts_change=list(spec.predicts_change))
 
         return BehaviorContext(behavior=self.behavior, round=round_, actuator=self.actuator, inputs=self.inputs,
                                dynamics=[model(s) for s in self.dynamics], satisfaction=model(self.satisfaction),

@@ -5,7 +5,8 @@ perceptions, and the best candidate wins.
 All model inputs and outputs are in the memory's normalized units ([-1, 1] with the
 configured ranges); the division says which sensors each model reads and predicts.
 Sensors no model predicts (or whose model cannot run because its target is not seen)
-are assumed unchanged.
+are assumed unchanged. A model that predicts a sensor's change (``[division]
+predict_change``) has the change added to the perceived value.
 
 With ``clamp_to_support`` a world or internal model is asked only about situations like
 those it was fitted on: each of its sensor inputs is clamped to the range that input spans
@@ -97,7 +98,10 @@ class Imagination:
             except KeyError:
                 return None
             for j, name in enumerate(spec.outputs):   # one sensor, or a group model's several
-                predicted[name] = self.division.denormalize(name, np.clip(y[:, j], -1, 1))
+                out = np.clip(y[:, j], -1, 1)
+                if name in spec.predicts_change:   # the change since now, added to what is perceived
+                    out = np.clip(self.division.normalize(name, p.sensors[name]) + out, -1, 1)
+                predicted[name] = self.division.denormalize(name, out)
         if not all(p.visible.get(t, False) for t in self.satisfaction.needs_visible_t1):
             return None
         return Imagined(actions, self.score(p, predicted), predicted)

@@ -142,7 +142,7 @@ def make_sample(d: Division, spec: ModelSpec, pair: Pair,
         # The bearing went at least to the edge: a bound, taken as the value (the sample
         # teaches which way the turn moved it, not how far). No max_change: t+1 has no reading.
         edge = pair.before.sensors.get(view.pan_sensor, 0.0) + exit_side * view.half_fov
-        return (np.array(xs, np.float32), np.array([d.normalize(spec.outputs[0], edge)], np.float32)), ""
+        return (np.array(xs, np.float32), np.array([_target(d, spec, spec.outputs[0], pair, edge)], np.float32)), ""
     if spec.kind == "satisfaction":
         y = [d.normalize(spec.target, pair.satisfaction.value)]
     else:
@@ -151,8 +151,15 @@ def make_sample(d: Division, spec: ModelSpec, pair: Pair,
             before, after = pair.before.sensors.get(name), pair.after.sensors.get(name)
             if limit is not None and before is not None and after is not None and abs(after - before) > limit:
                 return None, "implausible"
-        y = [d.normalize(name, pair.after.sensors[name]) for name in spec.outputs]
+        y = [_target(d, spec, name, pair, pair.after.sensors[name]) for name in spec.outputs]
     return (np.array(xs, np.float32), np.array(y, np.float32)), ""
+
+
+def _target(d: Division, spec: ModelSpec, name: str, pair: Pair, after: float) -> float:
+    """What a world or internal model learns of sensor ``name`` reading ``after`` at t+1:
+    the value (normalized), or its change since t where the model predicts the change."""
+    value = d.normalize(name, after)
+    return value - d.normalize(name, pair.before.sensors[name]) if name in spec.predicts_change else value
 
 
 @dataclass
@@ -309,8 +316,9 @@ class Memory:
         x, y = snap.inputs, snap.targets
         if max_samples is not None:
             x, y = x[-max_samples:], y[-max_samples:]
+        targets = [f"{o}(t+1)-{o}(t)" if o in spec.predicts_change else f"{o}(t+1)" for o in spec.outputs]
         return StmSnapshot(model=model, version=snap.version, inputs=Matrix.of(x), targets=Matrix.of(y),
-                           input_names=list(spec.inputs), target_names=[f"{o}(t+1)" for o in spec.outputs],
+                           input_names=list(spec.inputs), target_names=targets,
                            huber_delta=self.stms[model].config.huber_delta,
                            motivation=self.stms[model].context)
 
