@@ -39,6 +39,12 @@ def within_support(x: np.ndarray, low: np.ndarray, high: np.ndarray, free: np.nd
     return np.clip(x, np.where(free, -np.inf, low), np.where(free, np.inf, high)).astype(np.float32)
 
 
+def advance(now: np.ndarray | float, y: np.ndarray, predicts_change: bool) -> np.ndarray:
+    """A model's output ``y`` (normalized, clipped) as the sensor's next normalized value:
+    ``y`` itself, or, from a model of the change (``[division] predict_change``), ``now`` + ``y``."""
+    return np.clip(now + y, -1, 1) if predicts_change else y
+
+
 @dataclass(frozen=True)
 class ImaginedModel:
     genome: Genome
@@ -117,8 +123,7 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
                     x = within_support(x, *m.support, actuator)
                 y = np.clip(forward(m.genome, x), -1, 1)
                 for j, name in enumerate(m.outputs):
-                    nxt[..., index[name]] = (np.clip(z[..., index[name]] + y[..., j], -1, 1)
-                                             if name in m.predicts_change else y[..., j])
+                    nxt[..., index[name]] = advance(z[..., index[name]], y[..., j], name in m.predicts_change)
             z, previous = nxt, actions
             x = np.stack([z[..., index[n]] for n in sat.inputs], -1)
             total += forward(sat.genome, x)[..., 0]

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mdb.controllers import within_support
+from mdb.controllers import advance, within_support
 from mdb.division import Division, ModelSpec
 from mdb.genome import forward
 from mdb.messages import Perception
@@ -98,9 +98,9 @@ class Imagination:
             except KeyError:
                 return None
             for j, name in enumerate(spec.outputs):   # one sensor, or a group model's several
-                out = np.clip(y[:, j], -1, 1)
-                if name in spec.predicts_change:   # the change since now, added to what is perceived
-                    out = np.clip(self.division.normalize(name, p.sensors[name]) + out, -1, 1)
+                changes = name in spec.predicts_change   # then it reads the sensor: p has it
+                perceived = self.division.normalize(name, p.sensors[name]) if changes else 0.0
+                out = advance(perceived, np.clip(y[:, j], -1, 1), changes)
                 predicted[name] = self.division.denormalize(name, out)
         if not all(p.visible.get(t, False) for t in self.satisfaction.needs_visible_t1):
             return None
