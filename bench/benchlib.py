@@ -9,9 +9,14 @@ import json
 import math
 import os
 import socket
+import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +63,35 @@ def isolated_deployment(tmp: Path, name: str = "paper", experiment_edits: dict[s
     text = text.replace(marker, extra + "\n" + marker)
     (tmp / "deploy.toml").write_text(text)
     return tmp / "deploy.toml", zport
+
+
+def _stop_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)
+
+
+@contextmanager
+def worker_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``jobs`` spawned worker processes that stops with the benchmark.
+
+    A plain ``ProcessPoolExecutor`` outlives a benchmark stopped with SIGTERM (``kill``,
+    ``timeout``): the parent dies without cleaning up and its workers, re-parented to init, go
+    on running their experiments. Here SIGTERM ends the benchmark as ``SystemExit(143)``, and
+    on any error or stop the workers are terminated rather than waited for."""
+    pool = ProcessPoolExecutor(jobs, mp_context=get_context("spawn"))
+    previous = signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    try:
+        yield pool
+    except BaseException:
+        # The executor has no public way to stop running work; its worker processes are
+        # plain multiprocessing processes, so terminate them.
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    else:
+        pool.shutdown()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def percentiles(samples_s: list[float]) -> dict[str, float]:

@@ -26,12 +26,10 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
 
-from benchlib import config_overrides, parse_seeds, write_json
+from benchlib import config_overrides, parse_seeds, worker_pool, write_json
 
 POLICIES = ("q", "random", "oracle")
 
@@ -83,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     reused = load_baselines(ns.baselines, ns.config, iterations, seeds, ns.settings) if ns.baselines else {}
     work = [(seed, policy) for seed in seeds for policy in POLICIES if (seed, policy) not in reused]
-    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+    with worker_pool(jobs) as pool:
         futures = {w: pool.submit(run_policy, ns.config, w[0], w[1], iterations, ns.settings) for w in work}
         runs = {**reused, **{w: f.result() for w, f in futures.items()}}
     per_seed = []

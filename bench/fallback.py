@@ -17,10 +17,8 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
-from benchlib import parse_seeds, write_json
+from benchlib import parse_seeds, worker_pool, write_json
 from learning import CHECKPOINTS, QUICK_CHECKPOINTS, _episodes, reference
 
 
@@ -76,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoints = [k for k in (QUICK_CHECKPOINTS if ns.quick else CHECKPOINTS) if k <= iterations]
     t0 = time.perf_counter()
     jobs = ns.jobs or min(len(seeds) + 1, max(1, len(os.sched_getaffinity(0))))
-    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+    with worker_pool(jobs) as pool:
         n = 6 if ns.quick else 22
         ref = reference(pool, ns.config, ns.placement_seed, n, min(jobs, n))["reference"]
         per_seed = list(pool.map(attribute, [ns.config] * len(seeds), seeds, [iterations] * len(seeds),

@@ -22,12 +22,10 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
 
-from benchlib import config_overrides, parse_seeds, write_json
+from benchlib import config_overrides, parse_seeds, worker_pool, write_json
 
 CHECKPOINTS = (3, 5, 8, 10, 15, 20, 30, 40, 60, 80, 120)
 QUICK_CHECKPOINTS = (5, 10, 20, 40)
@@ -148,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         checkpoints.append(iterations)
     t0 = time.perf_counter()
     jobs = ns.jobs or min(len(seeds) + 1, max(1, len(__import__("os").sched_getaffinity(0))))
-    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+    with worker_pool(jobs) as pool:
         ref = reference(pool, ns.config, ns.placement_seed, n_placements, min(jobs, n_placements))
         futures = [pool.submit(learn, ns.config, s, iterations, checkpoints, ref["reference"], ns.settings)
                    for s in seeds]

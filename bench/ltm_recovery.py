@@ -46,12 +46,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
 
-from benchlib import config_overrides, parse_seeds, write_json
+from benchlib import config_overrides, parse_seeds, worker_pool, write_json
 
 
 ARMS = ("with_ltm", "without_ltm", "without_memory")
@@ -171,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--arms: unknown {unknown}; expected some of {list((*ARMS, *EXTRA_ARMS))}")
     t0 = time.perf_counter()
     jobs = [(ns.config, seed, arm, phases, ns.settings) for seed in seeds for arm in arms]
-    with ProcessPoolExecutor(max(1, ns.jobs), mp_context=get_context("spawn")) as pool:
+    with worker_pool(max(1, ns.jobs)) as pool:
         results = list(pool.map(recovery, *zip(*jobs)))
     out: dict = {"config": ns.config, "settings": ns.settings or [], "phases_play_energy_play": list(phases),
                  "seeds": seeds, **{arm + suffix: [] for arm in arms for suffix in MEASURES.values()}}

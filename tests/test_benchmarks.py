@@ -1,0 +1,71 @@
+"""The benchmarks' own plumbing: a stopped benchmark leaves no worker running."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _pool_workers(parent: int) -> list[int]:
+    """The spawned pool workers whose parent is ``parent`` (from /proc)."""
+    workers = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == parent and b"spawn_main" in cmdline:
+            workers.append(int(entry.name))
+    return workers
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _until(condition, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.05)  # polling /proc for an event that has no notification
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+@pytest.mark.parametrize("benchmark", ["dms.py", "learning.py"])
+def test_a_benchmark_stopped_with_sigterm_stops_its_workers(benchmark):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
+    proc = subprocess.Popen([sys.executable, f"bench/{benchmark}", "--quick", "--jobs", "2"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    workers: list[int] = []
+    try:
+        workers = _until(lambda: _pool_workers(proc.pid), 60, "the benchmark's pool workers")
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=30)
+        assert proc.returncode == 128 + signal.SIGTERM, stderr.decode(errors="replace")[-2000:]
+        _until(lambda: not any(_running(w) for w in workers), 30, f"workers {workers} to stop")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for w in workers:
+            if _running(w):
+                os.kill(w, signal.SIGKILL)
