@@ -69,6 +69,19 @@ def _stop_on_sigterm(signum, frame):
     raise SystemExit(128 + signum)
 
 
+def _die_with(parent: int) -> None:
+    """Pool worker initializer: on Linux the kernel kills the worker when its parent ends,
+    however it ends (SIGKILL too, or a SIGTERM that lands while the pool is starting this
+    worker and does not yet know it)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if os.getppid() != parent:   # the parent ended before the line above took effect
+        os._exit(1)
+
+
 @contextmanager
 def worker_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
     """A pool of ``jobs`` spawned worker processes that stops with the benchmark.
@@ -77,7 +90,8 @@ def worker_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
     ``timeout``): the parent dies without cleaning up and its workers, re-parented to init, go
     on running their experiments. Here SIGTERM ends the benchmark as ``SystemExit(143)``, and
     on any error or stop the workers are terminated rather than waited for."""
-    pool = ProcessPoolExecutor(jobs, mp_context=get_context("spawn"))
+    pool = ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_die_with,
+                               initargs=(os.getpid(),))
     previous = signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
         yield pool

@@ -14,29 +14,31 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _stat(pid: int | str) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state, ppid, ...); None once gone."""
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
 def _pool_workers(parent: int) -> list[int]:
     """The spawned pool workers whose parent is ``parent`` (from /proc)."""
     workers = []
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
+        if not entry.name.isdigit() or (fields := _stat(entry.name)) is None or int(fields[1]) != parent:
             continue
         try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes()
+            if b"spawn_main" in (entry / "cmdline").read_bytes():
+                workers.append(int(entry.name))
         except OSError:
             continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == parent and b"spawn_main" in cmdline:
-            workers.append(int(entry.name))
     return workers
 
 
 def _running(pid: int) -> bool:
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
+    fields = _stat(pid)
+    return fields is not None and fields[0] != "Z"
 
 
 def _until(condition, timeout_s: float, what: str):
