@@ -8,7 +8,10 @@ hand-written oracle policy (recharge when energy dominates, chase when play does
 otherwise). Per seed: mean wellbeing over the second half for each policy;
 `normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
 battery; the greedy Q policy in each visited state against the oracle's choice
-(`policy_agreement`); skill switches per 100 iterations.
+(`policy_agreement`), with the Q updates the greedy skill has had there (`greedy_updates`;
+0: never tried, greedy on its initial value); skill switches per 100 iterations. Over all
+seeds: the visited states where the greedy policy differs from the oracle's
+(`states_disagreeing`) and how many of those are on a skill never tried there.
 
     python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE]
                         [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]
@@ -164,10 +167,15 @@ def summarize(per_seed: list[dict]) -> dict:
         w = r["wellbeing_second_half"]
         r["oracle_beats_random"] = w["oracle"] - w["random"] >= MIN_SPAN
     valid = [r for r in per_seed if r["oracle_beats_random"]]
+    # Where the greedy policy and the oracle's differ; some of those greedy skills were never
+    # tried in that state (greedy on their initial Q value, nothing learned).
+    wrong = [g for r in per_seed for g in r["greedy_policy"] if g["greedy"] != g["oracle"]]
     return {"median_normalized_wellbeing": _median([r["normalized_wellbeing"] for r in per_seed]),
             "seeds_where_oracle_beats_random": [r["seed"] for r in valid],
             "median_normalized_wellbeing_where_valid": _median([r["normalized_wellbeing"] for r in valid]),
               "median_policy_agreement": _median([r["policy_agreement"] for r in per_seed]),
+              "states_disagreeing": len(wrong),
+              "states_disagreeing_never_tried": sum(g.get("greedy_updates") == 0 for g in wrong),
               "flat_battery_iterations": {p: int(sum(r["flat_battery_iterations"][p] for r in per_seed))
                                           for p in POLICIES},
               "median_wellbeing_second_half": {p: _median([r["wellbeing_second_half"][p] for r in per_seed])
@@ -210,6 +218,9 @@ def report(result: dict) -> None:
           f"{fmt(result['median_policy_agreement'], '.2f')}; flat-battery iterations (all seeds) "
           + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
           + f" ({result.get('wall_s', '-')} s)")
+    print(f"visited states (all seeds) where the greedy policy differs from the oracle's: "
+          f"{result['states_disagreeing']}, in {result['states_disagreeing_never_tried']} of them on a skill "
+          "never tried there (its initial Q value)")
     print("reward (the Q update's: the change of wellbeing, or of the drives' powers with dms.reward_exponent, "
           "minus dms.deficit_cost times their deficits, or minus the deficits alone with dms.reward=\"cost\") "
           "per ended skill run, all seeds: runs, mean reward, mean length")

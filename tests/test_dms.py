@@ -342,3 +342,32 @@ def test_an_unknown_reward_is_a_clear_config_error():
 def test_a_reward_exponent_below_one_is_a_clear_config_error():
     with pytest.raises(ValueError, match="reward_exponent"):
         DmsConfig(reward_exponent=0.5)
+
+
+def test_the_record_says_how_often_the_greedy_skill_was_updated_in_each_state():
+    """A greedy skill never tried in a state is greedy on its initial Q value: the record
+    says so (0 updates), so that a disagreement with the oracle can be read."""
+    from services.dms.record import DmsRecord
+
+    dms = Dms(DmsConfig(decision_every=2, q=QConfig(initial_q=0.0)), seed=3)
+    record = DmsRecord()
+    seq = 0
+    while dms.q.updates < 1:   # one skill run ended and was learned from; the others not yet
+        seq += 1
+        skill, _ = dms.step(perception(seq, battery=0.9))
+        record.add(dms, dms.dominant(), skill.name, dms.state(perception(seq), dms.dominant()), 0.9)
+    (state, _), = record.visited.items()
+    s = dict(state)
+    tried = {name for t in dms.targets for a, name in enumerate(dms.actions[t]) if dms.q.visits[t][s[t], a]}
+    untried = sorted({name for t in dms.targets for name in dms.actions[t]} - tried)
+    assert tried and untried
+    for names, lift in ((sorted(tried), 1.0), (untried, 2.0)):
+        for t in dms.targets:   # make the first of these skills the greedy one
+            for a, name in enumerate(dms.actions[t]):
+                if name == names[0]:
+                    dms.q.q[t][s[t], a] = lift
+        (row,) = record.summary(dms)["greedy_policy"]
+        assert row["greedy"] == names[0]
+        expected = sum(int(dms.q.visits[t][s[t], a]) for t in dms.targets
+                       for a, name in enumerate(dms.actions[t]) if name == names[0])
+        assert row["greedy_updates"] == expected and (expected > 0) == (lift == 1.0)

@@ -478,6 +478,12 @@ class Dms:
                     for a, name in enumerate(self.actions[t]) if name not in blocked), key=lambda x: x[0])
         return self.actions[best[1]][best[2]]
 
+    def updates(self, state: dict[str, int], skill: str) -> int:
+        """The Q updates ``skill`` has had in ``state``, over every target's table that holds it:
+        0 means its value there is still the initial one, never learned."""
+        return int(sum(self.q.visits[t][state[t], a] for t in self.targets
+                       for a, name in enumerate(self.actions[t]) if name == skill))
+
     def q_values(self, p: Perception) -> dict[str, dict[str, float]]:
         state = self.state(p, self.dominant(p.seq))
         return {t: {self.actions[t][a]: float(self.q.q[t][state[t], a]) for a in range(len(self.actions[t]))}

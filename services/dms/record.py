@@ -48,13 +48,16 @@ class DmsRecord:
         return sum(self._sums[lo:hi]) / max(sum(counts), 1)
 
     def policy(self, dms: Dms) -> list[dict]:
-        """The greedy Q policy in each visited state, beside the oracle's choice there."""
+        """The greedy Q policy in each visited state, beside the oracle's choice there, with
+        the Q updates the greedy skill has had in that state (0: it was never tried there, and
+        it is greedy on its initial value)."""
         rows = []
         for state, motivation in sorted(self.visited.items()):
             s = dict(state)
             in_view = {t: bool(v % 2) for t, v in s.items()} if dms.config.state_in_view else {}
-            rows.append({"motivation": motivation, "in_view": in_view,
-                         "greedy": dms.greedy(s), "oracle": dms.oracle(motivation)})
+            greedy = dms.greedy(s)
+            rows.append({"motivation": motivation, "in_view": in_view, "greedy": greedy,
+                         "oracle": dms.oracle(motivation), "greedy_updates": dms.updates(s, greedy)})
         return rows
 
     def summary(self, dms: Dms) -> dict:
