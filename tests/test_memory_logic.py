@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -246,6 +248,47 @@ def test_a_jump_no_action_could_make_stays_out_of_the_world_models(tmp_path):
     m.add_action(Action(seq=1, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
     changed = m.add_perception(_perception(2, d=1.3)).changed   # an ordinary step after it
     assert {"w_ball_distance", "w_ball_angle"} <= changed
+
+
+def test_a_reversed_turn_stays_out_of_the_world_models_with_max_action_change(tmp_path):
+    """The body still answers the turn before: a sample whose command changed more than
+    max_action_change from the applied one before it stays out of the world models; the
+    satisfaction sample of the iteration counts, and a steady turn is stored as before."""
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False),
+                          max_action_change={"angular_speed": 0.25})
+    m = Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+
+    def seen(seq, previous_turn):
+        p = _perception(seq, d=1.0 - seq / 20)
+        if previous_turn is not None:   # the gateway's previous_<actuator>: the turn applied before
+            p.sensors["previous_angular_speed"] = previous_turn
+        return p
+
+    def turn(seq, w):
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": w, "linear_speed": 0.1}))
+
+    m.add_perception(seen(0, None))
+    turn(0, 0.25)                                  # no turn before it: counts
+    assert {"w_ball_distance", "w_ball_angle"} <= m.add_perception(seen(1, 0.25)).changed
+    turn(1, -0.25)                                 # reversed: a change of 0.5
+    changed = m.add_perception(seen(2, -0.25)).changed
+    assert changed == set()
+    assert m.counters["unsettled.w_ball_angle"] == 1 and m.counters["unsettled.w_ball_distance"] == 1
+    assert m.add_satisfaction(Satisfaction(seq=2, value=0.5, motivation="play")).changed == {"s_satisfaction"}
+    turn(2, -0.05)                                 # a change of 0.2: within the limit
+    assert {"w_ball_distance", "w_ball_angle"} <= m.add_perception(seen(3, -0.05)).changed
+    assert m.snapshot("w_ball_angle").inputs.rows == 2
+
+
+@pytest.mark.parametrize("limits, what", [({"linear_speed": 0.1}, "unknown actions ['linear_speed']"),
+                                          ({"angular_speed": -0.1}, "max_action_change.angular_speed"),
+                                          ({"angular_speed": float("nan")}, "max_action_change.angular_speed")])
+def test_a_bad_max_action_change_is_a_clear_config_error(tmp_path, limits, what):
+    from services.memory.core import check_memory
+
+    with pytest.raises(ValueError, match=re.escape(what)):
+        check_memory(MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"],
+                                                          internal=False), max_action_change=limits))
 
 
 def test_a_transition_driven_by_an_actuator_the_models_do_not_read_stays_out_of_them(tmp_path):

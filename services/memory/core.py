@@ -16,7 +16,7 @@ from mdb.config import Config, check_range
 from mdb.division import Division, DivisionConfig, ModelSpec, check_division, divide
 from mdb.genome import Genome, forward, mse
 from mdb.messages import Action, LtmEntry, LtmReply, Matrix, ModelBest, Perception, Satisfaction, StmSnapshot
-from mdb.robot_config import RobotConfig
+from mdb.robot_config import RobotConfig, previous_action
 from services.memory.criterion import StoreCriterion, Tracker
 from services.memory.ltm import Entry, Ltm
 from services.memory.pairs import Joiner, Pair
@@ -71,8 +71,22 @@ class MemoryConfig(Config):
     # bearing as target). Without it a young model that turns each new ball out of view
     # gets no sample that says so, and keeps doing it.
     view_exit_samples: bool = False
+    # Per action the world models read, the largest change of its command from the one
+    # applied the iteration before (real units) that a world or internal sample may carry.
+    # A legged body still answers its last command: where the turn is reversed, the body
+    # keeps turning the old way for part of the iteration, and the sample shows the turn
+    # before's effect under the new turn's name (traced on held-out seed 109 of
+    # bench/learning.py: 4 of the 5 samples its bearing model took in between k = 15 and
+    # k = 20 were reversals, each with the ball moving the wrong way for its turn, and the
+    # model stopped telling the turns apart). Such a sample is kept out of those STMs
+    # (counted as ``unsettled.<model>``); the satisfaction sample of the iteration counts.
+    max_action_change: dict[str, float] = {}
 
     def __post_init__(self) -> None:
+        for name, limit in self.max_action_change.items():
+            if not math.isfinite(limit):
+                raise ValueError(f"max_action_change.{name}: expected a finite value, got {limit!r}")
+            check_range(f"max_action_change.{name}", limit, 0.0)
         check_range("ltm_max_per_model", self.ltm_max_per_model, 1)
         check_range("join_timeout_s", self.join_timeout_s, 0.01)
         check_range("stm_flush_s", self.stm_flush_s, 0.01)
@@ -86,6 +100,14 @@ def check_memory(conf: MemoryConfig) -> None:
         division.mirror_signs(conf.satisfaction_mirror)
     if conf.world_mirror:
         division.world_mirror_signs(conf.world_mirror)
+    check_action_change(division, conf.max_action_change)
+
+
+def check_action_change(division: Division, limits: dict[str, float]) -> None:
+    """``ValueError`` naming an action in ``max_action_change`` that no model reads."""
+    unknown = sorted(set(limits) - set(division.actions))
+    if unknown:
+        raise ValueError(f"max_action_change: unknown actions {unknown} (the models read {list(division.actions)})")
 
 
 class MemoryInputError(ValueError):
@@ -194,6 +216,7 @@ class Memory:
         unknown = sorted(set(self.config.stm_models) - set(self.stms))
         if unknown:
             raise ValueError(f"stm_models: unknown model ids {unknown} (models: {sorted(self.stms)})")
+        check_action_change(self.division, self.config.max_action_change)
         timeout = self.config.join_timeout_s if self.join_timeout_s is None else self.join_timeout_s
         self.joiner = Joiner(self._on_pair, timeout_s=timeout, clock=self.clock)
         self.trackers = {m: Tracker(self.config.store) for m in self.stms}
@@ -248,11 +271,15 @@ class Memory:
     def _on_pair(self, pair: Pair, with_satisfaction: bool) -> None:
         self.counters["pairs_satisfaction" if with_satisfaction else "pairs"] += 1
         unmodelled = self._unmodelled(pair)
+        unsettled = self._unsettled(pair)
         for model_id, spec in self.models.items():
             if (spec.kind == "satisfaction") != with_satisfaction:
                 continue
             if unmodelled and spec.kind != "satisfaction":
                 self.counters[f"unmodelled_action.{model_id}"] += 1
+                continue
+            if unsettled and spec.kind != "satisfaction":
+                self.counters[f"unsettled.{model_id}"] += 1
                 continue
             sample = self._sample(spec, pair)
             if sample is None:
@@ -285,6 +312,17 @@ class Memory:
         return [name for name, default in self.defaults.items()
                 if name not in self.division.actions
                 and abs(pair.action.actuators.get(name, default) - default) > 1e-9]
+
+    def _unsettled(self, pair: Pair) -> bool:
+        """Whether a command of ``pair`` changed more than ``max_action_change`` allows from
+        the one applied the iteration before (the gateway's ``previous_<actuator>`` in the
+        perception at t; without it, as on the first iteration, the pair counts)."""
+        for name, limit in self.config.max_action_change.items():
+            before = pair.before.sensors.get(previous_action(name))
+            now = pair.action.actuators.get(name)
+            if before is not None and now is not None and abs(now - before) > limit:
+                return True
+        return False
 
     def relevance(self, pair: Pair) -> float:
         """The initial relevance of ``pair``'s samples (RelevanceConfig)."""
