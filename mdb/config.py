@@ -41,6 +41,10 @@ def check_choice(key: str, value: str, choices: Iterable[str]) -> None:
 
 
 def check_range(key: str, value: float, low: float | None = None, high: float | None = None) -> None:
+    # NaN compares false with every bound, so it is named here, not left to pass as "in range"
+    # (TOML and --set both spell it ``nan``); an infinity is held to the bounds like any value.
+    if value != value:
+        raise ValueError(f"{key}: expected a number, got nan")
     if (low is not None and value < low) or (high is not None and value > high):
         lo = "-inf" if low is None else low
         hi = "inf" if high is None else high

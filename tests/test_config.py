@@ -17,9 +17,13 @@ from tests.helpers.bus import REPO, child_env
 class Island(cfg.Config):
     population: int = 20
     algorithm: str = "de"
+    f: float = 0.5
+    timeout_s: float = 1.0
 
     def __post_init__(self) -> None:
         cfg.check_range("population", self.population, 4, 10_000)
+        cfg.check_range("f", self.f, 0.0, 2.0)
+        cfg.check_range("timeout_s", self.timeout_s, 0.01)
         cfg.check_choice("algorithm", self.algorithm, ["de", "jade"])
 
 
@@ -58,6 +62,10 @@ def test_valid_file(tmp_path):
     ('name = "x"\nseed = "one"\n', "key 'seed': expected int, got str"),
     ('name = "x"\n[island]\npopulation = 2\n', "key 'island.population': expected a value in [4, 10000], got 2"),
     ('name = "x"\n[island]\nalgorithm = "pso"\n', "key 'island.algorithm': expected one of 'de', 'jade', got 'pso'"),
+    ('name = "x"\n[island]\nf = nan\n', "key 'island.f': expected a number, got nan"),
+    ('name = "x"\n[island]\ntimeout_s = nan\n', "key 'island.timeout_s': expected a number, got nan"),
+    ('name = "x"\n[island]\nf = inf\n', "key 'island.f': expected a value in [0.0, 2.0], got inf"),
+    ('name = "x"\n[island]\ntimeout_s = -inf\n', "key 'island.timeout_s': expected a value in [0.01, inf]"),
     ('name = "x"\n[[islands]]\n[[islands]]\nalgorithm = "pso"\n', "key 'islands[1].algorithm': expected one of"),
 ])
 def test_errors_name_key_and_problem(tmp_path, text, expected):
