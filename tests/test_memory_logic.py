@@ -280,6 +280,31 @@ def test_a_reversed_turn_stays_out_of_the_world_models_with_max_action_change(tm
     assert m.snapshot("w_ball_angle").inputs.rows == 2
 
 
+def test_a_reversed_turn_counts_while_the_stm_is_young_with_max_action_change_after(tmp_path):
+    """With max_action_change_after = 2 a reversal is stored while the model's STM holds
+    fewer than 2 samples, and kept out once it holds 2."""
+    config = MemoryConfig(division=DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False),
+                          max_action_change={"angular_speed": 0.25}, max_action_change_after=2)
+    m = Memory(config, ROBOT, Ltm(tmp_path / "m.sqlite"))
+    turns = [0.25, -0.25, 0.25, -0.25]             # every one after the first reversed
+    m.add_perception(_perception(0, d=1.0))
+    stored = []
+    for seq, w in enumerate(turns):
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": w, "linear_speed": 0.1}))
+        p = _perception(seq + 1, d=1.0 - (seq + 1) / 20)
+        p.sensors["previous_angular_speed"] = w    # the gateway's: the turn applied before seq + 1
+        m.add_perception(p)
+        stored.append(m.snapshot("w_ball_angle").inputs.rows)
+    assert stored == [1, 2, 2, 2]                  # the first reversal counted, the later ones did not
+    assert m.counters["unsettled.w_ball_angle"] == 2
+
+
+@pytest.mark.parametrize("bad", [-1, float("nan")])
+def test_a_bad_max_action_change_after_is_a_clear_config_error(bad):
+    with pytest.raises(ValueError, match="max_action_change_after"):
+        MemoryConfig(max_action_change_after=bad)
+
+
 @pytest.mark.parametrize("limits, what", [({"linear_speed": 0.1}, "unknown actions ['linear_speed']"),
                                           ({"angular_speed": -0.1}, "max_action_change.angular_speed"),
                                           ({"angular_speed": float("nan")}, "max_action_change.angular_speed")])

@@ -81,12 +81,19 @@ class MemoryConfig(Config):
     # model stopped telling the turns apart). Such a sample is kept out of those STMs
     # (counted as ``unsettled.<model>``); the satisfaction sample of the iteration counts.
     max_action_change: dict[str, float] = {}
+    # A young model needs samples more than it needs clean ones: an unsettled sample is kept
+    # out only once the model's STM holds at least this many samples (mirror images
+    # included), so the first iterations' samples all count. 0: from the first sample. With
+    # the limit from the first sample, 8 of held-out seed 109's first 20 samples stayed out
+    # and the young models came later (README, "Learning").
+    max_action_change_after: int = 0
 
     def __post_init__(self) -> None:
         for name, limit in self.max_action_change.items():
             if not math.isfinite(limit):
                 raise ValueError(f"max_action_change.{name}: expected a finite value, got {limit!r}")
             check_range(f"max_action_change.{name}", limit, 0.0)
+        check_range("max_action_change_after", self.max_action_change_after, 0)
         check_range("ltm_max_per_model", self.ltm_max_per_model, 1)
         check_range("join_timeout_s", self.join_timeout_s, 0.01)
         check_range("stm_flush_s", self.stm_flush_s, 0.01)
@@ -278,7 +285,8 @@ class Memory:
             if unmodelled and spec.kind != "satisfaction":
                 self.counters[f"unmodelled_action.{model_id}"] += 1
                 continue
-            if unsettled and spec.kind != "satisfaction":
+            if unsettled and spec.kind != "satisfaction" \
+                    and self.stms[model_id].size >= self.config.max_action_change_after:
                 self.counters[f"unsettled.{model_id}"] += 1
                 continue
             sample = self._sample(spec, pair)
