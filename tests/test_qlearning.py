@@ -314,3 +314,40 @@ def test_a_semi_markov_discount_replaces_gamma_for_one_update_and_its_replays():
     assert ql.update("ball", 0, {"ball": 0}, {"ball": 1}, -0.1) == pytest.approx(-0.1 - 0.9)  # gamma again
     with pytest.raises(ValueError, match="discount"):
         ql.update("ball", 0, {"ball": 0}, {"ball": 1}, -0.1, discount=1.5)
+
+
+@pytest.mark.parametrize("untried, preferred", [("initial", "untried"), ("tried_mean", "chase")])
+def test_an_untried_skill_is_read_at_the_mean_of_the_tried_ones_with_untried_tried_mean(untried, preferred):
+    """Rewards below the initial 0 leave a skill never tried in a state at the top of it:
+    greedy on nothing learned. Read at the mean of the tried values, it is neither the best
+    nor the worst, and the tried skill that lost least is the greedy choice."""
+    ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=0.9, alpha_decay=1.0, initial_q=0.0, untried=untried),
+                         {"ball": 1}, {"ball": 3})
+    chase, rest, never = 0, 1, 2
+    s = {"ball": 0}
+    ql.update("ball", chase, s, s, -0.02)
+    ql.update("ball", rest, s, s, -0.08)
+    assert ql.greedy(s) == ("ball", {"chase": chase, "untried": never}[preferred])
+    q = ql.q["ball"][0]
+    if untried == "tried_mean":
+        assert ql.prior(s) == pytest.approx((q[chase] + q[rest]) / 2)
+        assert ql.row("ball", s)[never] == pytest.approx(ql.prior(s)) and q[never] == 0.0   # read, not written
+    else:
+        assert ql.row("ball", s)[never] == 0.0
+
+
+def test_the_value_of_a_state_reads_untried_skills_at_the_prior():
+    """V (max over the next state's actions) sees the untried action at the tried mean, not at
+    the initial 0: a transition into a state whose tried skills all lose is worth their loss."""
+    c = QConfig(gamma=1.0, alpha_start=1.0, alpha_decay=1.0, initial_q=0.0, untried="tried_mean")
+    ql = ObjectQLearning(c, {"ball": 2}, {"ball": 2})
+    a, b = {"ball": 0}, {"ball": 1}
+    ql.update("ball", 0, b, b, -0.5)      # in b, action 0 loses 0.5 (alpha 1: Q = -0.5 + V(b) = -0.5 + 0)
+    assert ql.q["ball"][1, 0] == pytest.approx(-0.5)
+    ql.update("ball", 0, a, b, 0.0)       # into b: V(b) is -0.5 (action 1 read at the mean), not 0
+    assert ql.q["ball"][0, 0] == pytest.approx(-0.5)
+
+
+def test_an_unknown_untried_rule_is_a_config_error():
+    with pytest.raises(ValueError, match="untried: expected one of 'initial', 'tried_mean'"):
+        QConfig(untried="optimistic")

@@ -474,9 +474,8 @@ class Dms:
 
     def greedy(self, state: dict[str, int], blocked: set[str] = frozenset()) -> str:
         """The skill the Q tables value most in ``state`` (no exploration)."""
-        best = max(((self.q.q[t][state[t], a], t, a) for t in self.targets
-                    for a, name in enumerate(self.actions[t]) if name not in blocked), key=lambda x: x[0])
-        return self.actions[best[1]][best[2]]
+        target, action = self.q.greedy(state, self._allowed(set(blocked)))
+        return self.actions[target][action]
 
     def updates(self, state: dict[str, int], skill: str) -> int:
         """The Q updates ``skill`` has had in ``state``, over every target's table that holds it:

@@ -26,6 +26,7 @@ import numpy as np
 from mdb.config import Config, check_choice, check_range
 
 BOLTZMANN_OVER = ("pairs", "skills")
+UNTRIED = ("initial", "tried_mean")
 
 
 class QConfig(Config):
@@ -83,6 +84,15 @@ class QConfig(Config):
     # look worth the recharge it could not do, and the robot rested under play for 700+
     # iterations on 3 of 12 held-out seeds.
     value_includes_blocked: bool = False
+    # What a (target, state, action) never updated is worth where values are read: in V (and
+    # the collateral term), in the greedy policy and in the exploitation phase's draw.
+    # "initial": its initial value, as seed 001. "tried_mean": the mean of the values tried in
+    # that state (the initial value where none was), so that a skill never tried there is
+    # neither the best nor the worst of it: with rewards below the initial 0, an untried
+    # skill had been the greedy choice in states visited a few times (bench/dms.py,
+    # states_disagreeing_never_tried). The exploration's draw keeps the initial value, so
+    # untried skills are still drawn first.
+    untried: str = "initial"
 
     def __post_init__(self) -> None:
         check_range("gamma", self.gamma, 0.0, 1.0)
@@ -96,6 +106,7 @@ class QConfig(Config):
         check_range("replay_sweeps", self.replay_sweeps, 0)
         check_range("replay_capacity", self.replay_capacity, 1)
         check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
+        check_choice("untried", self.untried, list(UNTRIED))
 
 
 Allowed = dict[str, list[int]]   # per target, the indices of the actions available in a state
@@ -195,9 +206,26 @@ class ObjectQLearning:
         for (target, s, a), ys in targets.items():
             self.q[target][s, a] = (1 - self.alpha) * self.q[target][s, a] + self.alpha * float(np.mean(ys))
 
+    def row(self, target: str, state: dict[str, int]) -> np.ndarray:
+        """Q_target(state, .) as values are read (``untried``): untried actions at the prior."""
+        row = self.q[target][state[target]]
+        if self.config.untried == "initial":
+            return row
+        untried = self.visits[target][state[target]] == 0
+        if not untried.any():
+            return row
+        return np.where(untried, self.prior(state), row)
+
+    def prior(self, state: dict[str, int]) -> float:
+        """The mean of the values tried in ``state`` over every target (the initial value
+        where none was tried)."""
+        tried = [table[state[t]][self.visits[t][state[t]] > 0] for t, table in self.q.items()]
+        values = np.concatenate(tried) if tried else np.zeros(0)
+        return float(values.mean()) if values.size else self.config.initial_q
+
     def _value(self, target: str, state: dict[str, int], allowed: Allowed | None) -> float:
         """max_a Q_target(state, a) over the available actions (0 where none is)."""
-        row = self.q[target][state[target]]
+        row = self.row(target, state)
         if allowed is None:
             return float(row.max())
         actions = allowed.get(target, range(len(row)))
@@ -222,8 +250,11 @@ class ObjectQLearning:
                       for a in (range(table.shape[1]) if allowed is None else allowed.get(target, []))]
         if not groups:
             raise ValueError("choose: no action is allowed")
-        best = [max(g, key=lambda ta: self.q[ta[0]][state[ta[0]], ta[1]]) for g in groups]
-        v = np.array([self.q[t][state[t], a] for t, a in best])
+        # Exploring, untried actions keep their initial value (drawn first); exploiting, they
+        # are read as everywhere else.
+        rows = {t: (self.row(t, state) if self.exploiting else self.q[t][state[t]]) for t in self.q}
+        best = [max(g, key=lambda ta: rows[ta[0]][ta[1]]) for g in groups]
+        v = np.array([rows[t][a] for t, a in best])
         if self.config.count_bonus and not self.exploiting:
             v = v + self.config.count_bonus / np.sqrt(1.0 + np.array([self.visits[t][state[t], a] for t, a in best]))
         if self.exploiting and self.config.exploitation_temperature > 0:
@@ -244,7 +275,12 @@ class ObjectQLearning:
         spread = float(values.max() - values.min())
         return spread if spread > 1e-12 else math.inf
 
-    def greedy(self, state: dict[str, int]) -> tuple[str, int]:
-        best = max(((t, a, table[state[t], a]) for t, table in self.q.items() for a in range(table.shape[1])),
-                   key=lambda x: x[2])
-        return best[0], best[1]
+    def greedy(self, state: dict[str, int], allowed: Allowed | None = None) -> tuple[str, int]:
+        """The (target, action) valued most in ``state`` (values read as ``untried`` says; of
+        equal values, a tried one)."""
+        pairs = [(t, a) for t, table in self.q.items()
+                 for a in (range(table.shape[1]) if allowed is None else allowed.get(t, []))]
+        if not pairs:
+            raise ValueError("greedy: no action is allowed")
+        rows = {t: self.row(t, state) for t in self.q}
+        return max(pairs, key=lambda ta: (rows[ta[0]][ta[1]], self.visits[ta[0]][state[ta[0]], ta[1]] > 0))
