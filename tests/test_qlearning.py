@@ -346,6 +346,12 @@ def test_the_value_of_a_state_reads_untried_skills_at_the_prior():
     assert ql.q["ball"][1, 0] == pytest.approx(-0.5)
     ql.update("ball", 0, a, b, 0.0)       # into b: V(b) is -0.5 (action 1 read at the mean), not 0
     assert ql.q["ball"][0, 0] == pytest.approx(-0.5)
+    # untried_in_value = false: V keeps the initial value, the greedy read still the prior.
+    c = QConfig(gamma=1.0, alpha_start=1.0, alpha_decay=1.0, initial_q=0.0, untried="tried_mean", untried_in_value=False)
+    ql = ObjectQLearning(c, {"ball": 2}, {"ball": 2})
+    ql.update("ball", 0, b, b, -0.5)
+    ql.update("ball", 0, a, b, 0.0)
+    assert ql.q["ball"][0, 0] == pytest.approx(0.0) and ql.greedy(b) == ("ball", 0)
 
 
 def test_an_unknown_untried_rule_is_a_config_error():

@@ -93,6 +93,12 @@ class QConfig(Config):
     # states_disagreeing_never_tried). The exploration's draw keeps the initial value, so
     # untried skills are still drawn first.
     untried: str = "initial"
+    # False: the prior is read in the greedy policy and the exploitation draw only, V keeps
+    # the initial value. Measured (README, "The DMS"): in V the prior makes a state whose
+    # tried skills all lose worth as much as them, so every value there tends to r / (1 -
+    # gamma), ten times the reward, and on 3 of the held-out seeds 100-111 the robot rested
+    # under energy or play for most of the run (flat battery 482 iterations, none before).
+    untried_in_value: bool = True
 
     def __post_init__(self) -> None:
         check_range("gamma", self.gamma, 0.0, 1.0)
@@ -206,10 +212,11 @@ class ObjectQLearning:
         for (target, s, a), ys in targets.items():
             self.q[target][s, a] = (1 - self.alpha) * self.q[target][s, a] + self.alpha * float(np.mean(ys))
 
-    def row(self, target: str, state: dict[str, int]) -> np.ndarray:
-        """Q_target(state, .) as values are read (``untried``): untried actions at the prior."""
+    def row(self, target: str, state: dict[str, int], in_value: bool = False) -> np.ndarray:
+        """Q_target(state, .) as values are read (``untried``): untried actions at the prior
+        (``in_value``: read for V, where ``untried_in_value`` says whether the prior applies)."""
         row = self.q[target][state[target]]
-        if self.config.untried == "initial":
+        if self.config.untried == "initial" or (in_value and not self.config.untried_in_value):
             return row
         untried = self.visits[target][state[target]] == 0
         if not untried.any():
@@ -225,7 +232,7 @@ class ObjectQLearning:
 
     def _value(self, target: str, state: dict[str, int], allowed: Allowed | None) -> float:
         """max_a Q_target(state, a) over the available actions (0 where none is)."""
-        row = self.row(target, state)
+        row = self.row(target, state, in_value=True)
         if allowed is None:
             return float(row.max())
         actions = allowed.get(target, range(len(row)))
