@@ -13,7 +13,7 @@ from mdb.messages import Perception
 from mdb.robot_config import load_robot
 from services.behavior.imagination import Imagination
 from services.behavior.models import CurrentModels
-from services.behavior.selection import NO_EXPLORATION, ActionSelection, ExplorationConfig, UndecidedConfig
+from services.behavior.selection import NO_EXPLORATION, ActionSelection, Decision, ExplorationConfig, UndecidedConfig
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
 DIVISION = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False))
@@ -142,6 +142,29 @@ def test_novelty_exploration_goes_where_the_satisfaction_model_has_no_samples():
     assert young.novelty(young.imagine(perception(0.2), ACTIONS, {})) is None   # falls back to random
     with pytest.raises(ValueError, match="mode"):
         ExplorationConfig(mode="curious")
+
+
+def test_an_exploring_turn_stays_within_max_change_of_the_turn_before():
+    """ExplorationConfig.max_change: after an imagined full left turn (the ball at 0.2), a
+    novelty or random exploring turn is at most max_change from it, never the full right
+    turn a reversal would be; without a limit the novelty goes there."""
+    models = perfect_models()
+    d = DIVISION.normalize("ball_distance", 1.0) - 0.01
+    seen = np.array([[d, a] for a in np.linspace(-0.3, -0.1, 8)], np.float32)   # right of the ball only
+    models.new_snapshot("s_satisfaction", 1, seen, np.zeros((8, 1), np.float32))
+    imagination = Imagination(DIVISION, models, "angular_speed")
+    for mode, limit, expected in (("novelty", np.inf, {-0.25}), ("novelty", 0.25, {0.0}),
+                                  ("random", 0.1, {0.15, 0.2, 0.25})):
+        explore = ExplorationConfig(explore_iterations=10, epsilon_start=1.0, epsilon_end=1.0, mode=mode,
+                                    max_change=limit)
+        picks = set()
+        for seed in range(30):
+            selection = ActionSelection(imagination, ACTIONS, {}, explore, np.random.default_rng(seed))
+            selection.last = Decision(0.25, "imagined", None)      # the turn before: full left
+            picks.add(round(selection.decide(perception(0.2)).value, 6))
+        assert picks <= expected if mode == "novelty" else picks == expected, (mode, limit, picks)
+    with pytest.raises(ValueError, match="max_change"):
+        ExplorationConfig(max_change=-0.1)
 
 
 def test_world_novelty_tries_the_turn_the_world_models_have_not_seen_in_such_a_state():

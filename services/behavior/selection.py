@@ -8,6 +8,7 @@ and the lab's evaluation runs it with exploration off to measure what the models
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,13 @@ class ExplorationConfig(Config):
     epsilon-z-greedy): an exploring action is kept for ``hold`` decisions while the models
     can decide. Single random turns are a random walk, and a robot whose turn per
     iteration is small against its camera's view keeps the target on the side it started
-    on; held turns sweep it across the view."""
+    on; held turns sweep it across the view.
+
+    ``max_change`` bounds how far an exploring action may be from the action of the decision
+    before (actuator units): a legged body still answers its last command, so an exploring
+    turn that reverses an imagined one makes a sample that shows the turn before's effect
+    under the new turn's name (traced on held-out seed 109 of bench/learning.py). Infinite:
+    any candidate."""
 
     explore_iterations: int = 30
     epsilon_start: float = 1.0
@@ -52,8 +59,10 @@ class ExplorationConfig(Config):
     mode: str = "random"
     hold: int = 1
     novelty_of: str = "satisfaction"
+    max_change: float = math.inf
 
     def __post_init__(self) -> None:
+        check_range("max_change", self.max_change, 0.0)
         check_choice("mode", self.mode, list(EXPLORATION_MODES))
         check_choice("novelty_of", self.novelty_of, list(NOVELTY_OF))
         check_range("explore_iterations", self.explore_iterations, 0)
@@ -170,11 +179,22 @@ class ActionSelection:
         return np.sum(parts, axis=0) if parts else None
 
     def _exploring(self, p: Perception, imagined: Imagined) -> float:
+        within = self._within_change()
         # Novelty while the models are young (the schedule's decay); the residual epsilon
         # after it is random, so that a competent robot is not sent to the edges of what it knows.
         if self.exploration.mode == "novelty" and self.decisions <= self.exploration.explore_iterations:
             novelty = self._novelty(p, imagined)
             if novelty is not None:
+                novelty = np.where(within, novelty, -np.inf)
                 top = np.flatnonzero(novelty >= novelty.max() - 1e-6)
                 return float(self.actions[self.rng.choice(top)])
-        return float(self.rng.choice(self.actions))
+        return float(self.rng.choice(self.actions[within]))
+
+    def _within_change(self) -> np.ndarray:
+        """The candidates an exploring decision may take (``max_change`` from the last one);
+        every candidate before the first decision, or where none is that close."""
+        limit = self.exploration.max_change
+        if self.last is None or not math.isfinite(limit):
+            return np.ones(len(self.actions), bool)
+        within = np.abs(self.actions - self.last.value) <= limit + 1e-9
+        return within if within.any() else np.ones(len(self.actions), bool)

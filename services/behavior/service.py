@@ -17,6 +17,7 @@ so a decision never sees half an update and the same messages give the same mode
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 
 import numpy as np
@@ -69,6 +70,7 @@ class BehaviorConfig(Config):
     exploration_mode: str = "random"              # random | novelty: see ExplorationConfig
     exploration_novelty: str = "satisfaction"     # novelty of: satisfaction | world | both (ExplorationConfig.novelty_of)
     explore_hold: int = 1                         # decisions an exploring action is kept for
+    explore_max_change: float = math.inf          # an exploring action's largest change from the last (ExplorationConfig.max_change)
     undecided: UndecidedConfig = UndecidedConfig()  # [behavior.undecided]: when the models cannot tell
     controller: ControllerConfig = ControllerConfig()
     # evolved: perceptions between two contexts sent to the controller islands (each
@@ -94,6 +96,7 @@ class BehaviorConfig(Config):
         check_choice("exploration_novelty", self.exploration_novelty, list(NOVELTY_OF))
         check_range("explore_iterations", self.explore_iterations, 0)
         check_range("explore_hold", self.explore_hold, 1, 1000)
+        check_range("explore_max_change", self.explore_max_change, 0.0)
         check_range("stall_report_s", self.stall_report_s, 0.01)
         check_range("evolve_every", self.evolve_every, 1, 100_000)
         if self.selection == "evolved" and self.division.satisfaction_inputs_by_motivation:
@@ -105,7 +108,7 @@ class BehaviorConfig(Config):
     def exploration(self) -> ExplorationConfig:
         return ExplorationConfig(explore_iterations=self.explore_iterations, epsilon_start=self.epsilon_start,
                                  epsilon_end=self.epsilon_end, mode=self.exploration_mode, hold=self.explore_hold,
-                                 novelty_of=self.exploration_novelty)
+                                 novelty_of=self.exploration_novelty, max_change=self.explore_max_change)
 
 
 class Behavior:
