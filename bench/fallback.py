@@ -36,7 +36,8 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
             return ref.competence(episodes, frozen_controller(models, b.division, b.selection.actions,
                                                               b.selection.other_actions, b.conf.actuator, seed,
                                                               motivation, model_support(b),
-                                                              run.dms.conf if truth else None))
+                                                              run.dms.conf if truth else None,
+                                                              b.selection.imagination.clamp_satisfaction))
         try:
             good: tuple[int, dict] | None = None
             for k in range(1, iterations + 1):

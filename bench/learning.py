@@ -95,7 +95,8 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, 
                     else:
                         control = frozen_controller(models, b.division, b.selection.actions,
                                                     b.selection.other_actions, b.conf.actuator, seed,
-                                                    b.selection.imagination.motivation, model_support(b))
+                                                    b.selection.imagination.motivation, model_support(b),
+                                                    clamp_satisfaction=b.selection.imagination.clamp_satisfaction)
                         driver[k] = "imagination"
                     fresh = FreshData(b.division)
                     curve[k] = ref.competence(episodes, control, fresh)

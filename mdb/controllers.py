@@ -15,7 +15,8 @@ With the behaviour's ``clamp_to_support`` each world or internal model carries t
 its inputs span in its newest STM snapshot, and its sensor inputs are clamped to it at every
 imagined step (not the actuator), as in the behaviour's direct decisions
 (:mod:`services.behavior.imagination`): a controller is not rated on what a model says
-beyond its samples.
+beyond its samples. With ``clamp_satisfaction`` the satisfaction model carries a range too,
+for the inputs named there (the others span [-1, 1]), and is asked within it.
 
 The exported genome takes raw sensor values and gives the actuator's value in its own
 units (the normalization is folded into the first and last layers), so the gateway's
@@ -37,6 +38,20 @@ def within_support(x: np.ndarray, low: np.ndarray, high: np.ndarray, free: np.nd
     """``x`` (..., one column per model input) with each input that is not ``free`` (the
     actions) clamped to ``[low, high]``: a model asked only within the range it was fitted on."""
     return np.clip(x, np.where(free, -np.inf, low), np.where(free, np.inf, high)).astype(np.float32)
+
+
+def satisfaction_support(x: np.ndarray, inputs: tuple[str, ...] | list[str],
+                         clamped: frozenset[str] | set[str]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The range a satisfaction model is asked within: per input named in ``clamped``, the
+    range it spans in the model's STM snapshot ``x`` (normalized, one column per input);
+    the whole normalized range [-1, 1] for the others (no clamp: normalized values lie
+    there). None without a snapshot, or with nothing clamped."""
+    if not clamped or not len(x) or x.shape[1] != len(inputs):
+        return None
+    mask = np.array([n in clamped for n in inputs])
+    low = np.where(mask, x.min(0), -1.0).astype(np.float32)
+    high = np.where(mask, x.max(0), 1.0).astype(np.float32)
+    return low, high
 
 
 def advance(now: np.ndarray | float, y: np.ndarray, predicts_change: bool) -> np.ndarray:
@@ -126,6 +141,8 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
                     nxt[..., index[name]] = advance(z[..., index[name]], y[..., j], name in m.predicts_change)
             z, previous = nxt, actions
             x = np.stack([z[..., index[n]] for n in sat.inputs], -1)
+            if sat.support is not None:
+                x = within_support(x, *sat.support, np.zeros(len(sat.inputs), bool))
             total += forward(sat.genome, x)[..., 0]
     value = (total / horizon).mean(1)
     return np.where(np.isfinite(value), value, -np.inf)

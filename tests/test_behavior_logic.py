@@ -370,6 +370,36 @@ def test_the_clamp_leaves_the_imagined_actions_apart():
     assert ACTIONS[im.best] == pytest.approx(0.25)
 
 
+def _satisfaction_that_turns_near_balls_right(d0: float, m: float) -> Genome:
+    """-|bearing|, plus, for a ball nearer than normalized distance ``d0``, ``m`` times the
+    bearing (relu(d0 - d + m a)): right about the balls it was fitted on, and past them
+    rising with the bearing, as a young model fitted at one distance can."""
+    w1 = [0.0, 0.0, -1.0,     # distance
+          1.0, -1.0, m]       # bearing
+    return Genome.from_vector([2, 3, 1], np.array([*w1, 0.0, 0.0, d0, -1.0, -1.0, 1.0, 0.0]), activation="relu")
+
+
+def test_clamped_along_the_distance_a_satisfaction_model_is_asked_as_for_the_nearest_ball_it_has_seen():
+    models = perfect_models()
+    models.slots["s_satisfaction"].current = _satisfaction_that_turns_near_balls_right(-0.6, 2.0)
+    # Its STM saw the ball between -0.3 and -0.2 (normalized), on either side.
+    models.slots["s_satisfaction"].x = np.array([[d, a] for d in (-0.3, -0.2) for a in (-0.3, 0.3)], np.float32)
+    near = perception(0.1, distance=DIVISION.denormalize("ball_distance", -0.9))
+    unclamped = Imagination(DIVISION, models, "angular_speed").imagine(near, ACTIONS, {})
+    clamped = Imagination(DIVISION, models, "angular_speed",
+                          clamp_satisfaction=frozenset({"ball_distance"})).imagine(near, ACTIONS, {})
+    assert ACTIONS[unclamped.best] == pytest.approx(-0.25)   # keeps the near ball on the right
+    bearings = np.abs(clamped.predicted["ball_angle"])
+    assert bearings[clamped.best] == pytest.approx(bearings.min())   # centres it
+    assert ACTIONS[clamped.best] > 0
+    # Only the named inputs are clamped: the bearing beyond the STM's +-0.3 is asked as it is.
+    wide = perception(0.5 * np.pi, distance=DIVISION.denormalize("ball_distance", -0.25))
+    np.testing.assert_allclose(
+        Imagination(DIVISION, models, "angular_speed", clamp_satisfaction=frozenset({"ball_distance"}))
+        .imagine(wide, ACTIONS, {}).satisfaction,
+        Imagination(DIVISION, models, "angular_speed").imagine(wide, ACTIONS, {}).satisfaction, atol=1e-6)
+
+
 def test_before_its_first_stm_snapshot_a_clamped_model_is_asked_as_it_is():
     far = perception(0.2, distance=3.0)
     a = Imagination(DIVISION, perfect_models(), "angular_speed", clamp_to_support=True).imagine(far, ACTIONS, {})

@@ -173,6 +173,19 @@ def test_a_division_the_robot_cannot_have_is_refused_before_the_bus_opens(tmp_pa
             svc.parse(svc.load_spec(name), ["--config", str(path)], env={})
 
 
+def test_a_clamped_satisfaction_input_the_model_does_not_read_is_refused_before_the_bus_opens(tmp_path):
+    from mdb import service as svc
+
+    path = tmp_path / "exp.toml"
+    path.write_text('[division]\ntargets = ["ball"]\ninternal = false\n'
+                    '[behavior]\nclamp_satisfaction = ["ball_distance", "sonar"]\n')
+    with pytest.raises(cfg.ConfigError, match=r"exp.toml: clamp_satisfaction: \['sonar'\] are not inputs of the "
+                                              r"satisfaction model \(it reads \['ball_distance', 'ball_angle'\]\)"):
+        svc.parse(svc.load_spec("behavior"), ["--config", str(path)], env={})
+    path.write_text('[division]\ntargets = ["ball"]\ninternal = false\n[behavior]\nclamp_satisfaction = ["ball_distance"]\n')
+    assert svc.parse(svc.load_spec("behavior"), ["--config", str(path)], env={}).conf.clamp_satisfaction == ["ball_distance"]
+
+
 def test_the_memorys_stm_strategy_and_huber_delta_are_checked(tmp_path):
     from services.memory.core import MemoryConfig
 

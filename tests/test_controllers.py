@@ -13,7 +13,8 @@ from mdb.genome import Genome, forward
 from mdb.messages import BehaviorContext, MessageError, decode, encode
 from services.behavior.controllers import ControllerConfig, Controllers
 from services.evolver.behaviors import ControllerIsland, ControllerIslandConfig
-from tests.test_behavior_logic import DIVISION, _bearing_model_that_drifts_beyond, perfect_models
+from tests.test_behavior_logic import (DIVISION, _bearing_model_that_drifts_beyond,
+                                       _satisfaction_that_turns_near_balls_right, perfect_models)
 
 
 def _starts(n: int = 64, seed: int = 0) -> np.ndarray:
@@ -21,9 +22,10 @@ def _starts(n: int = 64, seed: int = 0) -> np.ndarray:
     return np.column_stack([rng.uniform(-0.9, -0.4, n), rng.uniform(-0.15, 0.15, n)]).astype(np.float32)
 
 
-def _controllers(horizon: int = 4, models=None, clamp_to_support: bool = False) -> Controllers:
+def _controllers(horizon: int = 4, models=None, clamp_to_support: bool = False,
+                 clamp_satisfaction: frozenset[str] = frozenset()) -> Controllers:
     return Controllers(DIVISION, models or perfect_models(), "angular_speed", ControllerConfig(horizon=horizon),
-                       clamp_to_support)
+                       clamp_to_support, clamp_satisfaction)
 
 
 def _context(round_: int = 1, motivation: str = "play") -> BehaviorContext:
@@ -222,6 +224,31 @@ def test_the_clamp_leaves_a_controllers_actions_and_the_supported_states_alone()
     # Within the sensors' ranges and whatever the turns: as unclamped (the imagined states
     # stay near, and the turns beyond the STM's are imagined as they are).
     np.testing.assert_allclose(clamped, plain, atol=1e-6)
+
+
+def test_controllers_are_imagined_with_the_satisfaction_model_clamped_on_the_inputs_named():
+    models = perfect_models()
+    models.slots["s_satisfaction"].current = _satisfaction_that_turns_near_balls_right(-0.6, 2.0)
+    models.slots["s_satisfaction"].x = np.array([[d, a] for d in (-0.3, -0.2) for a in (-0.3, 0.3)], np.float32)
+    near = np.array([[-0.9, 0.05], [-0.95, -0.05]], np.float32)     # nearer than its STM ever saw
+    at_edge = np.array([[-0.3, 0.05], [-0.3, -0.05]], np.float32)
+    population = np.random.default_rng(5).uniform(-2, 2, (6, 17)).astype(np.float32)
+    population[:, :4] = 0.0          # controllers that read the bearing only
+    clamped = _controllers(horizon=1, models=models, clamp_satisfaction=frozenset({"ball_distance"}))
+    # Through the wire: the distance's range, the bearing's whole [-1, 1].
+    ctx = decode(BehaviorContext, encode(clamped.context(1, near)))
+    np.testing.assert_allclose([ctx.satisfaction.low, ctx.satisfaction.high], [[-0.3, -1.0], [-0.2, 1.0]], atol=1e-6)
+    assert all(not m.low for m in ctx.dynamics)                     # the world models: not clamped here
+    island_world = ImaginedWorld.of(ctx)
+    # The perfect distance model moves each ball 0.01 nearer: clamped, it is rated as at the edge.
+    np.testing.assert_allclose(rollout(island_world, [2, 4, 1], population, near, 1),
+                               rollout(_controllers(horizon=1, models=models).world(), [2, 4, 1], population,
+                                       at_edge + [[0.01, 0.0]], 1), atol=1e-6)
+    assert not np.allclose(rollout(island_world, [2, 4, 1], population, near, 1),
+                           rollout(_controllers(horizon=1, models=models).world(), [2, 4, 1], population, near, 1),
+                           atol=1e-3)
+    np.testing.assert_allclose(rollout(clamped.world(), [2, 4, 1], population, near, 1),
+                               rollout(island_world, [2, 4, 1], population, near, 1), atol=1e-6)
 
 
 def test_without_the_clamp_or_before_a_snapshot_no_range_is_sent():

@@ -121,13 +121,16 @@ class TrueSatisfaction(Imagination):
 def frozen_controller(models: dict[str, object], division: Division, actions: np.ndarray,
                       other_actions: dict[str, float], actuator: str = "angular_speed",
                       seed: int = 0, motivation: str = "", support: dict[str, np.ndarray] | None = None,
-                      true_satisfaction: DmsConfig | None = None) -> Controller:
+                      true_satisfaction: DmsConfig | None = None,
+                      clamp_satisfaction: frozenset[str] = frozenset()) -> Controller:
     """The behaviour's own decision code on frozen models, exploration off; ``motivation``:
     the one the satisfaction model was learned under (it says which inputs it reads);
     ``support``: per world model, the inputs of its newest STM snapshot, to clamp to
     (the behaviour's ``clamp_to_support``; None: unclamped); ``true_satisfaction``: the
     DMS configuration whose satisfaction function, under ``motivation``, replaces the
-    learned satisfaction model (:class:`TrueSatisfaction`; None: the learned one)."""
+    learned satisfaction model (:class:`TrueSatisfaction`; None: the learned one);
+    ``clamp_satisfaction``: the satisfaction inputs clamped to the range of the satisfaction
+    model's snapshot in ``support`` (the behaviour's option of that name)."""
     frozen = CurrentModels.of(division)
     for model, genome in models.items():
         if genome is not None:
@@ -135,19 +138,23 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
         frozen.slots[model].motivation = motivation
     for model, x in (support or {}).items():
         frozen.slots[model].x = np.asarray(x, np.float32).copy()
-    imagination = Imagination(division, frozen, actuator, support is not None) if true_satisfaction is None else \
-        TrueSatisfaction(division, frozen, actuator, support is not None, true_satisfaction, motivation)
+    clamp_world = any(division.models[m].kind != "satisfaction" for m in support or {})
+    imagination = Imagination(division, frozen, actuator, clamp_world, clamp_satisfaction) \
+        if true_satisfaction is None else \
+        TrueSatisfaction(division, frozen, actuator, clamp_world, true_satisfaction, motivation)
     selection = ActionSelection(imagination, actions, other_actions, NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value
 
 
 def model_support(behavior) -> dict[str, np.ndarray] | None:
-    """What ``frozen_controller`` clamps a behaviour's world and internal models to: their
-    newest STM snapshots' inputs, when the behaviour clamps (``clamp_to_support``)."""
-    if not behavior.conf.clamp_to_support:
+    """What ``frozen_controller`` clamps a behaviour's models to: the world and internal
+    models' newest STM snapshots' inputs, when the behaviour clamps (``clamp_to_support``),
+    and the satisfaction model's, when it clamps that (``clamp_satisfaction``)."""
+    clamp_world, clamp_satisfaction = behavior.conf.clamp_to_support, bool(behavior.conf.clamp_satisfaction)
+    if not (clamp_world or clamp_satisfaction):
         return None
-    return {m: s.x for m, s in behavior.models.slots.items()
-            if behavior.division.models[m].kind != "satisfaction" and len(s.x)}
+    return {m: s.x for m, s in behavior.models.slots.items() if len(s.x) and
+            (clamp_satisfaction if behavior.division.models[m].kind == "satisfaction" else clamp_world)}
 
 
 def shipped_controller(behavior: BehaviorCurrent, robot: RobotConfig, actuator: str = "angular_speed") -> Controller:

@@ -15,7 +15,7 @@ from collections import deque
 import numpy as np
 
 from mdb.config import Config, check_range
-from mdb.controllers import ImaginedModel, ImaginedWorld, export, rollout
+from mdb.controllers import ImaginedModel, ImaginedWorld, export, rollout, satisfaction_support
 from mdb.division import Division, behavior_id
 from mdb.genome import Genome
 from mdb.messages import BehaviorContext, ContextModel, Matrix
@@ -83,9 +83,10 @@ class Probation:
 
 class Controllers:
     def __init__(self, division: Division, models: CurrentModels, actuator: str, config: ControllerConfig,
-                 clamp_to_support: bool = False) -> None:
+                 clamp_to_support: bool = False, clamp_satisfaction: frozenset[str] = frozenset()) -> None:
         self.division, self.models, self.actuator, self.config = division, models, actuator, config
         self.clamp_to_support = clamp_to_support
+        self.clamp_satisfaction = frozenset(clamp_satisfaction)
         self.behavior = behavior_id(actuator)
         specs = division.models.values()
         self.satisfaction = next(s for s in specs if s.kind == "satisfaction")
@@ -111,8 +112,11 @@ class Controllers:
 
     def support(self, spec) -> tuple[np.ndarray, np.ndarray] | None:
         """The range of each input of world or internal model ``spec`` in its newest STM
-        snapshot, when the behaviour clamps to it (None without, or before a snapshot)."""
+        snapshot, when the behaviour clamps to it (None without, or before a snapshot); of
+        the satisfaction model, that of the inputs ``clamp_satisfaction`` names."""
         x = self.models.slots[spec.id].x
+        if spec.kind == "satisfaction":
+            return satisfaction_support(x, spec.inputs, self.clamp_satisfaction)
         if not self.clamp_to_support or spec.kind == "satisfaction" or not len(x) or x.shape[1] != len(spec.inputs):
             return None
         return x.min(0).astype(np.float32), x.max(0).astype(np.float32)

@@ -19,6 +19,17 @@ imagined alike, and the gentlest would win every such tie (measured: clamping th
 too, 13.3 iterations per catch and 3 of 12 seeds falling back, against 12.7 and 1 of 12
 with the sensors alone). Controllers evolved by the controller islands are imagined with the
 same clamp (:mod:`mdb.controllers`).
+
+``clamp_satisfaction`` does the same for the satisfaction model, on the inputs it names
+(their range in the satisfaction model's newest STM snapshot). A young satisfaction STM
+holds the ball at about one distance (the few iterations since the teacher placed it), and
+a network fitted on a line of samples answers anything off it: on held-out seed 203 of
+bench/learning.py, the satisfaction model of k = 5 had seen the ball at 0.72-0.82 m only,
+and for a ball at 0.3 m it rose with the bearing (0.41 at -0.5 rad, 0.50 at +0.4: the
+ball to one side best), so the robot turned the ball away as it came near (competence
+0.61; the true satisfaction function on the same world models: 1.01). Clamped along the
+distance, it is asked as for the nearest ball it has seen (0.72 m), where it peaks dead
+ahead (0.78, falling to 0.73 at +-0.5 rad).
 """
 
 from __future__ import annotations
@@ -27,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mdb.controllers import advance, within_support
+from mdb.controllers import advance, satisfaction_support, within_support
 from mdb.division import Division, ModelSpec
 from mdb.genome import forward
 from mdb.messages import Perception
@@ -49,9 +60,10 @@ class Imagined:
 
 class Imagination:
     def __init__(self, division: Division, models: CurrentModels, actuator: str,
-                 clamp_to_support: bool = False) -> None:
+                 clamp_to_support: bool = False, clamp_satisfaction: frozenset[str] = frozenset()) -> None:
         self.division, self.models, self.actuator = division, models, actuator
         self.clamp_to_support = clamp_to_support
+        self.clamp_satisfaction = frozenset(clamp_satisfaction)
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
         # Per world or internal model, which of its inputs are sensors (clamped) and not actions.
@@ -117,7 +129,9 @@ class Imagination:
         x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in names],
                      axis=1).astype(np.float32)
         # As the model's samples were stored: under the motivation of its newest snapshot.
-        return self.division.mask_satisfaction(x, self.motivation)
+        x = self.division.mask_satisfaction(x, self.motivation)
+        support = satisfaction_support(self.models.slots[self.satisfaction.id].x, names, self.clamp_satisfaction)
+        return x if support is None else within_support(x, *support, np.zeros(len(names), bool))
 
     @property
     def motivation(self) -> str:

@@ -26,7 +26,7 @@ import rerun as rr
 from mdb import keys
 from mdb.config import Config, check_choice, check_range, resolve_path
 from mdb.digest import Digest
-from mdb.division import DivisionConfig, check_division, divide
+from mdb.division import Division, DivisionConfig, check_division, divide
 from mdb.genome import forward
 from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Motivation, Perception,
                           Satisfaction, StmIngested, StmSnapshot, StmVersion)
@@ -85,6 +85,11 @@ class BehaviorConfig(Config):
     # in direct decisions, and in the contexts the controller islands of selection =
     # "evolved" imagine controllers in (each model's range travels with it).
     clamp_to_support: bool = False
+    # The same for the satisfaction model, on the inputs named here (satisfaction inputs of
+    # the division): each is clamped to the range it spans in the satisfaction model's newest
+    # STM snapshot (services/behavior/imagination.py), in direct decisions and in the
+    # controller islands' contexts. []: the satisfaction model is asked as it is.
+    clamp_satisfaction: list[str] = []
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
 
@@ -116,6 +121,7 @@ class Behavior:
         self.rt, self.conf = rt, conf
         robot = load_robot(resolve_path(conf.robot_config))
         self.division = divide(robot, conf.division)
+        check_clamp_satisfaction(self.division, conf.clamp_satisfaction)
         self.actuator_ranges = robot.actuator_ranges()
         if conf.actuator not in self.actuator_ranges:
             raise ValueError(f"actuator: {conf.actuator!r} is not an actuator of the robot")
@@ -129,14 +135,14 @@ class Behavior:
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator,
-                                                     conf.clamp_to_support),
+                                                     conf.clamp_to_support, frozenset(conf.clamp_satisfaction)),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
                                          np.random.default_rng(rt.context.seed_for(NAME, rt.instance)),
                                          conf.undecided)
         self.lockstep = rt.context.lockstep
         evolved = conf.selection == "evolved"
         self.controllers = Controllers(self.division, self.models, conf.actuator, conf.controller,
-                                       conf.clamp_to_support) if evolved else None
+                                       conf.clamp_to_support, frozenset(conf.clamp_satisfaction)) if evolved else None
         self.barrier = LockstepBarrier(sorted(self.division.models), needs_satisfaction=evolved,
                                        behavior=self.controllers.behavior if evolved else "",
                                        needs_motivation=conf.follow_skills)
@@ -623,6 +629,23 @@ class Behavior:
             path.write_text(json.dumps(self.summary(), indent=2))
 
 
+def check_behavior(conf: BehaviorConfig) -> Division:
+    """What the behaviour checks before it opens the bus: the division of its robot and the
+    satisfaction inputs it clamps (``ValueError`` naming the key)."""
+    division = check_division(conf.robot_config, conf.division)
+    check_clamp_satisfaction(division, conf.clamp_satisfaction)
+    return division
+
+
+def check_clamp_satisfaction(division: Division, names: list[str]) -> None:
+    """``ValueError`` naming a ``clamp_satisfaction`` entry the satisfaction model does not read."""
+    satisfaction = next((s for s in division.models.values() if s.kind == "satisfaction"), None)
+    reads = list(satisfaction.inputs) if satisfaction else []
+    unknown = sorted(set(names) - set(reads))
+    if unknown:
+        raise ValueError(f"clamp_satisfaction: {unknown} are not inputs of the satisfaction model (it reads {reads})")
+
+
 def setup(rt: Runtime, conf: BehaviorConfig) -> Behavior:
     return Behavior(rt, conf)
 
@@ -648,4 +671,4 @@ PORTS = (
 
 SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="current models, action selection by imagination, behaviour evolution",
                    config=BehaviorConfig, setup=setup, shared=("division",),
-                   check=lambda conf: check_division(conf.robot_config, conf.division), nice=0)
+                   check=check_behavior, nice=0)
