@@ -398,6 +398,11 @@ def test_clamped_along_the_distance_a_satisfaction_model_is_asked_as_for_the_nea
         Imagination(DIVISION, models, "angular_speed", clamp_satisfaction=frozenset({"ball_distance"}))
         .imagine(wide, ACTIONS, {}).satisfaction,
         Imagination(DIVISION, models, "angular_speed").imagine(wide, ACTIONS, {}).satisfaction, atol=1e-6)
+    # Novelty is how far the imagined perception itself lies from the samples: not clamped.
+    plain = Imagination(DIVISION, models, "angular_speed")
+    clamping = Imagination(DIVISION, models, "angular_speed", clamp_satisfaction=frozenset({"ball_distance"}))
+    np.testing.assert_allclose(clamping.novelty(clamping.imagine(near, ACTIONS, {})),
+                               plain.novelty(plain.imagine(near, ACTIONS, {})), atol=1e-6)
 
 
 def test_before_its_first_stm_snapshot_a_clamped_model_is_asked_as_it_is():

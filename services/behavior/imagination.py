@@ -124,13 +124,17 @@ class Imagination:
         sat = forward(self.models.get(self.satisfaction.id), self._satisfaction_inputs(predicted))[:, 0]
         return self.division.denormalize(self.satisfaction.target, np.clip(sat, -1, 1))
 
-    def _satisfaction_inputs(self, predicted: dict[str, np.ndarray]) -> np.ndarray:
+    def _satisfaction_inputs(self, predicted: dict[str, np.ndarray], clamp: bool = True) -> np.ndarray:
+        """The satisfaction model's inputs for ``predicted``, within its support where
+        ``clamp_satisfaction`` says (``clamp``: as the model is asked; not for novelty,
+        which measures how far the imagined perception itself is from the samples)."""
         names = self.satisfaction.inputs
         x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in names],
                      axis=1).astype(np.float32)
         # As the model's samples were stored: under the motivation of its newest snapshot.
         x = self.division.mask_satisfaction(x, self.motivation)
-        support = satisfaction_support(self.models.slots[self.satisfaction.id].x, names, self.clamp_satisfaction)
+        support = satisfaction_support(self.models.slots[self.satisfaction.id].x, names,
+                                       self.clamp_satisfaction if clamp else frozenset())
         return x if support is None else within_support(x, *support, np.zeros(len(names), bool))
 
     @property
@@ -164,7 +168,7 @@ class Imagination:
         stm = self.models.slots[self.satisfaction.id].x
         if not len(stm):
             return None
-        x = self._satisfaction_inputs(imagined.predicted)
+        x = self._satisfaction_inputs(imagined.predicted, clamp=False)
         return _nearest(x, stm)
 
 
