@@ -117,7 +117,7 @@ class Controllers:
         x = self.models.slots[spec.id].x
         if spec.kind == "satisfaction":
             return satisfaction_support(x, spec.inputs, self.clamp_satisfaction)
-        if not self.clamp_to_support or spec.kind == "satisfaction" or not len(x) or x.shape[1] != len(spec.inputs):
+        if not self.clamp_to_support or not len(x) or x.shape[1] != len(spec.inputs):
             return None
         return x.min(0).astype(np.float32), x.max(0).astype(np.float32)
 
