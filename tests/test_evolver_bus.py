@@ -4,10 +4,9 @@ resumes from its checkpoint."""
 
 from __future__ import annotations
 
-from mdb.service import load_spec
-
 import signal
 import threading
+import time
 
 import msgspec
 import numpy as np
@@ -16,9 +15,21 @@ import pytest
 from mdb import keys
 from mdb.bus import MSGPACK
 from mdb.messages import Action, Migrants, ModelBest, Perception, StmVersion, decode, encode
+from mdb.service import load_spec
 from tests.helpers.bus import AliveWatch, publisher, spawn, stm_version_reached, terminate, wait_status
 
 pytestmark = pytest.mark.integration
+
+# The bound on each wait for an evolver's progress (a join, a generation, a counter). The
+# evolvers run at nice 10, and on a 2-core machine busy with other work a generation can take
+# tens of seconds; every wait returns as soon as its event comes, so a passing run is no slower.
+PROGRESS_S = 120.0
+
+
+def evolver_status(session, predicate):
+    """The first evolver status for which ``predicate`` holds."""
+    return wait_status(session, "aibo", "evolver", predicate, timeout=PROGRESS_S)
+
 
 MEMORY_TOML = """
 [memory]
@@ -80,7 +91,7 @@ class Bests:
             self.migrants[m.worker] = self.migrants.get(m.worker, 0) + len(m.genomes)
             self._cv.notify_all()
 
-    def wait(self, predicate, timeout=60.0) -> bool:
+    def wait(self, predicate, timeout: float = PROGRESS_S) -> bool:
         with self._cv:
             return self._cv.wait_for(lambda: predicate(self), timeout)
 
@@ -112,26 +123,25 @@ def test_two_islands_learn_migrate_survive_a_kill_and_resume(router, session, tm
             assert best.stm_version == 80 and best.genome.layers == [3, 8, 1]
         # Migration between the siblings.
         assert bests.wait(lambda s: s.migrants.get("a", 0) > 0 and s.migrants.get("b", 0) > 0)
-        st = wait_status(session, "aibo", "evolver", lambda st: st.counters.get("migrants_in", 0) > 0)
+        st = evolver_status(session, lambda st: st.counters.get("migrants_in", 0) > 0)
         assert st.counters["migrants_in"] > 0
         # A checkpoint of a exists, then a is killed; b keeps publishing.
-        wait_status(session, "aibo", "evolver", lambda st: st.instance == "a" and st.counters.get("checkpoints", 0) > 0)
+        evolver_status(session, lambda st: st.instance == "a" and st.counters.get("checkpoints", 0) > 0)
         assert (tmp_path / "ckpt" / "w_ball_angle-a.ckpt").exists()
         a.send_signal(signal.SIGKILL)
         a.wait(60)
         before = len(bests.by_worker["b"])
         last_b = bests.by_worker["b"][-1].generation
         assert bests.wait(lambda s: len(s.by_worker["b"]) > before or s.by_worker["b"][-1].generation > last_b)
-        st_b = wait_status(session, "aibo", "evolver", lambda st: st.instance == "b"
-                           and st.extra.get("generation", 0) > last_b)
+        st_b = evolver_status(session, lambda st: st.instance == "b" and st.extra.get("generation", 0) > last_b)
         assert st_b.extra["generation"] > last_b
         # a comes back and resumes from its checkpoint generation.
         a2 = spawn(["run", "evolver", "--config", str(tmp_path / "evolver.toml"), "--instance", "a"], router)
         procs.append(a2)
-        st_a = wait_status(session, "aibo", "evolver", lambda st: st.instance == "a" and "resumed_generation" in st.extra)
+        st_a = evolver_status(session, lambda st: st.instance == "a" and "resumed_generation" in st.extra)
         assert st_a.extra["resumed_generation"] >= 20
         resumed = st_a.extra["resumed_generation"]
-        wait_status(session, "aibo", "evolver", lambda st: st.instance == "a" and st.extra.get("generation", 0) > resumed)
+        evolver_status(session, lambda st: st.instance == "a" and st.extra.get("generation", 0) > resumed)
     finally:
         for p in reversed(procs):
             terminate(p)
@@ -171,24 +181,30 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
     conf.write_text(f'[evolver]\nmodel = "w_x"\npace = "continuous"\ncheckpoint_dir = "{tmp_path}"\n')
     watch = AliveWatch(session, keys.alive("aibo"))
     # The scheduling class on a process of its own: an idle-class evolver gets no CPU while
-    # anything else runs, and the checks below need it to evolve on a busy machine.
+    # anything else runs, and the checks below need it to evolve on a busy machine. For the
+    # same reason it is not waited on to join the bus: the class is set (after the nice level)
+    # before the session opens, and that is the event this waits for.
     idle = spawn(["run", "evolver", "--config", str(conf), "--instance", "idle", "--sched", "idle"], router)
     try:
-        watch.wait_join("evolver")
+        deadline = time.monotonic() + 120
+        while (idle.poll() is None and os.sched_getscheduler(idle.pid) != os.SCHED_IDLE
+               and time.monotonic() < deadline):
+            time.sleep(0.05)
+        assert idle.poll() is None, f"the idle-class evolver exited with {idle.returncode}"
+        assert os.sched_getscheduler(idle.pid) == os.SCHED_IDLE  # only on otherwise idle cores
         assert os.getpriority(os.PRIO_PROCESS, idle.pid) == 10   # deliberative: nice 10
-        assert os.sched_getscheduler(idle.pid) == os.SCHED_IDLE  # and only on otherwise idle cores
     finally:
         terminate(idle)
     assert load_spec("evolver").sched == "idle"                  # by default (tests run with MDB_SCHED=normal)
     proc = spawn(["run", "evolver", "--config", str(conf), "--instance", "e"], router)
     try:
-        watch.wait_join("evolver")
-        wait_status(session, "aibo", "evolver", lambda st: st.counters.get("bests", 0) > 0)
+        watch.wait_join("evolver", timeout=PROGRESS_S)
+        evolver_status(session, lambda st: st.counters.get("bests", 0) > 0)
         pub = lambda k: publisher(session, k)  # noqa: E731
         versions = pub(keys.stm_version("aibo", "w_x"))
         current["snap"] = recontext
         versions.put(encode(StmVersion(model="w_x", version=2, size=40, motivation="energy")))
-        wait_status(session, "aibo", "evolver", lambda st: st.counters.get("rejected", 0) >= 1)  # the LTM's misfit
+        evolver_status(session, lambda st: st.counters.get("rejected", 0) >= 1)  # the LTM's misfit
         current["snap"] = bad
         versions.put(encode(StmVersion(model="w_x", version=3, size=40)))
         mig = pub(keys.model_migrants("aibo", "w_x", "intruder"))
@@ -197,12 +213,12 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
                                               genomes=[Genome.random([3, 8, 1], rng)], fitness=[0.1])))
         raw["genomes"][0]["weights"] = np.full(41, np.nan, "<f4").tobytes()
         mig.put(msgpack.packb(raw))
-        st = wait_status(session, "aibo", "evolver", lambda st: st.counters.get("rejected", 0) >= 4)
+        st = evolver_status(session, lambda st: st.counters.get("rejected", 0) >= 4)
         assert st.rejected[keys.stm("aibo", "w_x")] == 1
         assert st.rejected[keys.model_migrants("aibo", "w_x", "intruder")] == 2
         assert any(k.startswith(keys.ltm("aibo", "w_x")) for k in st.rejected)
         generation = st.extra["generation"]
-        wait_status(session, "aibo", "evolver", lambda st: st.extra.get("generation", 0) > generation)
+        evolver_status(session, lambda st: st.extra.get("generation", 0) > generation)
         assert proc.poll() is None
     finally:
         terminate(proc)
@@ -288,7 +304,7 @@ def test_controller_islands_evolve_in_the_contexts_they_are_sent_exchange_migran
             satisfaction=ContextModel(model="s", genome=Genome.from_vector([3, 1], np.zeros(4)), inputs=three,
                                       outputs=["satisfaction"]),
             starts=Matrix.of(np.zeros((2, 3))))))
-        st = wait_status(session, "aibo", "evolver", lambda st: st.rejected.get(key, 0) >= 3)
+        st = evolver_status(session, lambda st: st.rejected.get(key, 0) >= 3)
         assert "b_other" in st.last_error or "BehaviorContext" in st.last_error
         pub.put(encode(controllers.context(5, starts, "play")))
         assert rounds_done(5)                      # and it goes on
