@@ -186,7 +186,7 @@ def test_bad_snapshots_migrants_and_ltm_entries_are_rejected_and_the_island_goes
     # before the session opens, and that is the event this waits for.
     idle = spawn(["run", "evolver", "--config", str(conf), "--instance", "idle", "--sched", "idle"], router)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + PROGRESS_S
         while (idle.poll() is None and os.sched_getscheduler(idle.pid) != os.SCHED_IDLE
                and time.monotonic() < deadline):
             time.sleep(0.05)
