@@ -145,6 +145,23 @@ def write_json(path: str | Path, result: dict) -> None:
     Path(path).write_text(json.dumps(_finite(result), indent=2, default=str))
 
 
+def check_overrides(settings: list[str] | None, deployment: str) -> None:
+    """Fail before any worker starts on a malformed ``--set`` or on one whose PROCESS
+    prefix names no process of ``deployment`` (it would change nothing, silently: the
+    shared ``[division]`` table is set through a process, ``memory.division.X`` and
+    ``behavior.division.X``)."""
+    from mdb.config import resolve_path
+    from mdb.deployment import load_deployment
+
+    config_overrides(settings)("", None)
+    names = [p.name for p in load_deployment(resolve_path(deployment)).process]
+    for item in settings or []:
+        process = item.partition("=")[0].strip().split(".")[0]
+        if not any(n.startswith(process) for n in names):
+            raise SystemExit(f"--set {item!r}: no process of {deployment} has a name starting with {process!r} "
+                             f"(its processes: {', '.join(names)})")
+
+
 def config_overrides(settings: list[str] | None):
     """``--set PROCESS.FIELD[.FIELD...]=VALUE`` (VALUE in TOML) as an ``InProcessRun`` edit:
     applied to every process of the deployment whose name starts with PROCESS, e.g.

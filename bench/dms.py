@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from benchlib import config_overrides, parse_seeds, worker_pool, write_json
+from benchlib import check_overrides, config_overrides, parse_seeds, worker_pool, write_json
 
 POLICIES = ("q", "random", "oracle")
 
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-5"))
     iterations = ns.iterations or (150 if ns.quick else 1000)
     jobs = ns.jobs or max(1, len(__import__("os").sched_getaffinity(0)))
-    config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
+    check_overrides(ns.settings, ns.config)  # a malformed --set fails here, not in a worker
     t0 = time.perf_counter()
     reused = load_baselines(ns.baselines, ns.config, iterations, seeds, ns.settings) if ns.baselines else {}
     work = [(seed, policy) for seed in seeds for policy in POLICIES if (seed, policy) not in reused]

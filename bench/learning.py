@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from benchlib import config_overrides, parse_seeds, worker_pool, write_json
+from benchlib import check_overrides, config_overrides, parse_seeds, worker_pool, write_json
 
 CHECKPOINTS = (3, 5, 8, 10, 15, 20, 30, 40, 60, 80, 120)
 QUICK_CHECKPOINTS = (5, 10, 20, 40)
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per CPU)")
     ap.add_argument("--json", metavar="PATH")
     ns = ap.parse_args(argv)
-    config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
+    check_overrides(ns.settings, ns.config)  # a malformed --set fails here, not in a worker
     seeds = parse_seeds(ns.seeds or ("0-1" if ns.quick else "0-11"))
     iterations = ns.iterations or (40 if ns.quick else 120)
     n_placements = ns.placements or (6 if ns.quick else 22)

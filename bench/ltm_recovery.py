@@ -49,7 +49,7 @@ import time
 
 import numpy as np
 
-from benchlib import config_overrides, parse_seeds, worker_pool, write_json
+from benchlib import check_overrides, config_overrides, parse_seeds, worker_pool, write_json
 
 
 ARMS = ("with_ltm", "without_ltm", "without_memory")
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"--phases {ns.phases!r}: expected three integers, e.g. 150,50,60") from None
         if len(phases) != 3 or min(phases) < 20:
             raise SystemExit(f"--phases {ns.phases!r}: expected three phases of at least 20 iterations")
-    config_overrides(ns.settings)("", None)  # a malformed --set fails here, not in a worker
+    check_overrides(ns.settings, ns.config)  # a malformed --set fails here, not in a worker
     arms = tuple(ns.arms.split(",")) if ns.arms else ARMS
     unknown = [a for a in arms if a not in (*ARMS, *EXTRA_ARMS)]
     if unknown:

@@ -71,3 +71,19 @@ def test_a_benchmark_stopped_with_sigterm_stops_its_workers(benchmark):
         for w in workers:
             if _running(w):
                 os.kill(w, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("benchmark, setting, match", [
+    ("learning.py", 'division.satisfaction_even=["ball_angle"]', "no process of deploy/paper.toml has a name "
+                                                                "starting with 'division'"),
+    ("dms.py", "dms.alpha_min", "expected PROCESS.FIELD=VALUE"),
+    ("ltm_recovery.py", "evolver.no_such_setting=1", "has no setting 'no_such_setting'"),
+])
+def test_a_set_that_would_change_nothing_or_is_malformed_stops_the_benchmark_naming_it(benchmark, setting,
+                                                                                      match):
+    """A --set whose PROCESS prefix names no process (the shared [division] table is set
+    through one: memory.division.X) would have run the baseline under the variant's name."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MDB_")}
+    proc = subprocess.run([sys.executable, f"bench/{benchmark}", "--quick", "--set", setting], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and match in proc.stderr, proc.stderr[-2000:]
