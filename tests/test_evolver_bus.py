@@ -16,14 +16,9 @@ from mdb import keys
 from mdb.bus import MSGPACK
 from mdb.messages import Action, Migrants, ModelBest, Perception, StmVersion, decode, encode
 from mdb.service import load_spec
-from tests.helpers.bus import AliveWatch, publisher, spawn, stm_version_reached, terminate, wait_status
+from tests.helpers.bus import PROGRESS_S, AliveWatch, publisher, spawn, stm_version_reached, terminate, wait_status
 
 pytestmark = pytest.mark.integration
-
-# The bound on each wait for an evolver's progress (a join, a generation, a counter). The
-# evolvers run at nice 10, and on a 2-core machine busy with other work a generation can take
-# tens of seconds; every wait returns as soon as its event comes, so a passing run is no slower.
-PROGRESS_S = 120.0
 
 
 def evolver_status(session, predicate):
@@ -278,7 +273,7 @@ def test_controller_islands_evolve_in_the_contexts_they_are_sent_exchange_migran
 
     def rounds_done(r: int) -> bool:
         with cv:
-            return cv.wait_for(lambda: all(any(b.stm_version == r for b in bests.get(w, [])) for w in "ab"), 60)
+            return cv.wait_for(lambda: all(any(b.stm_version == r for b in bests.get(w, [])) for w in "ab"), PROGRESS_S)
 
     subs = [session.declare_subscriber(keys.model_best("aibo", behavior, "*"), on_best),
             session.declare_subscriber(keys.model_migrants("aibo", behavior, "*"), on_migrants)]
@@ -291,7 +286,7 @@ def test_controller_islands_evolve_in_the_contexts_they_are_sent_exchange_migran
             pub.put(encode(controllers.context(r, starts, "play")))
             assert rounds_done(r)
         with cv:
-            assert cv.wait_for(lambda: migrants.get("a", 0) and migrants.get("b", 0), 60)
+            assert cv.wait_for(lambda: migrants.get("a", 0) and migrants.get("b", 0), PROGRESS_S)
         assert all(b.genome.layers == [2, 4, 1] and b.model == behavior for w in "ab" for b in bests[w])
         other = msgspec.structs.replace(controllers.context(4, starts), behavior="b_other")
         pub.put(encode(other))

@@ -19,7 +19,7 @@ from services.behavior.models import CurrentModels
 from services.memory.core import Memory, MemoryConfig
 from services.memory.ltm import Ltm
 from services.memory.stm import Stm, StmConfig
-from tests.helpers.bus import AliveWatch, publisher, spawn, stm_version_reached, terminate
+from tests.helpers.bus import PROGRESS_S, AliveWatch, publisher, spawn, stm_version_reached, terminate
 
 ROBOT = load_robot(resolve_path("deploy/robots/aibo.toml"))
 GROUPED = DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False, group_models=True)
@@ -172,7 +172,7 @@ def test_an_evolver_learns_a_group_model_from_a_real_memory(router, session, tmp
         best_sub = session.declare_subscriber(keys.model_best("aibo", "w_ball", "*"), on_best)
         procs.append(spawn(["run", "evolver", "--config", str(tmp_path / "evolver.toml")], router))
         with cv:
-            assert cv.wait_for(lambda: bests and bests[-1].fitness < 2e-4, 60)
+            assert cv.wait_for(lambda: bests and bests[-1].fitness < 2e-4, PROGRESS_S)
         assert bests[-1].genome.layers == [3, 8, 2] and bests[-1].fitness < bests[0].fitness
         best_sub.undeclare()
     finally:

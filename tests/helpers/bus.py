@@ -23,6 +23,12 @@ from mdb.messages import Status, decode
 
 REPO = Path(__file__).resolve().parents[2]
 
+# The bound on each wait for an evolver's progress (a join, a generation, a best, a
+# counter). Evolvers run at nice 10, and on a 2-core machine busy with other work a
+# generation can take tens of seconds; every wait returns as soon as its event comes, so a
+# passing run is no slower.
+PROGRESS_S = 120.0
+
 
 def free_port() -> int:
     with socket.socket() as s:
