@@ -16,7 +16,9 @@ its inputs span in its newest STM snapshot, and its sensor inputs are clamped to
 imagined step (not the actuator), as in the behaviour's direct decisions
 (:mod:`services.behavior.imagination`): a controller is not rated on what a model says
 beyond its samples. With ``clamp_satisfaction`` the satisfaction model carries a range too,
-for the inputs named there (the others span [-1, 1]), and is asked within it.
+for the inputs named there (the others span [-1, 1]), and is asked within it. The inputs of
+``[division] satisfaction_even`` reach the satisfaction model as their magnitude, as in its
+samples.
 
 The exported genome takes raw sensor values and gives the actuator's value in its own
 units (the normalization is folded into the first and last layers), so the gateway's
@@ -70,6 +72,16 @@ class ImaginedModel:
     support: tuple[np.ndarray, np.ndarray] | None = None
     # The outputs it predicts as their change over a step (added to the imagined state).
     predicts_change: tuple[str, ...] = ()
+    # The inputs it reads as their magnitude ([division] satisfaction_even).
+    magnitude: tuple[str, ...] = ()
+
+    def read(self, x: np.ndarray) -> np.ndarray:
+        """``x`` (..., one column per input) as a model without actuator inputs (the
+        satisfaction model) reads it: the ``magnitude`` inputs as their absolute value, then
+        every input clamped to its support."""
+        if self.magnitude:
+            x = np.where(np.array([n in self.magnitude for n in self.inputs]), np.abs(x), x).astype(np.float32)
+        return x if self.support is None else within_support(x, *self.support, np.zeros(len(self.inputs), bool))
 
 
 @dataclass(frozen=True)
@@ -88,7 +100,8 @@ class ImaginedWorld:
         """The world of a context (which validated its shapes and names on decoding)."""
         def model(m) -> ImaginedModel:
             support = (np.array(m.low, np.float32), np.array(m.high, np.float32)) if m.low else None
-            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs), support, tuple(m.predicts_change))
+            return ImaginedModel(m.genome, tuple(m.inputs), tuple(m.outputs), support, tuple(m.predicts_change),
+                                 tuple(m.magnitude))
 
         return cls(tuple(context.inputs), context.actuator, tuple(model(m) for m in context.dynamics),
                    model(context.satisfaction))
@@ -140,10 +153,7 @@ def rollout(world: ImaginedWorld, layers: list[int], population: np.ndarray, sta
                 for j, name in enumerate(m.outputs):
                     nxt[..., index[name]] = advance(z[..., index[name]], y[..., j], name in m.predicts_change)
             z, previous = nxt, actions
-            x = np.stack([z[..., index[n]] for n in sat.inputs], -1)
-            if sat.support is not None:
-                x = within_support(x, *sat.support, np.zeros(len(sat.inputs), bool))
-            total += forward(sat.genome, x)[..., 0]
+            total += forward(sat.genome, sat.read(np.stack([z[..., index[n]] for n in sat.inputs], -1)))[..., 0]
     value = (total / horizon).mean(1)
     return np.where(np.isfinite(value), value, -np.inf)
 

@@ -64,6 +64,14 @@ class DivisionConfig(Config):
     # satisfies the motivation, not on whatever else varied with them (the ball's inputs
     # under energy). A motivation not listed reads every input.
     satisfaction_inputs_by_motivation: dict[str, list[str]] = {}
+    # Satisfaction inputs whose sign the satisfaction does not depend on (a target's bearing,
+    # when it satisfies as much on either side): the satisfaction model reads their magnitude
+    # (|x|, normalized), in its samples and wherever it is asked. A mirror image in the data
+    # only says so after enough samples; the fold says it to the network: from its first
+    # samples a sign-blind model can fit a rise towards the centre with one weight, where a
+    # model of the signed bearing needs two hidden units for it and had found the rise in
+    # the distance that changed with it (README, "Learning").
+    satisfaction_even: list[str] = []
     # True: a satisfaction sample needs its inputs' targets in view. False: every sample
     # counts (give the model the <target>_visible flags as inputs, then it can tell).
     satisfaction_gating: bool = True
@@ -127,26 +135,29 @@ class Division:
     # Per motivation, 1 for each satisfaction input its model reads and 0 for those held
     # at 0 (DivisionConfig.satisfaction_inputs_by_motivation); a motivation not here reads all.
     satisfaction_masks: dict[str, np.ndarray] = field(default_factory=dict)
+    # Per satisfaction input, whether the model reads its magnitude (DivisionConfig.satisfaction_even).
+    satisfaction_folds: np.ndarray | None = None
 
-    def mirror_signs(self, names: list[str]) -> np.ndarray:
+    def mirror_signs(self, names: list[str], key: str = "satisfaction_mirror") -> np.ndarray:
         """Per satisfaction input, -1 if it is one of ``names`` (negated in a sample's mirror
-        image) and 1 otherwise; ``ValueError`` naming an input the satisfaction model does
-        not read or whose range is not symmetric about 0."""
+        image, or read as its magnitude) and 1 otherwise; ``ValueError`` naming ``key`` and an
+        input the satisfaction model does not read or whose range is not symmetric about 0."""
         sat = _satisfaction_spec(self.models)
         if sat is None:
-            raise ValueError("satisfaction_mirror: the division has no satisfaction model")
+            raise ValueError(f"{key}: the division has no satisfaction model")
         for name in names:
             if name not in sat.inputs:
-                raise ValueError(f"satisfaction_mirror: {name!r} is not an input of the satisfaction model "
+                raise ValueError(f"{key}: {name!r} is not an input of the satisfaction model "
                                  f"{list(sat.inputs)}")
-            self._check_symmetric("satisfaction_mirror", name, "input")
+            self._check_symmetric(key, name, "a mirrored input" if key == "satisfaction_mirror"
+                                 else "an input read as its magnitude")
         return np.array([-1.0 if n in names else 1.0 for n in sat.inputs], np.float32)
 
     def _check_symmetric(self, key: str, name: str, what: str) -> None:
         """A mirror image negates ``name`` in normalized units: its range must be symmetric."""
         lo, hi = self.ranges[name]
         if not math.isclose(lo, -hi, abs_tol=1e-9):
-            raise ValueError(f"{key}: the range of {name!r} is [{lo}, {hi}]; a mirrored {what} "
+            raise ValueError(f"{key}: the range of {name!r} is [{lo}, {hi}]; {what} "
                              "needs one symmetric about 0 (set it in [division] ranges)")
 
     def world_mirror_signs(self, names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -162,7 +173,7 @@ class Division:
             if name not in known:
                 raise ValueError(f"world_mirror: {name!r} is no input or output of a world or internal model "
                                  f"(expected one of {sorted(known)})")
-            self._check_symmetric("world_mirror", name, "value")
+            self._check_symmetric("world_mirror", name, "a mirrored value")
         # A mirrored action's value of the iteration before is mirrored with it.
         names = [*names, *(previous_action(n) for n in names if n in self.actions)]
         sign = lambda ns: np.array([-1.0 if n in names else 1.0 for n in ns], np.float32)  # noqa: E731
@@ -173,6 +184,16 @@ class Division:
         of ``motivation`` reads it: the inputs it does not read set to 0."""
         mask = self.satisfaction_masks.get(motivation)
         return x if mask is None else (x * mask).astype(x.dtype, copy=False)
+
+    def satisfaction_input(self, x: np.ndarray, motivation: str) -> np.ndarray:
+        """``x`` (satisfaction-model inputs, normalized: one row or a matrix) as the model of
+        ``motivation`` reads it: masked (:meth:`mask_satisfaction`), and the inputs of
+        ``satisfaction_even`` as their magnitude. What the memory stores and what the
+        behaviour asks both pass through here."""
+        x = self.mask_satisfaction(x, motivation)
+        if self.satisfaction_folds is None:
+            return x
+        return np.where(self.satisfaction_folds, np.abs(x), x).astype(x.dtype, copy=False)
 
     def behaviors(self) -> dict[str, tuple[int, int]]:
         """Each actuator's behaviour id in the LTM -> (inputs, outputs) of its controller:
@@ -266,8 +287,7 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
             if m.kind == "satisfaction":  # inputs are predictions of t+1
                 vis_t1, vis_t = tuple(sorted(set(vis_t) | set(vis_t1))), ()
             add(ModelSpec(m.id, m.kind, tuple(m.inputs), outputs, vis_t, vis_t1))
-        return Division(_with_change(models, conf), ranges, actions, dict(conf.max_change),
-                        _satisfaction_masks(models, conf))
+        return _division(models, ranges, actions, conf)
 
     groups = conf.groups or [[f"{t}_distance", f"{t}_angle"] for t in targets]
     world_actions = (*actions, *(previous_action(a) for a in actions)) if conf.previous_actions else actions
@@ -295,8 +315,16 @@ def divide(robot: RobotConfig, conf: DivisionConfig = DivisionConfig()) -> Divis
     for name in conf.max_change:
         if name not in known:
             raise ValueError(f"max_change: unknown sensor {name!r}")
-    return Division(_with_change(models, conf), ranges, actions, dict(conf.max_change),
-                    _satisfaction_masks(models, conf))
+    return _division(models, ranges, actions, conf)
+
+
+def _division(models: dict[str, ModelSpec], ranges: dict[str, tuple[float, float]], actions: tuple[str, ...],
+              conf: DivisionConfig) -> Division:
+    division = Division(_with_change(models, conf), ranges, actions, dict(conf.max_change),
+                        _satisfaction_masks(models, conf))
+    if conf.satisfaction_even:
+        division.satisfaction_folds = division.mirror_signs(conf.satisfaction_even, "satisfaction_even") < 0
+    return division
 
 
 def _with_change(models: dict[str, ModelSpec], conf: DivisionConfig) -> dict[str, ModelSpec]:

@@ -341,6 +341,9 @@ class ContextModel(msgspec.Struct, kw_only=True, frozen=True):
     # The outputs it predicts as their change over a step ([division] predict_change),
     # each also one of its inputs.
     predicts_change: list[str] = []
+    # The inputs it reads as their magnitude (the satisfaction model's [division]
+    # satisfaction_even), each one of its inputs.
+    magnitude: list[str] = []
 
 
 def _check_support(where: str, m: ContextModel) -> None:
@@ -393,6 +396,9 @@ class BehaviorContext(Message):
             wrong = set(m.predicts_change) - (set(m.outputs) & set(m.inputs))
             if wrong:
                 raise ValueError(f"{where} ({m.model}).predicts_change: {sorted(wrong)} are not outputs it also reads")
+            if not set(m.magnitude) <= set(m.inputs):
+                raise ValueError(f"{where} ({m.model}).magnitude: {sorted(set(m.magnitude) - set(m.inputs))} "
+                                 "are not inputs it reads")
             readable = set(self.inputs) | ({self.actuator, previous_action(self.actuator)}
                                            if where != "satisfaction" else set())
             if not set(m.inputs) <= readable:

@@ -410,3 +410,33 @@ def test_before_its_first_stm_snapshot_a_clamped_model_is_asked_as_it_is():
     a = Imagination(DIVISION, perfect_models(), "angular_speed", clamp_to_support=True).imagine(far, ACTIONS, {})
     b = Imagination(DIVISION, perfect_models(), "angular_speed").imagine(far, ACTIONS, {})
     np.testing.assert_allclose(a.satisfaction, b.satisfaction)
+
+
+def test_a_sign_blind_satisfaction_input_is_read_as_its_magnitude():
+    """[division] satisfaction_even = ["ball_angle"]: a satisfaction model falling with its
+    bearing input (s = -x) rates a ball on either side by how far off centre it is (-|x|),
+    so the robot turns toward it on both sides; read signed, it turns left wherever the ball is."""
+    even = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False,
+                                        satisfaction_even=["ball_angle"]))
+    chosen = {}
+    for name, division in (("signed", DIVISION), ("even", even)):
+        models = CurrentModels({k: s.n_inputs for k, s in division.models.items()})
+        models.offer("w_ball_distance", linear([1.0, 0.0, 0.0], -0.01))
+        models.offer("w_ball_angle", linear([0.0, 1.0, -K], 0.0))
+        models.offer("s_satisfaction", linear([0.0, -1.0], 0.0))
+        imagination = Imagination(division, models, "angular_speed")
+        chosen[name] = [float(ACTIONS[imagination.imagine(perception(a), ACTIONS, {}).best]) for a in (0.2, -0.2)]
+    assert chosen["even"] == [pytest.approx(0.25), pytest.approx(-0.25)]
+    assert chosen["signed"] == [pytest.approx(0.25), pytest.approx(0.25)]
+    x = np.array([[0.1, -0.3], [-0.2, 0.4]], np.float32)
+    np.testing.assert_allclose(even.satisfaction_input(x, "play"), [[0.1, 0.3], [-0.2, 0.4]])
+
+
+@pytest.mark.parametrize("names, match", [
+    (["battery"], r"satisfaction_even: 'battery' is not an input of the satisfaction model"),
+    (["ball_distance"], r"satisfaction_even: the range of 'ball_distance' is \[0.0, 6.0\]; an input read as its magnitude"),
+])
+def test_bad_satisfaction_even_is_named(names, match):
+    with pytest.raises(ValueError, match=match):
+        divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False,
+                                     satisfaction_even=names))

@@ -160,6 +160,7 @@ def test_the_division_is_one_table_shared_by_the_memory_and_the_behaviour(tmp_pa
     ('targets = ["cat"]', r"\[division\] targets: 'cat' is not a target"),
     ('[division.satisfaction_inputs_by_motivation]\nenergy = ["sonar"]',
      r"\[division\] satisfaction_inputs_by_motivation\['energy'\]: \['sonar'\] are not inputs"),
+    ('satisfaction_even = ["ball_distance"]', r"\[division\] satisfaction_even: the range of 'ball_distance'"),
 ])
 def test_a_division_the_robot_cannot_have_is_refused_before_the_bus_opens(tmp_path, division, match):
     """The memory and the behaviour divide the robot file's sensors before they connect: a

@@ -319,3 +319,27 @@ def test_a_controller_that_obtains_less_than_half_of_what_came_before_is_withdra
     off = Probation(0, 0.5)
     off.shipped()
     assert not any(off.obtained(0.0, driving=True) for _ in range(8))
+
+
+def test_a_sign_blind_satisfaction_input_reaches_the_rollout_as_its_magnitude_and_says_so_on_the_wire():
+    """[division] satisfaction_even = ["ball_angle"]: a satisfaction model s = -x of the bearing
+    input rates every controller as the model s = -|bearing| does when read signed."""
+    from mdb.division import DivisionConfig, divide
+    from services.behavior.models import CurrentModels
+    from tests.test_behavior_logic import K, ROBOT, linear
+
+    even = divide(ROBOT, DivisionConfig(action_inputs=["angular_speed"], targets=["ball"], internal=False,
+                                        satisfaction_even=["ball_angle"]))
+    models = CurrentModels({k: s.n_inputs for k, s in even.models.items()})
+    models.offer("w_ball_distance", linear([1.0, 0.0, 0.0], -0.01))
+    models.offer("w_ball_angle", linear([0.0, 1.0, -K], 0.0))
+    models.offer("s_satisfaction", linear([0.0, -1.0], 0.0))
+    ctx = decode(BehaviorContext, encode(Controllers(even, models, "angular_speed", ControllerConfig(horizon=4))
+                                         .context(1, _starts())))
+    assert ctx.satisfaction.magnitude == ["ball_angle"] and all(not m.magnitude for m in ctx.dynamics)
+    population = np.random.default_rng(7).uniform(-2, 2, (6, 9)).astype(np.float32)   # [2, 2, 1] controllers
+    np.testing.assert_allclose(rollout(ImaginedWorld.of(ctx), [2, 2, 1], population, _starts(), 4),
+                               rollout(_controllers().world(), [2, 2, 1], population, _starts(), 4), atol=1e-5)
+    wrong = msgspec.structs.replace(ctx.satisfaction, magnitude=["battery"])
+    with pytest.raises(ValueError, match=r"satisfaction \(s_satisfaction\).magnitude: \['battery'\] are not inputs"):
+        decode(BehaviorContext, encode(msgspec.structs.replace(ctx, satisfaction=wrong)))

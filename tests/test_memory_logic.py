@@ -531,6 +531,22 @@ def test_a_mirrored_satisfaction_input_stores_each_sample_with_its_mirror_image(
     assert m.stms["w_ball_angle"].size == 2    # the world models' samples are not mirrored
 
 
+def test_a_sign_blind_satisfaction_input_is_stored_as_its_magnitude(tmp_path):
+    """[division] satisfaction_even = ["ball_angle"]: the satisfaction STM holds the ball's
+    bearing as its magnitude, so a ball on the left and one as far on the right are one
+    sample and the mirror image adds nothing; the world models keep the signed bearing."""
+    m = Memory(MemoryConfig(division=DivisionConfig(
+        action_inputs=["angular_speed"], targets=["ball"], internal=False, ranges={"ball_angle": [-1.0, 1.0]},
+        satisfaction_even=["ball_angle"]), satisfaction_mirror=["ball_angle"]), ROBOT, Ltm(tmp_path / "even.sqlite"))
+    for seq, angle in enumerate([0.3, -0.3, -0.2]):
+        m.add_perception(_perception(seq, d=1.2, a=angle))
+        m.add_satisfaction(Satisfaction(seq=seq, value=0.5, motivation="play"))
+        m.add_action(Action(seq=seq, stamp=0.0, actuators={"angular_speed": 0.0, "linear_speed": 0.1}))
+    d = 2 * 1.2 / 6 - 1
+    np.testing.assert_allclose(m.snapshot("s_satisfaction").inputs.array(), [[d, 0.3], [d, 0.2]], rtol=1e-6)
+    assert m.snapshot("w_ball_angle").inputs.array()[:, 1].min() < 0
+
+
 @pytest.mark.parametrize("conf, match", [
     (dict(satisfaction_mirror=["battery"]), "satisfaction_mirror: 'battery' is not an input"),
     (dict(satisfaction_mirror=["ball_distance"]), r"the range of 'ball_distance' is \[0.0, 6.0\]; a mirrored input"),

@@ -108,7 +108,13 @@ class Controllers:
                 if len(cols) == len(self.inputs):
                     return slot.x[:, cols]
         slot = self.models.slots[self.satisfaction.id]
-        return slot.x if len(slot.x) else None
+        if not len(slot.x):
+            return None
+        folds = self.division.satisfaction_folds
+        if folds is None or not folds.any():
+            return slot.x
+        # Its samples hold the folded inputs' magnitude: start on either side of them.
+        return np.concatenate([slot.x, slot.x * np.where(folds, -1.0, 1.0).astype(slot.x.dtype)])
 
     def support(self, spec) -> tuple[np.ndarray, np.ndarray] | None:
         """The range of each input of world or internal model ``spec`` in its newest STM
@@ -121,10 +127,17 @@ class Controllers:
             return None
         return x.min(0).astype(np.float32), x.max(0).astype(np.float32)
 
+    def _magnitude(self, spec) -> list[str]:
+        """The inputs ``spec`` reads as their magnitude: the satisfaction model's folded ones."""
+        folds = self.division.satisfaction_folds
+        if spec.kind != "satisfaction" or folds is None:
+            return []
+        return [n for n, fold in zip(spec.inputs, folds) if fold]
+
     def world(self) -> ImaginedWorld:
         def model(spec) -> ImaginedModel:
             return ImaginedModel(self.models.get(spec.id), tuple(spec.inputs), tuple(spec.outputs), self.support(spec),
-                                 spec.predicts_change)
+                                 spec.predicts_change, tuple(self._magnitude(spec)))
 
         return ImaginedWorld(tuple(self.inputs), self.actuator, tuple(model(s) for s in self.dynamics),
                              model(self.satisfaction))
@@ -136,7 +149,8 @@ class Controllers:
             low, high = ([float(v) for v in b] for b in support) if support else ([], [])
             return ContextModel(model=spec.id, genome=self.models.get(spec.id), inputs=list(spec.inputs),
                                 outputs=list(spec.outputs), stm_version=max(self.models.slots[spec.id].version, 0),
-                                low=low, high=high, predicts_change=list(spec.predicts_change))
+                                low=low, high=high, predicts_change=list(spec.predicts_change),
+                                magnitude=self._magnitude(spec))
 
         return BehaviorContext(behavior=self.behavior, round=round_, actuator=self.actuator, inputs=self.inputs,
                                dynamics=[model(s) for s in self.dynamics], satisfaction=model(self.satisfaction),

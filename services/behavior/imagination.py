@@ -132,7 +132,7 @@ class Imagination:
         x = np.stack([np.array([self.division.normalize(n, v) for v in predicted[n]]) for n in names],
                      axis=1).astype(np.float32)
         # As the model's samples were stored: under the motivation of its newest snapshot.
-        x = self.division.mask_satisfaction(x, self.motivation)
+        x = self.division.satisfaction_input(x, self.motivation)
         support = satisfaction_support(self.models.slots[self.satisfaction.id].x, names,
                                        self.clamp_satisfaction if clamp else frozenset())
         return x if support is None else within_support(x, *support, np.zeros(len(names), bool))

@@ -295,8 +295,9 @@ class Memory:
             x, y = sample
             rows = [(x, y)]
             if spec.kind == "satisfaction":
-                x = self.division.mask_satisfaction(x, self.motivation)
-                mirrored = None if self.mirror is None else (x * self.mirror).astype(x.dtype)
+                mirrored = None if self.mirror is None else \
+                    self.division.satisfaction_input((x * self.mirror).astype(x.dtype), self.motivation)
+                x = self.division.satisfaction_input(x, self.motivation)
                 rows = [(x, y)] if mirrored is None or np.array_equal(mirrored, x) else [(x, y), (mirrored, y)]
             elif model_id in self.world_mirror:
                 signs_in, signs_out = self.world_mirror[model_id]
