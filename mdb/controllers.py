@@ -28,6 +28,7 @@ reactive executor runs it as is.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -75,12 +76,17 @@ class ImaginedModel:
     # The inputs it reads as their magnitude ([division] satisfaction_even).
     magnitude: tuple[str, ...] = ()
 
+    @cached_property
+    def _folded(self) -> np.ndarray:
+        """Per input, whether it is one of ``magnitude`` (once per model, not per imagined step)."""
+        return np.array([n in self.magnitude for n in self.inputs])
+
     def read(self, x: np.ndarray) -> np.ndarray:
         """``x`` (..., one column per input) as a model without actuator inputs (the
         satisfaction model) reads it: the ``magnitude`` inputs as their absolute value, then
         every input clamped to its support."""
         if self.magnitude:
-            x = np.where(np.array([n in self.magnitude for n in self.inputs]), np.abs(x), x).astype(np.float32)
+            x = np.where(self._folded, np.abs(x), x).astype(np.float32)
         return x if self.support is None else within_support(x, *self.support, np.zeros(len(self.inputs), bool))
 
 
