@@ -23,7 +23,7 @@ from learning import CHECKPOINTS, QUICK_CHECKPOINTS, _episodes, reference
 
 
 def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], ref) -> dict:
-    from mdb.lab.evaluation import COMPETENT, frozen_controller, model_support
+    from mdb.lab.evaluation import COMPETENT, frozen_controller, model_support, model_targets
     from mdb.lab.inprocess import InProcessRun
 
     curve, falls = {}, []
@@ -37,7 +37,8 @@ def attribute(config: str, seed: int, iterations: int, checkpoints: list[int], r
                                                               b.selection.other_actions, b.conf.actuator, seed,
                                                               motivation, model_support(b),
                                                               run.dms.conf if truth else None,
-                                                              b.selection.imagination.clamp_satisfaction))
+                                                              b.selection.imagination.clamp_satisfaction,
+                                                              model_targets(b)))
         try:
             good: tuple[int, dict] | None = None
             for k in range(1, iterations + 1):

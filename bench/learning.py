@@ -74,7 +74,8 @@ def reference(pool, config: str, placement_seed: int, n: int, parts: int) -> dic
 
 def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, settings=None) -> dict:
     """One seed: learn for ``iterations``, measuring competence at each checkpoint."""
-    from mdb.lab.evaluation import FreshData, frozen_controller, held_from, model_support, shipped_controller
+    from mdb.lab.evaluation import (FreshData, frozen_controller, held_from, model_support, model_targets,
+                                    shipped_controller)
     from mdb.lab.inprocess import InProcessRun
     from sim.reference import oracle_catches, random_catches
 
@@ -96,7 +97,8 @@ def learn(config: str, seed: int, iterations: int, checkpoints: list[int], ref, 
                         control = frozen_controller(models, b.division, b.selection.actions,
                                                     b.selection.other_actions, b.conf.actuator, seed,
                                                     b.selection.imagination.motivation, model_support(b),
-                                                    clamp_satisfaction=b.selection.imagination.clamp_satisfaction)
+                                                    clamp_satisfaction=b.selection.imagination.clamp_satisfaction,
+                                                    targets=model_targets(b))
                         driver[k] = "imagination"
                     fresh = FreshData(b.division)
                     curve[k] = ref.competence(episodes, control, fresh)

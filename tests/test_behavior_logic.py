@@ -405,6 +405,50 @@ def test_clamped_along_the_distance_a_satisfaction_model_is_asked_as_for_the_nea
                                plain.novelty(plain.imagine(near, ACTIONS, {})), atol=1e-6)
 
 
+def models_misled_by_the_distance() -> CurrentModels:
+    """Perfect bearing; a satisfaction model that likes a centred and a near ball; and a
+    distance model that extrapolates: a turn to the right (+) brings the ball 0.5 nearer
+    (normalized), one to the left takes it 0.5 farther, as a model fitted on one sample and
+    its mirror image can answer turns it never saw."""
+    models = perfect_models()
+    models.slots["w_ball_distance"].current = linear([1.0, 0.0, -0.5], -0.01)
+    # -|bearing| - 0.5 relu(distance + 1)
+    models.slots["s_satisfaction"].current = Genome.from_vector(
+        [2, 3, 1], np.array([0.0, 0.0, 1.0, 1.0, -1.0, 0.0, 0.0, 0.0, 1.0, -1.0, -1.0, -0.5, 0.0]), activation="relu")
+    return models
+
+
+def test_clamped_to_its_targets_a_world_model_answers_within_the_changes_its_stm_has_seen():
+    models = models_misled_by_the_distance()
+    p = perception(-0.2, distance=1.0)    # on the right: the perfect bearing model turns left (-)
+    d = DIVISION.normalize("ball_distance", 1.0)
+    # The distance model's STM saw the ball come 0.005-0.02 nearer per iteration.
+    models.slots["w_ball_distance"].y = np.array([[d - 0.02], [d - 0.005]], np.float32)
+    unclamped = Imagination(DIVISION, models, "angular_speed").imagine(p, ACTIONS, {})
+    clamped = Imagination(DIVISION, models, "angular_speed", clamp_predictions=True).imagine(p, ACTIONS, {})
+    assert ACTIONS[unclamped.best] > 0          # misled: turns the ball out of view for a nearer one
+    assert ACTIONS[clamped.best] == pytest.approx(-0.25)   # centres it
+    low, high = (DIVISION.denormalize("ball_distance", v) for v in (d - 0.02, d - 0.005))
+    assert np.all(clamped.predicted["ball_distance"] >= low - 1e-6)
+    assert np.all(clamped.predicted["ball_distance"] <= high + 1e-6)
+    assert np.ptp(unclamped.predicted["ball_distance"]) > 10 * (high - low)
+    # The bearing model's answers lie within its targets: the clamp changes nothing there.
+    models.slots["w_ball_angle"].y = np.array([[-1.0], [1.0]], np.float32)
+    np.testing.assert_allclose(clamped.predicted["ball_angle"], unclamped.predicted["ball_angle"], atol=1e-6)
+    # Before a model's first STM snapshot, its answers are taken as they are.
+    models.slots["w_ball_distance"].y = np.zeros((0, 1), np.float32)
+    before = Imagination(DIVISION, models, "angular_speed", clamp_predictions=True).imagine(p, ACTIONS, {})
+    np.testing.assert_allclose(before.satisfaction, unclamped.satisfaction, atol=1e-6)
+
+
+def test_predictions_cannot_be_clamped_for_controllers_evolved_on_the_bus():
+    from services.behavior.service import BehaviorConfig
+
+    with pytest.raises(ValueError, match="clamp_predictions: not available with selection = \"evolved\""):
+        BehaviorConfig(selection="evolved", clamp_predictions=True)
+    assert BehaviorConfig(clamp_predictions=True).clamp_predictions
+
+
 def test_before_its_first_stm_snapshot_a_clamped_model_is_asked_as_it_is():
     far = perception(0.2, distance=3.0)
     a = Imagination(DIVISION, perfect_models(), "angular_speed", clamp_to_support=True).imagine(far, ACTIONS, {})

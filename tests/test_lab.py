@@ -17,7 +17,7 @@ from mdb.lab.evaluation import (BEARING_DEG, DISTANCE_M, Reference, TrueSatisfac
 from mdb.localbus import BusStalled, LocalBus
 from mdb.transport import Reply
 from services.dms.core import DmsConfig, satisfaction
-from tests.test_behavior_logic import ACTIONS, DIVISION, perception, perfect_models
+from tests.test_behavior_logic import ACTIONS, DIVISION, models_misled_by_the_distance, perception, perfect_models
 
 
 def test_local_bus_delivers_in_publication_order_to_every_matching_subscriber():
@@ -308,6 +308,23 @@ def test_controllers_start_from_the_satisfaction_stm_when_the_targets_are_modell
         assert {"ball_distance", "ball_angle", "dock_distance", "dock_angle"} <= set(b.controller_inputs)
         assert len(slot.x) and starts.shape == (len(slot.x), len(b.controller_inputs))
         assert np.array_equal(starts, slot.x)
+
+
+def test_a_frozen_controller_clamps_the_world_models_answers_as_the_behaviour_does():
+    models = models_misled_by_the_distance()
+    frozen = {m: s.current for m, s in models.slots.items()}
+    d = DIVISION.normalize("ball_distance", 1.0)
+    targets = {"w_ball_distance": np.array([[d - 0.02], [d - 0.005]], np.float32)}
+    p = perception(-0.2, distance=1.0)
+
+    def decide(targets) -> float:
+        return frozen_controller(frozen, DIVISION, ACTIONS, {}, "angular_speed", 0, "play", targets=targets)(None, p)
+
+    assert decide(None) > 0                              # the distance model's extrapolation decides
+    assert decide(targets) == pytest.approx(-0.25)       # within its targets: centres the ball
+    truth = frozen_controller(frozen, DIVISION, ACTIONS, {}, "angular_speed", 0, "play",
+                              true_satisfaction=DmsConfig(), targets=targets)(None, p)
+    assert truth == pytest.approx(-0.25)
 
 
 def test_the_true_satisfaction_function_replaces_a_wrong_satisfaction_model():

@@ -107,8 +107,8 @@ class TrueSatisfaction(Imagination):
     that drives badly does so because of its satisfaction model or its world models."""
 
     def __init__(self, division: Division, models: CurrentModels, actuator: str, clamp_to_support: bool,
-                 dms: DmsConfig, motivation: str) -> None:
-        super().__init__(division, models, actuator, clamp_to_support)
+                 dms: DmsConfig, motivation: str, clamp_predictions: bool = False) -> None:
+        super().__init__(division, models, actuator, clamp_to_support, clamp_predictions=clamp_predictions)
         self.dms, self.truth_of = dms, motivation
 
     def score(self, p: Perception, predicted: dict[str, np.ndarray]) -> np.ndarray:
@@ -122,7 +122,8 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
                       other_actions: dict[str, float], actuator: str = "angular_speed",
                       seed: int = 0, motivation: str = "", support: dict[str, np.ndarray] | None = None,
                       true_satisfaction: DmsConfig | None = None,
-                      clamp_satisfaction: frozenset[str] = frozenset()) -> Controller:
+                      clamp_satisfaction: frozenset[str] = frozenset(),
+                      targets: dict[str, np.ndarray] | None = None) -> Controller:
     """The behaviour's own decision code on frozen models, exploration off; ``motivation``:
     the one the satisfaction model was learned under (it says which inputs it reads);
     ``support``: per world model, the inputs of its newest STM snapshot, to clamp to
@@ -130,7 +131,9 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
     DMS configuration whose satisfaction function, under ``motivation``, replaces the
     learned satisfaction model (:class:`TrueSatisfaction`; None: the learned one);
     ``clamp_satisfaction``: the satisfaction inputs clamped to the range of the satisfaction
-    model's snapshot in ``support`` (the behaviour's option of that name)."""
+    model's snapshot in ``support`` (the behaviour's option of that name); ``targets``: per
+    world model, the targets of its newest STM snapshot, to clamp its answers to (the
+    behaviour's ``clamp_predictions``; None: unclamped)."""
     frozen = CurrentModels.of(division)
     for model, genome in models.items():
         if genome is not None:
@@ -138,10 +141,12 @@ def frozen_controller(models: dict[str, object], division: Division, actions: np
         frozen.slots[model].motivation = motivation
     for model, x in (support or {}).items():
         frozen.slots[model].x = np.asarray(x, np.float32).copy()
+    for model, y in (targets or {}).items():
+        frozen.slots[model].y = np.asarray(y, np.float32).copy()
     clamp_world = any(division.models[m].kind != "satisfaction" for m in support or {})
-    imagination = Imagination(division, frozen, actuator, clamp_world, clamp_satisfaction) \
+    imagination = Imagination(division, frozen, actuator, clamp_world, clamp_satisfaction, targets is not None) \
         if true_satisfaction is None else \
-        TrueSatisfaction(division, frozen, actuator, clamp_world, true_satisfaction, motivation)
+        TrueSatisfaction(division, frozen, actuator, clamp_world, true_satisfaction, motivation, targets is not None)
     selection = ActionSelection(imagination, actions, other_actions, NO_EXPLORATION, np.random.default_rng(seed))
     return lambda world, p: selection.decide(p).value
 
@@ -155,6 +160,15 @@ def model_support(behavior) -> dict[str, np.ndarray] | None:
         return None
     return {m: s.x for m, s in behavior.models.slots.items() if len(s.x) and
             (clamp_satisfaction if behavior.division.models[m].kind == "satisfaction" else clamp_world)}
+
+
+def model_targets(behavior) -> dict[str, np.ndarray] | None:
+    """What ``frozen_controller`` clamps a behaviour's world and internal models' answers to:
+    their newest STM snapshots' targets, when the behaviour clamps them (``clamp_predictions``)."""
+    if not behavior.conf.clamp_predictions:
+        return None
+    return {m: s.y for m, s in behavior.models.slots.items()
+            if len(s.y) and behavior.division.models[m].kind != "satisfaction"}
 
 
 def shipped_controller(behavior: BehaviorCurrent, robot: RobotConfig, actuator: str = "angular_speed") -> Controller:

@@ -60,9 +60,11 @@ class Imagined:
 
 class Imagination:
     def __init__(self, division: Division, models: CurrentModels, actuator: str,
-                 clamp_to_support: bool = False, clamp_satisfaction: frozenset[str] = frozenset()) -> None:
+                 clamp_to_support: bool = False, clamp_satisfaction: frozenset[str] = frozenset(),
+                 clamp_predictions: bool = False) -> None:
         self.division, self.models, self.actuator = division, models, actuator
         self.clamp_to_support = clamp_to_support
+        self.clamp_predictions = clamp_predictions
         self.clamp_satisfaction = frozenset(clamp_satisfaction)
         specs = list(division.models.values())
         self.dynamics = [s for s in specs if s.kind in ("world", "internal")]
@@ -90,6 +92,17 @@ class Imagination:
             return x
         return within_support(x, stm.min(0), stm.max(0), ~self._sensor_inputs[spec.id])
 
+    def _within_targets(self, spec: ModelSpec, y: np.ndarray) -> np.ndarray:
+        """``y`` (a world or internal model's outputs, normalized) with each output clamped to
+        the range of its targets in the model's newest STM snapshot (a change, where the model
+        predicts one): a model fitted on a sample or two answers a turn it never saw with
+        whatever its network extrapolates to, which can be more than one iteration's walk
+        (unchanged without the option or before the first snapshot)."""
+        stm = self.models.slots[spec.id].y
+        if not self.clamp_predictions or stm.shape[0] == 0 or stm.shape[1] != y.shape[1]:
+            return y
+        return np.clip(y, stm.min(0), stm.max(0))
+
     def ready(self) -> bool:
         """There is a satisfaction model to imagine with (its target may still be out of view)."""
         return self.satisfaction is not None and self.models.get(self.satisfaction.id) is not None
@@ -106,7 +119,8 @@ class Imagination:
             if genome is None or not all(p.visible.get(t, False) for t in spec.needs_visible_t):
                 continue
             try:
-                y = forward(genome, self._supported(spec, self._inputs(spec, now, actions, other_actions)))
+                x = self._supported(spec, self._inputs(spec, now, actions, other_actions))
+                y = self._within_targets(spec, forward(genome, x))
             except KeyError:
                 return None
             for j, name in enumerate(spec.outputs):   # one sensor, or a group model's several

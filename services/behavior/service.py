@@ -90,6 +90,12 @@ class BehaviorConfig(Config):
     # STM snapshot (services/behavior/imagination.py), in direct decisions and in the
     # controller islands' contexts. []: the satisfaction model is asked as it is.
     clamp_satisfaction: list[str] = []
+    # The world and internal models' answers clamped to the range of the targets in each
+    # model's newest STM snapshot (the changes it has seen, where it predicts the change), in
+    # direct decisions: a model fitted on one sample and its mirror image had predicted a
+    # turn moving the ball by 0.4 m in one iteration. Not with selection = "evolved" (the
+    # controller islands' contexts carry no target ranges).
+    clamp_predictions: bool = False
     query_timeout_s: float = 2.0
     stall_report_s: float = 5.0                   # lockstep: say what a decision waits for this often
 
@@ -104,6 +110,9 @@ class BehaviorConfig(Config):
         check_range("explore_max_change", self.explore_max_change, 0.0)
         check_range("stall_report_s", self.stall_report_s, 0.01)
         check_range("evolve_every", self.evolve_every, 1, 100_000)
+        if self.selection == "evolved" and self.clamp_predictions:
+            raise ValueError("clamp_predictions: not available with selection = \"evolved\" (the controller "
+                             "islands imagine with the world models' answers as they are)")
         if self.selection == "evolved" and self.division.satisfaction_inputs_by_motivation:
             # Controller islands imagine with the satisfaction model on every input.
             raise ValueError("division.satisfaction_inputs_by_motivation: not available with selection = "
@@ -135,7 +144,8 @@ class Behavior:
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator,
-                                                     conf.clamp_to_support, frozenset(conf.clamp_satisfaction)),
+                                                     conf.clamp_to_support, frozenset(conf.clamp_satisfaction),
+                                                     conf.clamp_predictions),
                                          np.linspace(lo, hi, conf.candidates), others, conf.exploration,
                                          np.random.default_rng(rt.context.seed_for(NAME, rt.instance)),
                                          conf.undecided)
