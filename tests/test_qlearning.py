@@ -249,6 +249,33 @@ def test_the_exploitation_temperature_sharpens_the_draw_only_once_the_q_values_a
     assert share_of_best() > 0.99
 
 
+@pytest.mark.parametrize("learns", [False, True])
+def test_exploiting_an_overvalued_skill_corrects_it_only_where_the_phase_learns(learns):
+    """Alpha reached its minimum while skill 0 (a chase under energy: short runs that each cost
+    a little and leave the robot where it was) still looked better than skill 1 (a recharge).
+    The exploitation draw then runs skill 0 nearly every time. With values final it stays the
+    choice for good; learning at alpha_min, its runs pull its value down to what staying in the
+    state costs (-0.01 / (1 - 0.9) = -0.1) and skill 1 takes over."""
+    ql = ObjectQLearning(QConfig(gamma=0.9, alpha_start=0.05, alpha_hold_updates=0, alpha_min=0.05,
+                                 initial_q=0.0, exploitation_temperature=0.02, replay_sweeps=2,
+                                 exploitation_learns=learns), {"dock": 1}, {"dock": 2})
+    s = {"dock": 0}
+    ql.update("dock", 1, s, s, -0.005)   # alpha is at its minimum from the first update on
+    ql.q["dock"][0] = [-0.01, -0.05]      # as an unlucky early run had left them
+    rng = np.random.default_rng(0)
+    chosen = []
+    for _ in range(80):
+        _, action = ql.choose(s, rng)
+        chosen.append(action)
+        ql.update("dock", action, s, s, -0.01 if action == 0 else -0.005)
+    assert ql.exploiting
+    if learns:
+        assert chosen[:5] == [0] * 5 and chosen[-10:] == [1] * 10
+        assert ql.q["dock"][0, 0] < -0.05
+    else:
+        assert chosen == [0] * 80 and ql.q["dock"][0].tolist() == [-0.01, -0.05]
+
+
 @pytest.mark.parametrize("bonus", [0.0, 0.3])
 def test_a_count_bonus_draws_a_skill_judged_on_one_run_again_until_its_value_is_final(bonus):
     """Skill 1 was judged on one unlucky run (0.2 below skill 0, tried 24 times): without a
@@ -273,6 +300,35 @@ def test_a_count_bonus_draws_a_skill_judged_on_one_run_again_until_its_value_is_
     ql.q["dock"][0] = [0.0, -0.2]
     assert ql.exploiting
     assert share_of_the_unlucky_one() == pytest.approx(np.exp(-1) / (1 + np.exp(-1)), abs=0.03)
+
+
+def test_the_exploitation_phase_draws_with_its_own_count_bonus():
+    """Learning in the exploitation phase, the near-greedy draw is optimistic about the skill
+    tried least: skill 1 (tried once, 0.02 below skill 0, tried 20 times) is drawn first with
+    the bonus and almost never without it."""
+    def draws_of_the_one_tried_least(bonus: float) -> float:
+        ql = ObjectQLearning(QConfig(alpha_start=0.05, alpha_min=0.05, alpha_hold_updates=0, initial_q=0.0,
+                                     count_bonus=0.5, exploitation_temperature=0.02, exploitation_learns=True,
+                                     exploitation_count_bonus=bonus), {"dock": 1}, {"dock": 2})
+        s = {"dock": 0}
+        ql.update("dock", 0, s, s, 0.0)
+        assert ql.exploiting
+        ql.visits["dock"][0] = [20, 1]
+        ql.q["dock"][0] = [0.0, -0.02]
+        rng = np.random.default_rng(0)
+        return sum(ql.choose(s, rng)[1] == 1 for _ in range(1000)) / 1000
+
+    assert draws_of_the_one_tried_least(0.0) < 0.01          # count_bonus is the exploration's only
+    assert draws_of_the_one_tried_least(0.1) > 0.99           # 0.1 / sqrt(2) - 0.1 / sqrt(21) > 0.02
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("exploitation_count_bonus", -0.1, "exploitation_count_bonus"),
+    ("exploitation_count_bonus", 0.1, "exploitation_learns"),   # final values: nothing to explore for
+])
+def test_a_bad_exploitation_count_bonus_is_refused(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        QConfig(**{field: value})
 
 
 def test_a_negative_count_bonus_is_refused():

@@ -13,7 +13,8 @@ exploration with a temperature over the skills (each at its best target's value)
 every (target, action) pair. The learning rate follows
 seed 001: it stays at its highest for an exploration phase (``alpha_hold_updates``), then
 decays to its minimum, where the exploitation phase starts and (``exploit_at_min``) the Q
-values do not change anymore.
+values do not change anymore (or, ``exploitation_learns``, go on learning at the minimum
+while the draw exploits them).
 """
 
 from __future__ import annotations
@@ -50,6 +51,17 @@ class QConfig(Config):
     # best exp(1 / temperature) times as often as the worst), so that what was learned is
     # used while nothing more is learned from exploring. 0: the exploration's draw goes on.
     exploitation_temperature: float = 0.0
+    # False: in the exploitation phase the Q values are final (seed 001). True: the phase
+    # still draws as ``exploitation_temperature`` says, but every run goes on updating its
+    # value at alpha_min (with replay), so that a skill the near-greedy draw overvalued is
+    # corrected by the runs it now gets: a value that fell short of converging when alpha
+    # reached its minimum (a self-loop, chasing under energy, whose discounted cost takes
+    # some 30 updates to add up) is not exploited for the rest of the robot's life.
+    exploitation_learns: bool = False
+    # ``exploitation_learns`` only: the count bonus of the exploitation phase's draw (the
+    # exploration's is ``count_bonus``), so that near-greedy choice is optimistic about the
+    # skills tried least (UCB-like) and tries each again while the values still learn.
+    exploitation_count_bonus: float = 0.0
     # While the Q values still change, each skill is drawn at its value plus this bonus over
     # the square root of 1 + the updates its (target, state, action) has had (count-based
     # exploration, as in MBIE-EB, Strehl and Littman 2008), so that a skill judged on one
@@ -109,6 +121,10 @@ class QConfig(Config):
         check_range("temperature", self.temperature, 1e-6)
         check_range("exploitation_temperature", self.exploitation_temperature, 0.0)
         check_range("count_bonus", self.count_bonus, 0.0)
+        check_range("exploitation_count_bonus", self.exploitation_count_bonus, 0.0)
+        if self.exploitation_count_bonus and not self.exploitation_learns:
+            raise ValueError("exploitation_count_bonus: explores for nothing while the exploitation phase's "
+                             "values are final; set exploitation_learns = true")
         check_range("replay_sweeps", self.replay_sweeps, 0)
         check_range("replay_capacity", self.replay_capacity, 1)
         check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
@@ -161,7 +177,7 @@ class ObjectQLearning:
             raise ValueError(f"discount: must be in [0, 1], got {discount}")
         if c.value_includes_blocked:
             allowed = next_allowed = None
-        if self.exploiting:
+        if self.exploiting and not c.exploitation_learns:
             new_q = self.q[target][state[target], action]
         else:
             new_q = self._apply(target, action, state, next_state, reward, allowed, next_allowed, discount)
@@ -240,7 +256,8 @@ class ObjectQLearning:
 
     @property
     def exploiting(self) -> bool:
-        """The exploitation phase: alpha has reached its minimum and Q values are final."""
+        """The exploitation phase: alpha has reached its minimum; the Q values are final
+        unless ``exploitation_learns``."""
         c = self.config
         return c.exploit_at_min and self.updates > c.alpha_hold_updates and self.alpha <= c.alpha_min
 
@@ -262,8 +279,9 @@ class ObjectQLearning:
         rows = {t: (self.row(t, state) if self.exploiting else self.q[t][state[t]]) for t in self.q}
         best = [max(g, key=lambda ta: rows[ta[0]][ta[1]]) for g in groups]
         v = np.array([rows[t][a] for t, a in best])
-        if self.config.count_bonus and not self.exploiting:
-            v = v + self.config.count_bonus / np.sqrt(1.0 + np.array([self.visits[t][state[t], a] for t, a in best]))
+        bonus = self.config.exploitation_count_bonus if self.exploiting else self.config.count_bonus
+        if bonus:
+            v = v + bonus / np.sqrt(1.0 + np.array([self.visits[t][state[t], a] for t, a in best]))
         if self.exploiting and self.config.exploitation_temperature > 0:
             temperature, scale = self.config.exploitation_temperature, self._spread(v)
         else:

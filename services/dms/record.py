@@ -19,7 +19,7 @@ class DmsRecord:
     switches: int = 0
     flat_battery: int = 0
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
-    exploiting_from: int | None = None    # the iteration the exploitation phase began (Q values final)
+    exploiting_from: int | None = None    # the iteration the exploitation phase began (alpha at its minimum)
     _sums: list[float] = field(default_factory=list)
     _last_skill: str | None = None
 
