@@ -322,13 +322,13 @@ def test_the_exploitation_phase_draws_with_its_own_count_bonus():
     assert draws_of_the_one_tried_least(0.1) > 0.99           # 0.1 / sqrt(2) - 0.1 / sqrt(21) > 0.02
 
 
-@pytest.mark.parametrize("field, value, match", [
-    ("exploitation_count_bonus", -0.1, "exploitation_count_bonus"),
-    ("exploitation_count_bonus", 0.1, "exploitation_learns"),   # final values: nothing to explore for
+@pytest.mark.parametrize("value, match", [
+    (-0.1, "exploitation_count_bonus"),
+    (0.1, "exploitation_learns"),   # final values: nothing to explore for
 ])
-def test_a_bad_exploitation_count_bonus_is_refused(field, value, match):
+def test_a_bad_exploitation_count_bonus_is_refused(value, match):
     with pytest.raises(ValueError, match=match):
-        QConfig(**{field: value})
+        QConfig(exploitation_count_bonus=value)
 
 
 def test_a_negative_count_bonus_is_refused():

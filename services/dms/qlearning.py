@@ -46,7 +46,7 @@ class QConfig(Config):
     # often the best skill is drawn than the worst (exp(1 / temperature) times) whatever the
     # scale of the rewards; equal values are drawn alike.
     temperature_relative: bool = False
-    # Once the exploitation phase has begun (``exploit_at_min``: the Q values are final), the
+    # Once the exploitation phase has begun (``exploit_at_min``: alpha at its minimum), the
     # skills are drawn at this temperature relative to the values' spread in the state (the
     # best exp(1 / temperature) times as often as the worst), so that what was learned is
     # used while nothing more is learned from exploring. 0: the exploration's draw goes on.
@@ -62,7 +62,7 @@ class QConfig(Config):
     # exploration's is ``count_bonus``), so that near-greedy choice is optimistic about the
     # skills tried least (UCB-like) and tries each again while the values still learn.
     exploitation_count_bonus: float = 0.0
-    # While the Q values still change, each skill is drawn at its value plus this bonus over
+    # Until the exploitation phase, each skill is drawn at its value plus this bonus over
     # the square root of 1 + the updates its (target, state, action) has had (count-based
     # exploration, as in MBIE-EB, Strehl and Littman 2008), so that a skill judged on one
     # unlucky run (a dock search that never found the dock) is tried again before its value
