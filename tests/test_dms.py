@@ -80,14 +80,15 @@ def test_fixed_motivation_is_the_paper_faithful_mode():
     assert dms.q.updates == 0
 
 
-def test_q_tables_survive_a_restart(tmp_path):
-    dms = Dms(DmsConfig(decision_every=1))
+@pytest.mark.parametrize("tables", [{}, {"q_tables": "one", "state_in_view": False}])
+def test_q_tables_survive_a_restart(tmp_path, tables):
+    dms = Dms(DmsConfig(decision_every=1, **tables))
     for seq in range(20):
         dms.step(perception(seq, battery=0.9 - 0.03 * seq))
     store = QStore(tmp_path / "q.sqlite")
     store.save(dms.q)
     store.close()
-    again = Dms(DmsConfig())
+    again = Dms(DmsConfig(**tables))
     assert QStore(tmp_path / "q.sqlite").load(again.q)
     for t in dms.q.q:
         np.testing.assert_array_equal(again.q.q[t], dms.q.q[t])
@@ -371,3 +372,51 @@ def test_the_record_says_how_often_the_greedy_skill_was_updated_in_each_state():
         expected = sum(int(dms.q.visits[t][s[t], a]) for t in dms.targets
                        for a, name in enumerate(dms.actions[t]) if name == names[0])
         assert row["greedy_updates"] == expected and (expected > 0) == (lift == 1.0)
+
+
+def test_one_q_table_holds_every_skill_once_and_learns_each_run_there():
+    """q_tables = "one": a single table over the skills (rest once, not once per target's
+    table); every ended run updates its skill's entry in the state it was chosen in, and the
+    skill acted on is a configured one (rest on its first target)."""
+    dms = Dms(DmsConfig(decision_every=2, state_in_view=False, q_tables="one",
+                        q=QConfig(initial_q=0.0, replay_sweeps=0)), seed=1)
+    assert dms.actions == {"skills": ["chase_ball", "recharge", "rest"]}
+    assert set(dms.q.q) == {"skills"} and dms.q.q["skills"].shape == (6, 3)
+    for seq in range(1, 60):
+        skill, _ = dms.step(perception(seq, battery=0.95 - 0.012 * seq))
+        assert skill in dms.skills
+    assert dms.q.updates > 5 and int(dms.q.visits["skills"].sum()) == dms.q.updates
+    assert set(dms.q_values(perception(60, battery=0.3))) == {"skills"}
+    ran = {(m, s) for (m, s), (n, _, _) in dms.outcomes.items() if n}
+    visited = {(dms.config.motivations[state // 2], dms.actions["skills"][a])
+               for state, a in zip(*np.nonzero(dms.q.visits["skills"]))}
+    assert visited == ran   # each run learned under the motivation it was chosen in
+
+
+def test_with_one_q_table_the_greedy_skill_is_the_one_valued_most_in_its_single_entry():
+    """Per target, a skill held by two tables (rest) is valued at the better of two entries,
+    each table at its own level: here resting wins on the dock table's offset although the
+    ball's table values chasing above it. One table compares one value per skill."""
+    per_target = Dms(DmsConfig(state_in_view=False, q=QConfig(initial_q=0.0)))
+    state = per_target.state(perception(1), "rest")
+    ball, dock = per_target.actions["ball"], per_target.actions["dock"]
+    per_target.q.q["ball"][state["ball"], ball.index("chase_ball")] = -0.02
+    per_target.q.q["ball"][state["ball"], ball.index("rest")] = -0.03
+    per_target.q.q["dock"][state["dock"], dock.index("rest")] = 0.02
+    per_target.q.q["dock"][state["dock"], dock.index("recharge")] = 0.01
+    assert per_target.greedy(state) == "rest"
+    one = Dms(DmsConfig(state_in_view=False, q_tables="one", q=QConfig(initial_q=0.0)))
+    s = one.state(perception(1), "rest")
+    for name, v in (("chase_ball", -0.02), ("recharge", -0.04), ("rest", -0.03)):
+        one.q.q["skills"][s["skills"], one.actions["skills"].index(name)] = v
+    assert one.greedy(s) == "chase_ball"
+    assert one.greedy(s, blocked={"chase_ball"}) == "rest"
+
+
+@pytest.mark.parametrize("settings, what", [
+    ({"q_tables": "shared"}, "q_tables"),
+    ({"q_tables": "one", "state_in_view": True}, "state_in_view = false"),
+])
+def test_bad_q_tables_are_a_clear_config_error(settings, what):
+    with pytest.raises(ValueError, match=what):
+        DmsConfig(**settings)

@@ -42,6 +42,8 @@ from services.dms.qlearning import ObjectQLearning, QConfig
 REST = "rest"
 POLICIES = ("q", "random", "oracle")
 REWARDS = ("change", "cost", "excess_cost")
+Q_TABLES = ("per_target", "one")
+ONE_TABLE = "skills"   # the single table's name (q_tables = "one"): in the store and in q_values
 DriveKind = Literal["growing", "deficit"]
 SkillState = Literal["ready", "activated", "blocked"]
 
@@ -139,6 +141,17 @@ class DmsConfig(Config):
     # (True), or the dominant motivation alone (False: half the states, each learned from
     # twice the choices; seed 001's "state reduction").
     state_in_view: bool = True
+    # "per_target": seed 001's object Q-learning, a table per target over the skills acting
+    # on it, each update adding the collateral change of the other tables' values. "one": a
+    # single table over the skills (Q-learning over options), the state the dominant
+    # motivation. Without the targets' view every table holds the same states, so the
+    # per-target tables are separate estimates of one value: a skill in two of them (rest)
+    # is drawn at the better of two noisy estimates, each table's values sit at their own
+    # level (held-out seed 202 after 1,000 iterations, rested state: resting -0.026 in the
+    # ball's table and +0.022 in the dock's, so chasing, -0.031 and in the ball's alone, lost
+    # to both rest and recharge), and the collateral term counts the change of state a
+    # second time (V(s') + V(s') - V(s)). Needs state_in_view = false.
+    q_tables: str = "per_target"
     max_distance: float = 3.0         # m: satisfaction 0 this far or farther
     max_angle: float = 1.5708         # rad: satisfaction 0 at this bearing or more
     # The Q update's reward is the fall of the weighted mean of the drives raised to this
@@ -178,6 +191,10 @@ class DmsConfig(Config):
     def __post_init__(self) -> None:
         check_choice("policy", self.policy, POLICIES)
         check_choice("reward", self.reward, REWARDS)
+        check_choice("q_tables", self.q_tables, list(Q_TABLES))
+        if self.q_tables == "one" and self.state_in_view:
+            raise ValueError("q_tables: \"one\" holds the dominant motivation alone as its state; set "
+                             "state_in_view = false (each target's view is a per-target table's state)")
         check_range("decision_every", self.decision_every, 1)
         check_range("rest_below", self.rest_below, 0.0, 1.0)
         check_range("reward_exponent", self.reward_exponent, 1.0)
@@ -291,9 +308,14 @@ class Dms:
         self.skills = [Skill(s.name, s.motivation, s.target, s.mode, tuple(s.ends_on), s.max_iterations,
                              tuple(sorted(s.actuators.items()))) for s in c.skills]
         self.targets = c.targets
-        self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
+        # Per Q table, the names of its actions: the skills acting on each target, or every
+        # skill once in the one table.
+        if c.q_tables == "one":
+            self.actions = {ONE_TABLE: list(dict.fromkeys(s.name for s in self.skills))}
+        else:
+            self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
         if self.q is None:
-            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * 2 for t in self.targets},
+            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * 2 for t in self.actions},
                                      {t: len(a) for t, a in self.actions.items()})
         self.rng = np.random.default_rng(self.seed)
         self.drives = self.drives or {d.name: d.initial for d in c.drives}
@@ -347,12 +369,12 @@ class Dms:
     # --- skills ---------------------------------------------------------------------
 
     def state(self, p: Perception, motivation: str) -> dict[str, int]:
-        """Per target: the dominant motivation and (``state_in_view``) whether the target is
-        in view, as ``2 * motivation + in_view``; without the view the odd states go unused,
-        so that tables and their store keep one layout."""
+        """Per Q table: the dominant motivation and (``state_in_view``, a target's table)
+        whether the target is in view, as ``2 * motivation + in_view``; without the view the
+        odd states go unused, so that tables and their store keep one layout."""
         m = self.config.motivations.index(motivation)
         seen = self.config.state_in_view
-        return {t: 2 * m + (1 if seen and p.visible.get(t, False) else 0) for t in self.targets}
+        return {t: 2 * m + (1 if seen and p.visible.get(t, False) else 0) for t in self.actions}
 
     def _blocked(self, p: Perception) -> set[str]:
         return {name for name, limits in self._blocks.items()
@@ -402,8 +424,8 @@ class Dms:
             tally[1] += reward
             tally[2] += self.iteration - self.active.iteration
             if self.config.policy == "q":
-                target = self.active.skill.target
-                self.q.update(target, self.actions[target].index(self.active.skill.name), self.active.state, state,
+                table = self._table(self.active.skill)
+                self.q.update(table, self.actions[table].index(self.active.skill.name), self.active.state, state,
                               reward, self.active.allowed, allowed, discount)
         skill = self._choose(state, motivation, blocked, allowed)
         previous = self.active.skill if self.active else None
@@ -462,15 +484,19 @@ class Dms:
             names = sorted({s.name for s in self.skills if s.name not in blocked})
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
-        by_skill = {name: [(t, a) for t in self.targets for a in allowed[t] if self.actions[t][a] == name]
+        by_skill = {name: [(t, a) for t in self.actions for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
-        target, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))
-        name = self.actions[target][action]
-        return next(s for s in self.skills if s.name == name and s.target == target)
+        table, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))
+        name = self.actions[table][action]
+        return next(s for s in self.skills if s.name == name and self._table(s) == table)
+
+    def _table(self, skill: Skill) -> str:
+        """The Q table that holds ``skill``: its target's, or the one table."""
+        return ONE_TABLE if self.config.q_tables == "one" else skill.target
 
     def _allowed(self, blocked: set[str]) -> dict[str, list[int]]:
-        """Per target, the indices of its actions that are not blocked."""
-        return {t: [i for i, name in enumerate(self.actions[t]) if name not in blocked] for t in self.targets}
+        """Per Q table, the indices of its actions that are not blocked."""
+        return {t: [i for i, name in enumerate(names) if name not in blocked] for t, names in self.actions.items()}
 
     def greedy(self, state: dict[str, int], blocked: set[str] = frozenset()) -> str:
         """The skill the Q tables value most in ``state`` (no exploration)."""
@@ -478,12 +504,12 @@ class Dms:
         return self.actions[target][action]
 
     def updates(self, state: dict[str, int], skill: str) -> int:
-        """The Q updates ``skill`` has had in ``state``, over every target's table that holds it:
+        """The Q updates ``skill`` has had in ``state``, over every Q table that holds it:
         0 means its value there is still the initial one, never learned."""
-        return int(sum(self.q.visits[t][state[t], a] for t in self.targets
+        return int(sum(self.q.visits[t][state[t], a] for t in self.actions
                        for a, name in enumerate(self.actions[t]) if name == skill))
 
     def q_values(self, p: Perception) -> dict[str, dict[str, float]]:
         state = self.state(p, self.dominant(p.seq))
         return {t: {self.actions[t][a]: float(self.q.q[t][state[t], a]) for a in range(len(self.actions[t]))}
-                for t in self.targets}
+                for t in self.actions}
