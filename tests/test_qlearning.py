@@ -322,6 +322,41 @@ def test_the_exploitation_phase_draws_with_its_own_count_bonus():
     assert draws_of_the_one_tried_least(0.1) > 0.99           # 0.1 / sqrt(2) - 0.1 / sqrt(21) > 0.02
 
 
+@pytest.mark.parametrize("min_tries", [0, 2])
+def test_a_state_whose_skills_were_tried_too_seldom_explores_on_while_the_others_exploit(min_tries):
+    """Alpha is at its minimum. In state 0 both skills were tried often; in state 1 (energy,
+    seldom visited) skill 1 (recharge) once, unluckily, 0.2 below skill 0. The near-greedy
+    draw never tries it again; with exploitation_min_tries = 2 state 1 is drawn from as
+    while exploring (about exp(-1) as often at temperature 0.2) until it has had its second
+    update, and state 0 exploits all along."""
+    ql = ObjectQLearning(QConfig(alpha_start=0.05, alpha_min=0.05, alpha_hold_updates=0, initial_q=0.0,
+                                 exploitation_temperature=0.02, exploitation_learns=True,
+                                 exploitation_min_tries=min_tries), {"dock": 2}, {"dock": 2})
+    ql.update("dock", 0, {"dock": 0}, {"dock": 0}, 0.0)
+    assert ql.exploiting
+    ql.visits["dock"][:] = [[20, 20], [5, 1]]
+    ql.q["dock"][:] = [[0.0, -0.2], [0.0, -0.2]]
+    rng = np.random.default_rng(0)
+
+    def share_of_skill_1(state: int) -> float:
+        return sum(ql.choose({"dock": state}, rng)[1] == 1 for _ in range(2000)) / 2000
+
+    assert share_of_skill_1(0) < 0.01
+    if min_tries:
+        assert share_of_skill_1(1) == pytest.approx(np.exp(-1) / (1 + np.exp(-1)), abs=0.04)
+        ql.visits["dock"][1, 1] = 2          # its second run: the state exploits from now on
+    assert share_of_skill_1(1) < 0.01
+
+
+@pytest.mark.parametrize("settings, match", [
+    ({"exploitation_min_tries": -1}, "exploitation_min_tries"),
+    ({"exploitation_min_tries": 2}, "exploitation_learns"),   # final values: exploring teaches nothing
+])
+def test_bad_exploitation_min_tries_are_refused(settings, match):
+    with pytest.raises(ValueError, match=match):
+        QConfig(**settings)
+
+
 @pytest.mark.parametrize("value, match", [
     (-0.1, "exploitation_count_bonus"),
     (0.1, "exploitation_learns"),   # final values: nothing to explore for

@@ -62,6 +62,15 @@ class QConfig(Config):
     # exploration's is ``count_bonus``), so that near-greedy choice is optimistic about the
     # skills tried least (UCB-like) and tries each again while the values still learn.
     exploitation_count_bonus: float = 0.0
+    # ``exploitation_learns`` only: the exploitation phase's draw begins in a state once every
+    # skill available there has had this many updates in it; until then the state is drawn
+    # from as while exploring (temperature, count bonus). Alpha's schedule is the robot's,
+    # counted over every state, so a state it seldom visits (energy: about 10 of some 55
+    # choices in 1,000 iterations) reached it with a skill tried once or never, and the
+    # near-greedy draw never tried it again: held-out seeds 205 (recharging never tried under
+    # energy) and 208 (one dock search that never found the dock, -0.18) chased under energy
+    # for 200 iterations, seed 208 to a flat battery. 0: every state exploits with alpha.
+    exploitation_min_tries: int = 0
     # Until the exploitation phase, each skill is drawn at its value plus this bonus over
     # the square root of 1 + the updates its (target, state, action) has had (count-based
     # exploration, as in MBIE-EB, Strehl and Littman 2008), so that a skill judged on one
@@ -125,6 +134,10 @@ class QConfig(Config):
         if self.exploitation_count_bonus and not self.exploitation_learns:
             raise ValueError("exploitation_count_bonus: explores for nothing while the exploitation phase's "
                              "values are final; set exploitation_learns = true")
+        check_range("exploitation_min_tries", self.exploitation_min_tries, 0)
+        if self.exploitation_min_tries and not self.exploitation_learns:
+            raise ValueError("exploitation_min_tries: a state that explores on must learn from it, while the "
+                             "exploitation phase's values are final; set exploitation_learns = true")
         check_range("replay_sweeps", self.replay_sweeps, 0)
         check_range("replay_capacity", self.replay_capacity, 1)
         check_choice("boltzmann_over", self.boltzmann_over, list(BOLTZMANN_OVER))
@@ -274,21 +287,28 @@ class ObjectQLearning:
                       for a in (range(table.shape[1]) if allowed is None else allowed.get(target, []))]
         if not groups:
             raise ValueError("choose: no action is allowed")
+        exploiting = self.exploiting and self._tried_enough(state, groups)
         # Exploring, untried actions keep their initial value (drawn first); exploiting, they
         # are read as everywhere else.
-        rows = {t: (self.row(t, state) if self.exploiting else self.q[t][state[t]]) for t in self.q}
+        rows = {t: (self.row(t, state) if exploiting else self.q[t][state[t]]) for t in self.q}
         best = [max(g, key=lambda ta: rows[ta[0]][ta[1]]) for g in groups]
         v = np.array([rows[t][a] for t, a in best])
-        bonus = self.config.exploitation_count_bonus if self.exploiting else self.config.count_bonus
+        bonus = self.config.exploitation_count_bonus if exploiting else self.config.count_bonus
         if bonus:
             v = v + bonus / np.sqrt(1.0 + np.array([self.visits[t][state[t], a] for t, a in best]))
-        if self.exploiting and self.config.exploitation_temperature > 0:
+        if exploiting and self.config.exploitation_temperature > 0:
             temperature, scale = self.config.exploitation_temperature, self._spread(v)
         else:
             temperature, scale = self.temperature, self._scale(v)
         p = np.exp((v - v.max()) / (temperature * scale))
         p /= p.sum()
         return best[int(rng.choice(len(best), p=p))]
+
+    def _tried_enough(self, state: dict[str, int], groups: list[list[tuple[str, int]]]) -> bool:
+        """Every skill (its pairs' updates summed) has had ``exploitation_min_tries`` updates
+        in ``state``."""
+        need = self.config.exploitation_min_tries
+        return not need or all(sum(int(self.visits[t][state[t], a]) for t, a in g) >= need for g in groups)
 
     def _scale(self, values: np.ndarray) -> float:
         """What the temperature is a fraction of: 1, or the values' spread (relative)."""
