@@ -324,28 +324,30 @@ def test_the_exploitation_phase_draws_with_its_own_count_bonus():
 
 @pytest.mark.parametrize("min_tries", [0, 2])
 def test_a_state_whose_skills_were_tried_too_seldom_explores_on_while_the_others_exploit(min_tries):
-    """Alpha is at its minimum. In state 0 both skills were tried often; in state 1 (energy,
-    seldom visited) skill 1 (recharge) once, unluckily, 0.2 below skill 0. The near-greedy
-    draw never tries it again; with exploitation_min_tries = 2 state 1 is drawn from as
-    while exploring (about exp(-1) as often at temperature 0.2) until it has had its second
-    update, and state 0 exploits all along."""
+    """Alpha is at its minimum. In state 0 every skill was tried often; in state 1 (energy,
+    seldom visited) skill 1 (recharge) once, unluckily, 0.4 below skill 0 and 0.35 below
+    skill 2. The near-greedy draw never tries it again; with exploitation_min_tries = 2 the
+    draw in state 1 is among the skills tried fewer times, so skill 1 gets its second run
+    (not skill 2, merely less bad), after which state 1 exploits too. State 0 exploits all
+    along."""
     ql = ObjectQLearning(QConfig(alpha_start=0.05, alpha_min=0.05, alpha_hold_updates=0, initial_q=0.0,
                                  exploitation_temperature=0.02, exploitation_learns=True,
-                                 exploitation_min_tries=min_tries), {"dock": 2}, {"dock": 2})
+                                 exploitation_min_tries=min_tries), {"dock": 2}, {"dock": 3})
     ql.update("dock", 0, {"dock": 0}, {"dock": 0}, 0.0)
     assert ql.exploiting
-    ql.visits["dock"][:] = [[20, 20], [5, 1]]
-    ql.q["dock"][:] = [[0.0, -0.2], [0.0, -0.2]]
+    ql.visits["dock"][:] = [[20, 20, 20], [5, 1, 5]]
+    ql.q["dock"][:] = [[0.0, -0.4, -0.05], [0.0, -0.4, -0.05]]
     rng = np.random.default_rng(0)
 
-    def share_of_skill_1(state: int) -> float:
-        return sum(ql.choose({"dock": state}, rng)[1] == 1 for _ in range(2000)) / 2000
+    def shares(state: int) -> list[float]:
+        drawn = [ql.choose({"dock": state}, rng)[1] for _ in range(1000)]
+        return [drawn.count(a) / 1000 for a in range(3)]
 
-    assert share_of_skill_1(0) < 0.01
+    assert shares(0)[0] > 0.99
     if min_tries:
-        assert share_of_skill_1(1) == pytest.approx(np.exp(-1) / (1 + np.exp(-1)), abs=0.04)
+        assert shares(1)[1] == 1.0
         ql.visits["dock"][1, 1] = 2          # its second run: the state exploits from now on
-    assert share_of_skill_1(1) < 0.01
+    assert shares(1)[0] > 0.99
 
 
 @pytest.mark.parametrize("settings, match", [

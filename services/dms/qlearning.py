@@ -63,8 +63,11 @@ class QConfig(Config):
     # skills tried least (UCB-like) and tries each again while the values still learn.
     exploitation_count_bonus: float = 0.0
     # ``exploitation_learns`` only: the exploitation phase's draw begins in a state once every
-    # skill available there has had this many updates in it; until then the state is drawn
-    # from as while exploring (temperature, count bonus). Alpha's schedule is the robot's,
+    # skill available there has had this many updates in it; until then the draw there is
+    # the exploration's (temperature, count bonus) over the skills tried fewer times, so that
+    # the one judged on a single unlucky run is tried again rather than a third skill whose
+    # value is merely less bad (seed 108, drawing from every skill: a rest under energy, 12
+    # times, where the recharge tried once waited). Alpha's schedule is the robot's,
     # counted over every state, so a state it seldom visits (energy: about 10 of some 55
     # choices in 1,000 iterations) reached it with a skill tried once or never, and the
     # near-greedy draw never tried it again: held-out seeds 205 (recharging never tried under
@@ -287,7 +290,11 @@ class ObjectQLearning:
                       for a in (range(table.shape[1]) if allowed is None else allowed.get(target, []))]
         if not groups:
             raise ValueError("choose: no action is allowed")
-        exploiting = self.exploiting and self._tried_enough(state, groups)
+        exploiting = self.exploiting
+        if exploiting and self.config.exploitation_min_tries:
+            short = [g for g in groups if self._tries(state, g) < self.config.exploitation_min_tries]
+            if short:
+                exploiting, groups = False, short
         # Exploring, untried actions keep their initial value (drawn first); exploiting, they
         # are read as everywhere else.
         rows = {t: (self.row(t, state) if exploiting else self.q[t][state[t]]) for t in self.q}
@@ -304,11 +311,9 @@ class ObjectQLearning:
         p /= p.sum()
         return best[int(rng.choice(len(best), p=p))]
 
-    def _tried_enough(self, state: dict[str, int], groups: list[list[tuple[str, int]]]) -> bool:
-        """Every skill (its pairs' updates summed) has had ``exploitation_min_tries`` updates
-        in ``state``."""
-        need = self.config.exploitation_min_tries
-        return not need or all(sum(int(self.visits[t][state[t], a]) for t, a in g) >= need for g in groups)
+    def _tries(self, state: dict[str, int], group: list[tuple[str, int]]) -> int:
+        """The updates a skill (its pairs' summed) has had in ``state``."""
+        return sum(int(self.visits[t][state[t], a]) for t, a in group)
 
     def _scale(self, values: np.ndarray) -> float:
         """What the temperature is a fraction of: 1, or the values' spread (relative)."""
