@@ -98,6 +98,17 @@ def test_q_tables_survive_a_restart(tmp_path, tables):
     assert sum(int(n.sum()) for n in again.q.visits.values()) == dms.q.updates
 
 
+def test_a_q_store_of_other_tables_is_a_clear_error_not_a_silent_fresh_start(tmp_path):
+    per_target = Dms(DmsConfig(decision_every=1, state_in_view=False))
+    for seq in range(5):
+        per_target.step(perception(seq))
+    QStore(tmp_path / "q.sqlite").save(per_target.q)
+    one = Dms(DmsConfig(q_tables="one", state_in_view=False))
+    with pytest.raises(ValueError, match=r"q.sqlite: holds the Q tables \['ball', 'dock'\].*\['skills'\]"):
+        QStore(tmp_path / "q.sqlite").load(one.q)
+    assert one.q.updates == 0 and not one.q.visits["skills"].any()
+
+
 def test_a_q_store_written_before_visits_were_kept_loads_with_counts_of_zero(tmp_path):
     import sqlite3
 

@@ -18,7 +18,8 @@ CREATE TABLE IF NOT EXISTS visits (target TEXT, state INTEGER, action INTEGER, n
 
 class QStore:
     def __init__(self, path: str | Path) -> None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.db = sqlite3.connect(str(path), isolation_level=None)
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.executescript(SCHEMA)
@@ -41,6 +42,13 @@ class QStore:
         rows = self.db.execute("SELECT target, state, action, value FROM q").fetchall()
         if not rows:
             return False
+        stored = sorted({t for t, *_ in rows})
+        if not set(stored) & set(ql.q):
+            # Tables of another layout (per target against the one table over the skills,
+            # [dms] q_tables) would be dropped in silence and the schedule restored beside
+            # empty tables.
+            raise ValueError(f"{self.path}: holds the Q tables {stored}, this configuration learns "
+                             f"{sorted(ql.q)} ([dms] q_tables); move the file away or set q_tables back")
         for t, s, a, v in rows:
             table = ql.q.get(t)
             if table is not None and s < table.shape[0] and a < table.shape[1]:
