@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mdb.messages import Perception
-from services.dms.core import DriveConfig, Dms, DmsConfig, SkillConfig, satisfaction
+from services.dms.core import DriveConfig, Dms, DmsConfig, SkillConfig, drive_cost, satisfaction
 from services.dms.qlearning import QConfig
 from services.dms.store import QStore
 
@@ -267,6 +267,46 @@ def test_the_reward_is_the_fall_of_the_drives_raised_to_the_reward_exponent(expo
     else:
         # 1 - battery from 0.1 to 0.2 and from 0.8 to 0.9, squared, over two drives.
         assert shallow == pytest.approx(-(0.2**2 - 0.1**2) / 2) and deep == pytest.approx(-(0.9**2 - 0.8**2) / 2)
+
+
+def test_a_drive_costs_linearly_below_the_reward_knee_and_as_the_power_above():
+    """Continuous with its slope at the knee, convex, 0 at 0; knee 0 is the power alone."""
+    d = np.linspace(0.0, 1.0, 1001)
+    cost = np.array([drive_cost(x, 2.0, 0.2) for x in d])
+    below = d < 0.2
+    assert cost[0] == 0.0
+    np.testing.assert_allclose(cost[below], 0.4 * d[below])                 # the tangent of d**2 at 0.2
+    np.testing.assert_allclose(cost[~below], d[~below] ** 2 + 0.04)
+    assert np.all(np.diff(cost, 2) >= -1e-12)                              # convex: the slope never falls
+    assert drive_cost(0.2 - 1e-9, 2.0, 0.2) == pytest.approx(drive_cost(0.2, 2.0, 0.2))
+    assert [drive_cost(x, 2.0) for x in (0.1, 0.5)] == pytest.approx([0.01, 0.25])
+
+
+def test_below_the_reward_knee_a_relieved_drive_and_a_spent_battery_rank_as_wellbeing_ranks_them():
+    """A rested robot catches the ball (play 0.2 -> 0) while chasing drains a tenth of the
+    battery (energy 0.05 -> 0.15). Wellbeing rises by 0.05; squared drives shrink the gain
+    to 0.01 (0.04 relieved against 0.02 spent, over two drives), a fifth of it; with the knee
+    at 0.2 the reward is wellbeing's change scaled by the tangent's slope, 0.4."""
+    def reward(knee: float) -> float:
+        dms = Dms(DmsConfig(policy="oracle", decision_every=1, reward_exponent=2.0, reward_knee=knee,
+                            drives=[DriveConfig(name="play", target="ball", initial=0.2, growth_per_s=0.0),
+                                    DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")]))
+        dms.step(perception(1, battery=0.95, ball=(2.0, 0.0)))
+        dms.step(perception(2, battery=0.85, ball=(0.1, 0.0)))     # caught
+        assert dms.catches == 1 and dms.drives["play"] == 0.0
+        (_, total, _), = dms.outcomes.values()
+        return total
+
+    assert reward(0.0) == pytest.approx((0.2**2 - (0.15**2 - 0.05**2)) / 2)
+    assert reward(0.2) == pytest.approx(0.4 * (0.2 - 0.1) / 2)
+    assert reward(0.0) < reward(0.2)
+
+
+def test_a_reward_knee_without_a_convex_power_is_a_clear_config_error():
+    with pytest.raises(ValueError, match="reward_knee: .*reward_exponent = 1"):
+        DmsConfig(reward_knee=0.2)
+    with pytest.raises(ValueError, match="reward_knee"):
+        DmsConfig(reward_exponent=2.0, reward_knee=1.5)
 
 
 def test_a_cost_reward_is_minus_the_discounted_deficits_of_the_run():

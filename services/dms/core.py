@@ -160,6 +160,15 @@ class DmsConfig(Config):
     # (seed 001). Wellbeing itself, what the DMS publishes and the benchmark scores, stays the
     # linear 1 - mean drive whatever this is.
     reward_exponent: float = 1.0
+    # Drives below this deficit count along the tangent of d ** reward_exponent at the knee
+    # (linear), above it as the power, shifted so that a drive at 0 costs 0: a convex cost of
+    # deep deficits that ranks small ones as the linear wellbeing does. With the power alone a
+    # rested robot (every drive below rest_below) values relieving its play drive of 0.2 at
+    # 0.04 against 0.02 for the tenth of the battery a chase spends (linear: 0.2 against 0.1),
+    # a fifth of what wellbeing gains, within the noise of a few runs; the benchmark's
+    # wellbeing ranks chasing first there, the squared drives' greedy policy on 14 of 36 seeds
+    # rest or recharge. 0: the power everywhere.
+    reward_knee: float = 0.0
     # "change": the reward above, over the skill's run, and the next state's value discounted
     # by gamma per choice (seed 001). "cost": a semi-Markov reward (Bradtke and Duff 1995),
     # minus the deficit (1 - comfort: the weighted mean of the drives raised to
@@ -198,6 +207,10 @@ class DmsConfig(Config):
         check_range("decision_every", self.decision_every, 1)
         check_range("rest_below", self.rest_below, 0.0, 1.0)
         check_range("reward_exponent", self.reward_exponent, 1.0)
+        check_range("reward_knee", self.reward_knee, 0.0, 1.0)
+        if self.reward_knee and self.reward_exponent == 1.0:
+            raise ValueError("reward_knee: makes the drives below it linear in the reward; with "
+                             "reward_exponent = 1 the reward is linear already")
         check_range("deficit_cost", self.deficit_cost, 0.0)
         if self.deficit_cost and self.reward != "change":
             raise ValueError(f"deficit_cost: adds the deficits to the change reward only; reward = "
@@ -245,6 +258,18 @@ class DmsConfig(Config):
             if seq >= e.at:
                 current = e.motivation
         return current
+
+
+def drive_cost(d: float, power: float, knee: float = 0.0) -> float:
+    """A drive's cost in the Q reward: ``d ** power`` above ``knee``, its tangent there below
+    (slope ``power * knee ** (power - 1)``), less the tangent's value at 0 so that 0 costs 0.
+    Convex and continuous with its slope; ``knee = 0`` is the power alone."""
+    if not knee:
+        return d ** power
+    offset = (power - 1.0) * knee ** power   # the power at the knee less the tangent's value at 0
+    if d >= knee:
+        return d ** power + offset
+    return power * knee ** (power - 1.0) * d
 
 
 def satisfaction(motivation: str, p: Perception, c: DmsConfig) -> float:
@@ -324,21 +349,22 @@ class Dms:
 
     # --- drives ---------------------------------------------------------------------
 
-    def _drives_met(self, power: float) -> float:
-        """1 - the weighted mean of the drives raised to ``power``."""
+    def _drives_met(self, cost) -> float:
+        """1 - the weighted mean of ``cost`` of each drive."""
         weights = {d.name: d.weight for d in self.config.drives}
         total = sum(weights.values())
         if total <= 0:
             return 1.0
-        return float(1.0 - sum(weights[k] * v ** power for k, v in self.drives.items()) / total)
+        return float(1.0 - sum(weights[k] * cost(v) for k, v in self.drives.items()) / total)
 
     def wellbeing(self) -> float:
-        return self._drives_met(1.0)
+        return self._drives_met(lambda d: d)
 
     def comfort(self) -> float:
         """What the Q update's reward is the change of: the drives raised to
-        ``reward_exponent`` (the wellbeing itself at 1)."""
-        return self._drives_met(self.config.reward_exponent)
+        ``reward_exponent`` (the wellbeing itself at 1), linear below ``reward_knee``."""
+        c = self.config
+        return self._drives_met(lambda d: drive_cost(d, c.reward_exponent, c.reward_knee))
 
     def dominant(self, seq: int | None = None) -> str:
         scripted = self.config.scripted(self.iteration if seq is None else seq)
