@@ -109,6 +109,16 @@ def test_a_q_store_of_other_tables_is_a_clear_error_not_a_silent_fresh_start(tmp
     assert one.q.updates == 0 and not one.q.visits["skills"].any()
 
 
+def test_a_q_store_of_more_drive_levels_is_a_clear_error_not_a_silent_drop(tmp_path):
+    levelled = Dms(DmsConfig(state_in_view=False, q_tables="one", state_levels=[0.4]))
+    levelled.q.q["skills"][8, 1] = 0.3
+    QStore(tmp_path / "q.sqlite").save(levelled.q)
+    plain = Dms(DmsConfig(state_in_view=False, q_tables="one"))
+    with pytest.raises(ValueError, match=r"q.sqlite: holds Q table 'skills' state 6 .* 6 states x 3 actions"):
+        QStore(tmp_path / "q.sqlite").load(plain.q)
+    assert plain.q.updates == 0 and (plain.q.q["skills"] == plain.config.q.initial_q).all()   # nothing half-loaded
+
+
 def test_a_q_store_written_before_visits_were_kept_loads_with_counts_of_zero(tmp_path):
     import sqlite3
 
@@ -185,6 +195,55 @@ def test_the_q_state_holds_the_targets_view_only_when_configured(in_view, expect
     assert dms.state(seen_ball, "play") == expected
     # The motivation is always part of it: energy is motivation 1, states 2 and 3.
     assert dms.state(seen_ball, "energy") == {t: v + 2 for t, v in expected.items()}
+
+
+def test_with_state_levels_the_dominant_drive_s_level_is_part_of_the_q_state():
+    """state_levels = [0.4]: energy at 0.3 and at 0.5 are two states (levels 0 and 1, state
+    2 * (1 + 3 * level)); rest has no drive of its own and keeps level 0."""
+    dms = Dms(DmsConfig(state_in_view=False, q_tables="one", state_levels=[0.4]))
+    assert dms.q.q["skills"].shape == (12, 3)   # 3 motivations x 2 levels x (in view or not)
+    p = perception(1)
+    dms.drives = {"play": 0.1, "energy": 0.3}
+    assert dms.state(p, "energy") == {"skills": 2} and dms.state_level({"skills": 2}) == 0
+    dms.drives = {"play": 0.1, "energy": 0.4}                   # a threshold reached is a level
+    assert dms.state(p, "energy") == {"skills": 8} and dms.state_level({"skills": 8}) == 1
+    dms.drives = {"play": 0.45, "energy": 0.1}
+    assert dms.state(p, "play") == {"skills": 6}
+    dms.drives = {"play": 0.1, "energy": 0.1}
+    assert dms.state(p, "rest") == {"skills": 4}
+    plain = Dms(DmsConfig(state_in_view=False, q_tables="one"))
+    plain.drives = {"play": 0.1, "energy": 0.9}
+    assert plain.state(p, "energy") == {"skills": 2}            # no levels: the layout of before
+
+
+def test_a_run_that_deepens_its_drive_is_learned_towards_the_deeper_state_and_runs_on():
+    """A skill chosen under energy at 0.3 runs on when the battery falls to the next level
+    (only a change of motivation interrupts), and its update leads to the deeper state, whose
+    greedy skill the record reports with its level."""
+    from services.dms.record import DmsRecord, report
+
+    dms = Dms(DmsConfig(decision_every=3, state_in_view=False, q_tables="one", state_levels=[0.4],
+                        q=QConfig(initial_q=0.0, replay_sweeps=1)), seed=0)
+    dms.drives["play"] = 0.0
+    record = DmsRecord()
+    for seq, battery in enumerate((0.7, 0.6, 0.5, 0.45), start=1):
+        skill, _ = dms.step(perception(seq, battery=battery))
+        record.add(dms, dms.dominant(), skill.name, dms.state(perception(seq, battery=battery), dms.dominant()),
+                   battery)
+        assert dms.q.updates == (1 if seq == 4 else 0)          # the level changed at seq 3: no interruption
+    (_, _, state, next_state, *_), = dms.q.transitions
+    assert (state, next_state) == ({"skills": 2}, {"skills": 8})
+    summary = {"policy": "q", **record.summary(dms)}
+    assert sorted(r["level"] for r in summary["greedy_policy"]) == [0, 1]
+    assert any("energy@1 ->" in line for line in report(summary))
+
+
+@pytest.mark.parametrize("levels, what", [([0.0], r"state_levels\[0\]: .*\(0, 1\)"),
+                                          ([0.3, float("nan")], r"state_levels\[1\]"),
+                                          ([0.5, 0.3], "state_levels: thresholds must increase")])
+def test_bad_state_levels_are_a_clear_config_error(levels, what):
+    with pytest.raises(ValueError, match=what):
+        DmsConfig(state_levels=levels)
 
 
 def test_every_ended_skill_run_is_tallied_with_its_reward_under_any_policy():

@@ -28,6 +28,7 @@ form, the paper-faithful mode.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -141,6 +142,13 @@ class DmsConfig(Config):
     # (True), or the dominant motivation alone (False: half the states, each learned from
     # twice the choices; seed 001's "state reduction").
     state_in_view: bool = True
+    # Levels of the dominant motivation's drive in the Q state: these thresholds split each
+    # drive's range, so that the state is (motivation, level). [] : the motivation alone
+    # (seed 001). Without them a chase under energy leads back to the same state, and its
+    # value is "chase once, then recharge", which differs from recharging now by the
+    # discount of one run (about 0.045 of the recharge's value, some 0.004) whatever the
+    # battery; with a level the chase leads to a deeper state, valued as such.
+    state_levels: list[float] = msgspec.field(default_factory=list)
     # "per_target": seed 001's object Q-learning, a table per target over the skills acting
     # on it, each update adding the collateral change of the other tables' values. "one": a
     # single table over the skills (Q-learning over options), the state the dominant
@@ -205,6 +213,11 @@ class DmsConfig(Config):
             raise ValueError("q_tables: \"one\" holds the dominant motivation alone as its state; set "
                              "state_in_view = false (each target's view is a per-target table's state)")
         check_range("decision_every", self.decision_every, 1)
+        for i, level in enumerate(self.state_levels):
+            if not (math.isfinite(level) and 0.0 < level < 1.0):
+                raise ValueError(f"state_levels[{i}]: a drive's threshold must be in (0, 1), got {level}")
+        if any(b <= a for a, b in zip(self.state_levels, self.state_levels[1:])):
+            raise ValueError(f"state_levels: thresholds must increase, got {self.state_levels}")
         check_range("rest_below", self.rest_below, 0.0, 1.0)
         check_range("reward_exponent", self.reward_exponent, 1.0)
         check_range("reward_knee", self.reward_knee, 0.0, 1.0)
@@ -340,7 +353,8 @@ class Dms:
         else:
             self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
         if self.q is None:
-            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * 2 for t in self.actions},
+            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * (len(c.state_levels) + 1) * 2
+                                           for t in self.actions},
                                      {t: len(a) for t, a in self.actions.items()})
         self.rng = np.random.default_rng(self.seed)
         self.drives = self.drives or {d.name: d.initial for d in c.drives}
@@ -395,12 +409,23 @@ class Dms:
     # --- skills ---------------------------------------------------------------------
 
     def state(self, p: Perception, motivation: str) -> dict[str, int]:
-        """Per Q table: the dominant motivation and (``state_in_view``, a target's table)
-        whether the target is in view, as ``2 * motivation + in_view``; without the view the
-        odd states go unused, so that tables and their store keep one layout."""
-        m = self.config.motivations.index(motivation)
-        seen = self.config.state_in_view
-        return {t: 2 * m + (1 if seen and p.visible.get(t, False) else 0) for t in self.actions}
+        """Per Q table: the dominant motivation, its drive's level (``state_levels``) and
+        (``state_in_view``, a target's table) whether the target is in view, as ``2 *
+        (motivation + level * motivations) + in_view``; without the view the odd states go
+        unused, and without levels the level is 0, so that tables and their store keep one
+        layout."""
+        c = self.config
+        m = c.motivations.index(motivation) + len(c.motivations) * self.level(motivation)
+        return {t: 2 * m + (1 if c.state_in_view and p.visible.get(t, False) else 0) for t in self.actions}
+
+    def level(self, motivation: str) -> int:
+        """How many of ``state_levels`` the drive of ``motivation`` has reached (0 at rest)."""
+        drive = self.drives.get(motivation)
+        return 0 if drive is None else bisect.bisect_right(self.config.state_levels, drive)
+
+    def state_level(self, state: dict[str, int]) -> int:
+        """The drive's level a Q state holds (see :meth:`state`)."""
+        return next(iter(state.values())) // 2 // len(self.config.motivations)
 
     def _blocked(self, p: Perception) -> set[str]:
         return {name for name, limits in self._blocks.items()

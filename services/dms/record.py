@@ -56,7 +56,7 @@ class DmsRecord:
             s = dict(state)
             in_view = {t: bool(v % 2) for t, v in s.items()} if dms.config.state_in_view else {}
             greedy = dms.greedy(s)
-            rows.append({"motivation": motivation, "in_view": in_view, "greedy": greedy,
+            rows.append({"motivation": motivation, "in_view": in_view, "level": dms.state_level(s), "greedy": greedy,
                          "oracle": dms.oracle(motivation), "greedy_updates": dms.updates(s, greedy)})
         return rows
 
@@ -96,6 +96,7 @@ def report(summary: dict) -> list[str]:
         lines.append(f"wellbeing: first third {w['first_third']:.2f}, last third {w['last_third']:.2f}")
     if summary.get("policy") == "q" and summary.get("greedy_policy"):
         lines.append("greedy Q policy (state -> skill; oracle): " + "; ".join(
-            f"{r['motivation']}" + "".join(f"+{t}" for t, v in r["in_view"].items() if v)
+            f"{r['motivation']}" + (f"@{r['level']}" if r.get("level") else "")
+            + "".join(f"+{t}" for t, v in r["in_view"].items() if v)
             + f" -> {r['greedy']} ({r['oracle']})" for r in summary["greedy_policy"]))
     return lines

@@ -20,7 +20,7 @@ class QStore:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.db = sqlite3.connect(str(path), isolation_level=None)
+        self.db = sqlite3.connect(str(self.path), isolation_level=None)
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.executescript(SCHEMA)
 
@@ -49,6 +49,14 @@ class QStore:
             # empty tables.
             raise ValueError(f"{self.path}: holds the Q tables {stored}, this configuration learns "
                              f"{sorted(ql.q)} ([dms] q_tables); move the file away or set q_tables back")
+        for t, s, a, *_ in rows:
+            table = ql.q.get(t)
+            if table is not None and (s >= table.shape[0] or a >= table.shape[1]):
+                # States of more drive levels ([dms] state_levels) or skills that are gone
+                # would be dropped in silence.
+                raise ValueError(f"{self.path}: holds Q table {t!r} state {s} action {a}, beyond this "
+                                 f"configuration's {table.shape[0]} states x {table.shape[1]} actions "
+                                 f"([dms] state_levels, skills); move the file away or set them back")
         for t, s, a, v in rows:
             table = ql.q.get(t)
             if table is not None and s < table.shape[0] and a < table.shape[1]:
