@@ -39,6 +39,37 @@ def test_low_battery_makes_energy_dominant_and_interrupts_the_active_skill():
     assert dms.wellbeing() < 0.6
 
 
+@pytest.mark.parametrize("relief_interrupts", [True, False])
+def test_a_recharge_runs_past_relief_to_a_full_battery_unless_relief_interrupts(relief_interrupts):
+    """The oracle recharges under energy (battery 0.75). At 0.85 energy gives way to rest:
+    seed 001 interrupts the recharge there; with relief_interrupts = false it runs on until
+    the battery is full (recharge blocked) and is judged on the whole charge."""
+    dms = Dms(DmsConfig(policy="oracle", decision_every=1000, relief_interrupts=relief_interrupts))
+    dms.drives["play"] = 0.0
+    assert dms.step(perception(1, battery=0.75))[0].name == "recharge"
+    skill, _ = dms.step(perception(2, battery=0.85))
+    assert dms.dominant() == "rest"
+    if relief_interrupts:
+        assert dms.outcomes[("energy", "recharge")][0] == 1 and skill.name != "recharge"
+        return
+    assert skill.name == "recharge" and not dms.outcomes
+    dms.step(perception(3, battery=0.995))                      # full: blocked, so it ends
+    (runs, reward, ran), = dms.outcomes.values()
+    # energy 0.25 -> 0.005, play grown by two iterations of 0.8 s at 0.004 per s
+    assert (runs, ran) == (1, 2) and reward == pytest.approx((0.25 - 0.005 - 2 * 0.8 * 0.004) / 2)
+
+
+def test_past_relief_a_recharge_is_still_interrupted_by_another_drive():
+    dms = Dms(DmsConfig(policy="oracle", decision_every=1000, relief_interrupts=False))
+    dms.drives["play"] = 0.0
+    dms.step(perception(1, battery=0.75))
+    dms.step(perception(2, battery=0.85))                       # rest: runs on
+    dms.drives["play"] = 0.5                                     # play dominant
+    skill, changed = dms.step(perception(3, battery=0.9))
+    assert dms.dominant() == "play" and skill.name == "chase_ball" and changed
+    assert dms.outcomes[("energy", "recharge")][0] == 1
+
+
 def test_recharge_is_blocked_with_a_full_battery():
     dms = Dms(DmsConfig(decision_every=1))
     for seq in range(50):

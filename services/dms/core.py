@@ -138,6 +138,14 @@ class DmsConfig(Config):
     catch_angle: float = 0.5          # rad
     rest_below: float = 0.2
     decision_every: int = 10          # iterations a chosen skill runs before the next choice
+    # True: every change of the dominant motivation interrupts the active skill (seed 001),
+    # the one to rest too. False: a skill chosen for the motivation it serves runs on when
+    # that motivation gives way to rest (its drive relieved below rest_below) until its
+    # working mode ends it; another drive's becoming dominant still interrupts it. With
+    # interruptions at relief a recharge chosen under energy stopped once the battery was
+    # back at 1 - rest_below (0.8), so every recharge paid a search for the dock to charge a
+    # few hundredths, and the next chase brought energy back.
+    relief_interrupts: bool = True
     # The Q state of each target: the dominant motivation and whether the target is in view
     # (True), or the dominant motivation alone (False: half the states, each learned from
     # twice the choices; seed 001's "state reduction").
@@ -462,7 +470,8 @@ class Dms:
             self.states = {s.name: ("activated" if s.name == skill.name else "ready") for s in self.skills}
             return skill, changed
         blocked = self._blocked(p)
-        interrupted = self.active is not None and self.motivation_at_choice != motivation
+        interrupted = (self.active is not None and self.motivation_at_choice != motivation
+                       and not self._relieving(motivation))
         due = self.active is None or self._ended(self.active, p)
         if not (due or interrupted or (self.active and self.active.skill.name in blocked)):
             return self.active.skill, False
@@ -488,6 +497,12 @@ class Dms:
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
         return skill, changed
+
+    def _relieving(self, motivation: str) -> bool:
+        """The active skill's motivation gave way to rest while it serves it, and
+        ``relief_interrupts`` is off: it runs on."""
+        return (not self.config.relief_interrupts and motivation == REST
+                and self.active.skill.motivation == self.motivation_at_choice)
 
     def _periods(self, active: Decision) -> float:
         """How long ``active`` has run, in units of ``decision_every`` iterations."""
