@@ -142,9 +142,11 @@ class DmsConfig(Config):
     # the one to rest too. False: a skill chosen for the motivation it serves runs on when
     # that motivation gives way to rest (its drive relieved below rest_below) until its
     # working mode ends it; another drive's becoming dominant still interrupts it. With
-    # interruptions at relief a recharge chosen under energy stopped once the battery was
-    # back at 1 - rest_below (0.8), so every recharge paid a search for the dock to charge a
-    # few hundredths, and the next chase brought energy back.
+    # interruptions at relief a recharge chosen under energy stops once the battery is back
+    # at 1 - rest_below (0.8), not full. Measured (README, "The DMS"), 36 seeds: the oracle
+    # policy better on 24 (median wellbeing 0.906 against 0.900), the learned DMS agreeing
+    # with it in every visited state on 16 (13), but its own wellbeing worse on 20 (median
+    # 0.885 against 0.893). Not shipped.
     relief_interrupts: bool = True
     # The Q state of each target: the dominant motivation and whether the target is in view
     # (True), or the dominant motivation alone (False: half the states, each learned from
@@ -155,7 +157,9 @@ class DmsConfig(Config):
     # (seed 001). Without them a chase under energy leads back to the same state, and its
     # value is "chase once, then recharge", which differs from recharging now by the
     # discount of one run (about 0.045 of the recharge's value, some 0.004) whatever the
-    # battery; with a level the chase leads to a deeper state, valued as such.
+    # battery; with a level the chase leads to a deeper state, valued as such. Measured
+    # (README, "The DMS"), [0.4]: chasing was greedy in the deep energy state on 13 of the 19
+    # seeds that visited it, agreement in every visited state on 7 of 36 (13). Not shipped.
     state_levels: list[float] = msgspec.field(default_factory=list)
     # "per_target": seed 001's object Q-learning, a table per target over the skills acting
     # on it, each update adding the collateral change of the other tables' values. "one": a
@@ -183,7 +187,9 @@ class DmsConfig(Config):
     # 0.04 against 0.02 for the tenth of the battery a chase spends (linear: 0.2 against 0.1),
     # a fifth of what wellbeing gains, within the noise of a few runs; the benchmark's
     # wellbeing ranks chasing first there, the squared drives' greedy policy on 14 of 36 seeds
-    # rest or recharge. 0: the power everywhere.
+    # rest or recharge. Measured (README, "The DMS"), knee 0.2: the rested state wrong on 9,
+    # but relieving play then counts more everywhere, and the greedy policy chased under
+    # energy on 19 seeds (10); worse on 26 of 36. Not shipped. 0: the power everywhere.
     reward_knee: float = 0.0
     # "change": the reward above, over the skill's run, and the next state's value discounted
     # by gamma per choice (seed 001). "cost": a semi-Markov reward (Bradtke and Duff 1995),
