@@ -56,8 +56,9 @@ class DmsRecord:
             s = dict(state)
             in_view = {t: bool(v % 2) for t, v in s.items()} if dms.config.state_in_view else {}
             greedy = dms.greedy(s)
-            rows.append({"motivation": motivation, "in_view": in_view, "level": dms.state_level(s), "greedy": greedy,
-                         "oracle": dms.oracle(motivation), "greedy_updates": dms.updates(s, greedy)})
+            rows.append({"motivation": motivation, "in_view": in_view, "level": dms.state_level(s),
+                         "greedy": greedy, "oracle": dms.oracle(motivation),
+                         "greedy_updates": dms.updates(s, greedy)})
         return rows
 
     def summary(self, dms: Dms) -> dict:

@@ -57,9 +57,9 @@ class QStore:
                 raise ValueError(f"{self.path}: holds Q table {t!r} state {s} action {a}, beyond this "
                                  f"configuration's {table.shape[0]} states x {table.shape[1]} actions "
                                  f"([dms] state_levels, skills); move the file away or set them back")
-        for t, s, a, v in rows:
+        for t, s, a, v in rows:   # every row fits: checked above
             table = ql.q.get(t)
-            if table is not None and s < table.shape[0] and a < table.shape[1]:
+            if table is not None:
                 table[s, a] = v
         # A database written before visits were kept has none: every count starts at 0.
         for t, s, a, n in self.db.execute("SELECT target, state, action, n FROM visits").fetchall():
