@@ -9,9 +9,11 @@ otherwise). Per seed: mean wellbeing over the second half for each policy;
 `normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
 battery; the greedy Q policy in each visited state against the oracle's choice
 (`policy_agreement`), with the Q updates the greedy skill has had there (`greedy_updates`;
-0: never tried, greedy on its initial value); skill switches per 100 iterations. Over all
-seeds: the visited states where the greedy policy differs from the oracle's
-(`states_disagreeing`) and how many of those are on a skill never tried there.
+0: never tried, greedy on its initial value); skill switches per 100 iterations; each
+skill's runs by what ended them (`skill_endings`: its period, a catch, its max_iterations,
+its becoming blocked, an interruption). Over all seeds: the visited states where the
+greedy policy differs from the oracle's (`states_disagreeing`) and how many of those are
+on a skill never tried there.
 
     python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE]
                         [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]
@@ -104,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
                          "greedy_policy": by["q"]["greedy_policy"],
                          "exploiting_from_iteration": by["q"]["exploiting_from_iteration"],
                          "skill_rewards": {p: by[p]["skill_rewards"] for p in POLICIES},
+                         # Older result files, reused as baselines, have no endings: {}.
+                         "skill_endings": {p: by[p].get("skill_endings", {}) for p in POLICIES},
                          "wall_s": sum(by[p]["wall_s"] for p in POLICIES)})
     result = {"config": ns.config, "settings": ns.settings or [], "seeds": seeds, "iterations": iterations,
               "baselines_from": ns.baselines or [], **summarize(per_seed),
@@ -155,7 +159,8 @@ def load_baselines(paths: list[str], config: str, iterations: int, seeds: list[i
                               "flat_battery_iterations": r["flat_battery_iterations"][p],
                               "skill_switches_per_100": r["skill_switches_per_100"][p],
                               "catches": r["catches"][p], "battery_end": r["battery_end"][p],
-                              "skill_rewards": r["skill_rewards"][p], "wall_s": 0.0}
+                              "skill_rewards": r["skill_rewards"][p],
+                              "skill_endings": r.get("skill_endings", {}).get(p, {}), "wall_s": 0.0}
     return out
 
 
@@ -184,7 +189,18 @@ def summarize(per_seed: list[dict]) -> dict:
                                                for p in POLICIES},
               "median_skill_switches_per_100": {p: _median([r["skill_switches_per_100"][p] for r in per_seed])
                                                 for p in POLICIES},
-              "skill_rewards": {p: pooled_rewards([r["skill_rewards"][p] for r in per_seed]) for p in POLICIES}}
+              "skill_rewards": {p: pooled_rewards([r["skill_rewards"][p] for r in per_seed]) for p in POLICIES},
+              "skill_endings": {p: pooled_endings([r["skill_endings"][p] for r in per_seed]) for p in POLICIES}}
+
+
+def pooled_endings(per_seed: list[dict]) -> dict:
+    """Per skill, how many of its runs each ending ended (Dms.endings), summed over seeds."""
+    pooled: dict[str, dict[str, int]] = {}
+    for endings in per_seed:
+        for skill, whys in endings.items():
+            for why, n in whys.items():
+                pooled.setdefault(skill, {})[why] = pooled.get(skill, {}).get(why, 0) + n
+    return {s: dict(sorted(w.items())) for s, w in sorted(pooled.items())}
 
 
 def pooled_rewards(per_seed: list[dict]) -> dict:
@@ -230,6 +246,10 @@ def report(result: dict) -> None:
         print(f"  {policy:>6}: " + "; ".join(
             f"{m}/{s} {r['runs']} {r['mean_reward']:+.3f} {r['mean_iterations']:.0f}it"
             for m, skills in rewards.items() for s, r in skills.items()))
+    print("skill runs by what ended them (all seeds):")
+    for policy, endings in result["skill_endings"].items():
+        print(f"  {policy:>6}: " + ("; ".join(f"{s} " + ", ".join(f"{why} {n}" for why, n in whys.items())
+                                             for s, whys in endings.items()) or "-"))
     valid = result["seeds_where_oracle_beats_random"]
     if len(valid) < len(per_seed):
         print(f"WARNING: the oracle policy beats random choice by >= {MIN_SPAN} wellbeing on "

@@ -8,6 +8,7 @@ import pytest
 from mdb.messages import Perception
 from services.dms.core import DriveConfig, Dms, DmsConfig, SkillConfig, drive_cost, satisfaction
 from services.dms.qlearning import QConfig
+from services.dms.record import DmsRecord, report
 from services.dms.store import QStore
 
 
@@ -192,13 +193,13 @@ def test_an_event_skill_runs_until_its_target_is_caught():
     assert dms.active.iteration == 20 and dms.active.skill.name == "chase_ball"
 
 
-def test_an_event_skill_ends_at_its_max_iterations_or_once_it_is_blocked():
-    dms = Dms(_only(SkillConfig(name="chase_ball", motivation="play", target="ball", mode="events",
+def test_an_event_or_continuous_skill_ends_at_its_max_iterations_or_once_it_is_blocked():
+    dms = Dms(_only(SkillConfig(name="chase_ball", motivation="play", target="ball", mode="continuous",
                                 max_iterations=8)))
     starts = {dms.step(perception(seq)) and dms.active.iteration for seq in range(1, 20)}
     assert starts == {1, 9, 17}
     dms = Dms(DmsConfig(skills=[SkillConfig(name="chase_ball", motivation="play", target="ball"),
-                                SkillConfig(name="recharge", motivation="energy", target="dock", mode="events",
+                                SkillConfig(name="recharge", motivation="energy", target="dock", mode="continuous",
                                             blocked_above={"battery": 0.99}),
                                 SkillConfig(name="rest", motivation="rest", target="dock")], policy="oracle"))
     for seq in range(1, 40):
@@ -210,9 +211,60 @@ def test_an_event_skill_ends_at_its_max_iterations_or_once_it_is_blocked():
             assert skill.name == "recharge"        # no period: it runs while it is needed
 
 
+def test_a_continuous_skill_runs_until_a_change_of_motivation_interrupts_it():
+    dms = Dms(DmsConfig(skills=[SkillConfig(name="chase_ball", motivation="play", target="ball", mode="continuous"),
+                                SkillConfig(name="recharge", motivation="energy", target="dock"),
+                                SkillConfig(name="rest", motivation="rest", target="dock")],
+                        decision_every=5, policy="oracle"))
+    for seq in range(1, 30):                       # 29 iterations, 5 periods: one choice, no ending
+        skill, _ = dms.step(perception(seq, battery=0.95))
+        assert skill.name == "chase_ball" and dms.ended is None
+    assert dms.active.iteration == 1 and not dms.endings
+    skill, changed = dms.step(perception(30, battery=0.2))     # energy dominant: interrupted
+    assert changed and skill.name == "recharge" and dms.ended == ("chase_ball", "interrupted")
+    assert dms.outcomes[("play", "chase_ball")][2] == 29
+
+
+def test_each_skill_run_is_counted_by_what_ended_it():
+    dms = Dms(DmsConfig(skills=[SkillConfig(name="chase_ball", motivation="play", target="ball", mode="events",
+                                            ends_on=["caught"], max_iterations=6),
+                                SkillConfig(name="recharge", motivation="energy", target="dock", mode="continuous",
+                                            blocked_above={"battery": 0.99}),
+                                SkillConfig(name="rest", motivation="rest", target="dock")],
+                        decision_every=3, policy="oracle"))
+    seq = 0
+
+    def step(**kw):
+        nonlocal seq
+        seq += 1
+        return dms.step(perception(seq, **kw))
+    for _ in range(7):
+        step(battery=0.95)                         # chosen at 1, ended at 7 after 6 iterations
+    assert dms.ended == ("chase_ball", "max_iterations")
+    step(battery=0.95, ball=(0.2, 0.0))            # caught at once; play relieved: rest
+    assert dms.ended == ("chase_ball", "caught") and dms.active.skill.name == "rest"
+    step(battery=0.2, dock=(1.0, 0.0))             # energy: the rest is interrupted
+    assert dms.ended == ("rest", "interrupted") and dms.active.skill.name == "recharge"
+    dms.drives["play"] = 0.0
+    step(battery=0.995, dock=(0.1, 0.0))           # full while energy still dominated at the choice
+    assert dms.ended == ("recharge", "blocked")
+    for _ in range(3):
+        step(battery=0.995)                        # rest, periodic: ends every 3 iterations
+    assert dms.ended == ("rest", "period")
+    assert dms.endings == {("chase_ball", "max_iterations"): 1, ("chase_ball", "caught"): 1,
+                           ("rest", "interrupted"): 1, ("recharge", "blocked"): 1, ("rest", "period"): 1}
+    summary = {"policy": "oracle", **DmsRecord().summary(dms)}
+    assert summary["skill_endings"] == {"chase_ball": {"caught": 1, "max_iterations": 1},
+                                        "recharge": {"blocked": 1}, "rest": {"interrupted": 1, "period": 1}}
+    assert "skill runs ended by: chase_ball: caught 1, max_iterations 1; recharge: blocked 1; " \
+           "rest: interrupted 1, period 1" in report(summary)
+
+
 @pytest.mark.parametrize("fields, match", [({"mode": "always"}, "mode"), ({"mode": "events", "ends_on": ["docked"]},
                                                                          "ends_on"),
                                            ({"ends_on": ["caught"]}, "ends_on"),
+                                           ({"mode": "continuous", "ends_on": ["caught"]}, "ends_on"),
+                                           ({"mode": "events"}, "no event to end on.*continuous"),
                                            ({"mode": "events", "max_iterations": -1}, "max_iterations")])
 def test_bad_skill_modes_are_rejected_by_name(fields, match):
     with pytest.raises(ValueError, match=match):
@@ -251,8 +303,6 @@ def test_a_run_that_deepens_its_drive_is_learned_towards_the_deeper_state_and_ru
     """A skill chosen under energy at 0.3 runs on when the battery falls to the next level
     (only a change of motivation interrupts), and its update leads to the deeper state, whose
     greedy skill the record reports with its level."""
-    from services.dms.record import DmsRecord, report
-
     dms = Dms(DmsConfig(decision_every=3, state_in_view=False, q_tables="one", state_levels=[0.4],
                         q=QConfig(initial_q=0.0, replay_sweeps=1)), seed=0)
     dms.drives["play"] = 0.0
@@ -278,8 +328,6 @@ def test_bad_state_levels_are_a_clear_config_error(levels, what):
 
 
 def test_every_ended_skill_run_is_tallied_with_its_reward_under_any_policy():
-    from services.dms.record import DmsRecord
-
     dms = Dms(DmsConfig(policy="oracle", decision_every=2), seed=3)
     record = DmsRecord()
     wellbeing_at_choice = []

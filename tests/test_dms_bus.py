@@ -40,6 +40,8 @@ def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router
         assert set(mots.items[-1].q_values) == {"ball", "dock"}
         st = wait_status(session, "aibo", "dms", lambda st: st.counters.get("rejected", 0) >= 1)
         assert "missing sensors ['battery']" in st.last_error
+        # decision_every = 2: each periodic run's ending is counted, by what ended it
+        assert st.counters.get("skill_endings.period", 0) >= 1
         updates = st.extra["q_updates"]
         assert updates > 0
         assert terminate(proc) == 0

@@ -9,9 +9,10 @@ dominant motivation is that of the largest drive, or ``rest`` when every drive i
 
 Skills (AD architecture): each is tied to a motivation and to an interaction target, and
 is ``ready``, ``activated`` or ``blocked`` (its preconditions fail: recharging with a full
-battery). Every ``decision_every`` iterations, or at once when the dominant motivation
-changes (the active skill is interrupted), the policy chooses the next skill among those
-not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
+battery). When the active skill's working mode ends it (continuous, periodic: every
+``decision_every`` iterations, or by events; see :class:`SkillConfig`), when it becomes
+blocked, or at once when the dominant motivation changes (the active skill is
+interrupted), the policy chooses the next skill among those not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
 executed skill's value with reward = change of wellbeing since it was chosen (or, with
 ``reward_exponent`` > 1, of a convex function of the drives; or, ``reward = "cost"``,
 minus the discounted deficits of the iterations it ran, a semi-Markov update; or the
@@ -29,6 +30,7 @@ form, the paper-faithful mode.
 from __future__ import annotations
 
 import bisect
+from collections import Counter
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -68,20 +70,26 @@ class DriveConfig(Config):
         check_range("weight", self.weight, 0.0)
 
 
-SKILL_MODES = ("periodic", "events")
+SKILL_MODES = ("continuous", "periodic", "events")
 SKILL_EVENTS = ("caught",)
+# Why a skill's run ended (Dms.endings, the summary's skill_endings): its working mode's
+# period, an event of its ends_on, its max_iterations, its becoming blocked, or an
+# interruption by a change of the dominant motivation.
+SKILL_ENDINGS = ("period", *SKILL_EVENTS, "max_iterations", "blocked", "interrupted")
 
 
 class SkillConfig(Config):
-    """A skill of the AD architecture. Its working mode says when it ends and the policy
-    chooses again (besides an interruption by a change of the dominant motivation, and the
-    skill becoming blocked, which end it in every mode):
+    """A skill of the AD architecture. Its working mode (seed 001's three) says when it ends
+    and the policy chooses again (besides an interruption by a change of the dominant
+    motivation, and the skill becoming blocked, which end it in every mode):
 
+    - ``continuous``: never of itself: it runs while it is needed, until it is interrupted
+      or blocked, or after ``max_iterations`` (0: no limit). A recharge that runs until the
+      battery is full (blocked) or the motivation changes is rewarded for the charge it
+      brought, not for the search that came before it within a fixed period;
     - ``periodic``: after ``decision_every`` iterations (the DMS's);
     - ``events``: when one of ``ends_on`` happens (``caught``: its target is caught), or
-      after ``max_iterations`` (0: no limit). A recharge that runs until the battery is full
-      (blocked) or the motivation changes is rewarded for the charge it brought, not for
-      the search that came before it within a fixed period."""
+      after ``max_iterations`` (0: no limit)."""
 
     name: str
     motivation: str              # a drive's name, or "rest"
@@ -98,6 +106,7 @@ class SkillConfig(Config):
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(SKILL_MODES))
+        check_range("max_iterations", self.max_iterations, 0)
         for name, value in self.actuators.items():
             if not math.isfinite(value):
                 raise ValueError(f"actuators.{name}: {value} is not a finite number (skill {self.name!r})")
@@ -105,7 +114,10 @@ class SkillConfig(Config):
             check_choice("ends_on", event, list(SKILL_EVENTS))
         if self.ends_on and self.mode != "events":
             raise ValueError(f"ends_on: skill {self.name!r} ends on events only with mode = \"events\"")
-        check_range("max_iterations", self.max_iterations, 0)
+        if self.mode == "events" and not self.ends_on:
+            # Without an event it would run until interrupted: say so with the mode that means it.
+            raise ValueError(f"ends_on: skill {self.name!r} has mode = \"events\" and no event to end on; "
+                             f"one of {list(SKILL_EVENTS)}, or mode = \"continuous\" to run until interrupted or blocked")
 
 
 class ScheduleEntry(Config):
@@ -354,6 +366,10 @@ class Dms:
     # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
     # iterations]: what each skill earned, under every policy (the Q update's reward).
     outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
+    # (skill, why it ended: one of SKILL_ENDINGS) -> runs; and (skill, why) of the run that
+    # ended on the latest iteration, None when none did.
+    endings: Counter = field(default_factory=Counter)
+    ended: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
         c = self.config
@@ -466,6 +482,7 @@ class Dms:
                 self._accrue(self.active, deficit)
             self.deficit_sum += deficit
         motivation = self.dominant(p.seq)
+        self.ended = None
         if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
             skill = next(s for s in self.skills if s.motivation == motivation)
             previous = self.active.skill if self.active else None
@@ -476,14 +493,14 @@ class Dms:
             self.states = {s.name: ("activated" if s.name == skill.name else "ready") for s in self.skills}
             return skill, changed
         blocked = self._blocked(p)
-        interrupted = (self.active is not None and self.motivation_at_choice != motivation
-                       and not self._relieving(motivation))
-        due = self.active is None or self._ended(self.active, p)
-        if not (due or interrupted or (self.active and self.active.skill.name in blocked)):
+        why = None if self.active is None else self._ending(self.active, p, motivation, blocked)
+        if self.active is not None and why is None:
             return self.active.skill, False
         state = self.state(p, motivation)
         allowed = self._allowed(blocked)
         if self.active is not None:
+            self.ended = (self.active.skill.name, why)
+            self.endings[self.ended] += 1
             reward, discount = self._reward(self.active)
             tally = self.outcomes.setdefault((self.motivation_at_choice, self.active.skill.name), [0, 0.0, 0])
             tally[0] += 1
@@ -537,14 +554,23 @@ class Dms:
         """Whether the reward counts the deficits of the iterations a skill runs."""
         return self.config.reward != "change" or self.config.deficit_cost > 0
 
-    def _ended(self, active: Decision, p: Perception) -> bool:
-        """The active skill's working mode says it is done (see :class:`SkillConfig`)."""
+    def _ending(self, active: Decision, p: Perception, motivation: str, blocked: set[str]) -> str | None:
+        """Why the active skill's run ends on this iteration (one of SKILL_ENDINGS), or None
+        while it runs on. Its working mode's own end comes first (it was done anyway), then
+        its becoming blocked, then an interruption by a change of the dominant motivation."""
         skill, ran = active.skill, self.iteration - active.iteration
         if skill.mode == "periodic":
-            return ran >= self.config.decision_every
-        if skill.max_iterations and ran >= skill.max_iterations:
-            return True
-        return "caught" in skill.ends_on and self._caught(p, skill.target)
+            if ran >= self.config.decision_every:
+                return "period"
+        elif skill.max_iterations and ran >= skill.max_iterations:
+            return "max_iterations"
+        elif "caught" in skill.ends_on and self._caught(p, skill.target):
+            return "caught"
+        if skill.name in blocked:
+            return "blocked"
+        if self.motivation_at_choice != motivation and not self._relieving(motivation):
+            return "interrupted"
+        return None
 
     def _choose(self, state: dict[str, int], motivation: str, blocked: set[str],
                 allowed: dict[str, list[int]]) -> Skill:

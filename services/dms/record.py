@@ -71,6 +71,9 @@ class DmsRecord:
         for (motivation, skill), (n, total, ran) in sorted(dms.outcomes.items()):
             rewards.setdefault(motivation, {})[skill] = {"runs": int(n), "mean_reward": total / n,
                                                          "mean_iterations": ran / n}
+        endings: dict[str, dict[str, int]] = {}
+        for (skill, why), n in sorted(dms.endings.items()):
+            endings.setdefault(skill, {})[why] = int(n)
         return {"iterations": self.iterations, "skills_per_motivation": per_motivation,
                 "wellbeing": {"first_third": self.mean_wellbeing(0, 1 / 3),
                               "last_third": self.mean_wellbeing(2 / 3, 1),
@@ -82,7 +85,7 @@ class DmsRecord:
                 "greedy_policy": policy, "policy_agreement": agreement,
                 # The reward (Dms.comfort's change) of each skill run that ended, by the
                 # motivation it was chosen under: what Q-learning learns from.
-                "skill_rewards": rewards}
+                "skill_rewards": rewards, "skill_endings": endings}
 
 
 def report(summary: dict) -> list[str]:
@@ -95,6 +98,10 @@ def report(summary: dict) -> list[str]:
     w = summary.get("wellbeing", {})
     if w.get("first_third") is not None and w.get("last_third") is not None:
         lines.append(f"wellbeing: first third {w['first_third']:.2f}, last third {w['last_third']:.2f}")
+    if summary.get("skill_endings"):
+        lines.append("skill runs ended by: " + "; ".join(
+            f"{skill}: " + ", ".join(f"{why} {n}" for why, n in whys.items())
+            for skill, whys in summary["skill_endings"].items()))
     if summary.get("policy") == "q" and summary.get("greedy_policy"):
         lines.append("greedy Q policy (state -> skill; oracle): " + "; ".join(
             f"{r['motivation']}" + (f"@{r['level']}" if r.get("level") else "")

@@ -49,6 +49,8 @@ class DmsService:
             self.rt.log.info("iteration %d: skill %s (motivation %s), drives %s", p.seq, skill.name,
                              skill.motivation, {k: round(v, 2) for k, v in self.dms.drives.items()})
             self.rt.count("motivation_changes")
+        if self.dms.ended is not None:
+            self.rt.count(f"skill_endings.{self.dms.ended[1]}")
         value = satisfaction(skill.motivation, p, self.conf)
         self.sat_pub.put(Satisfaction(seq=p.seq, value=value, motivation=skill.motivation))
         dominant = self.dms.dominant(p.seq)
@@ -61,6 +63,7 @@ class DmsService:
         self.rt.set_status(skill=skill.name, motivation=skill.motivation, wellbeing=wellbeing,
                            drives=dict(self.dms.drives), q_updates=self.dms.q.updates)
         drives = dict(self.dms.drives)
+        ended = self.dms.ended
 
         def log(rec: rr.RecordingStream) -> None:
             rec.set_time("iteration", sequence=p.seq)
@@ -73,6 +76,8 @@ class DmsService:
                     rec.log(f"dms/q/{target}/{action}", rr.Scalars(v))
             if changed:
                 rec.log("dms/motivation", rr.TextLog(f"{skill.name} ({skill.motivation})"))
+            if ended is not None:
+                rec.log("dms/skill_endings", rr.TextLog(f"{ended[0]} ended: {ended[1]}; next {skill.name}"))
 
         self.tracer.submit(log)
 
