@@ -12,7 +12,8 @@ is ``ready``, ``activated`` or ``blocked`` (its preconditions fail: recharging w
 battery). When the active skill's working mode ends it (continuous, periodic: every
 ``decision_every`` iterations, or by events; see :class:`SkillConfig`), when it becomes
 blocked, or at once when the dominant motivation changes (the active skill is
-interrupted), the policy chooses the next skill among those not blocked. The ``q`` policy is object Q-learning (seed 001): it first updates the
+interrupted), the policy chooses the next skill among those not blocked. The ``q`` policy
+is object Q-learning (seed 001): it first updates the
 executed skill's value with reward = change of wellbeing since it was chosen (or, with
 ``reward_exponent`` > 1, of a convex function of the drives; or, ``reward = "cost"``,
 minus the discounted deficits of the iterations it ran, a semi-Markov update; or the
@@ -30,8 +31,8 @@ form, the paper-faithful mode.
 from __future__ import annotations
 
 import bisect
-from collections import Counter
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -116,8 +117,9 @@ class SkillConfig(Config):
             raise ValueError(f"ends_on: skill {self.name!r} ends on events only with mode = \"events\"")
         if self.mode == "events" and not self.ends_on:
             # Without an event it would run until interrupted: say so with the mode that means it.
-            raise ValueError(f"ends_on: skill {self.name!r} has mode = \"events\" and no event to end on; "
-                             f"one of {list(SKILL_EVENTS)}, or mode = \"continuous\" to run until interrupted or blocked")
+            raise ValueError(f"ends_on: skill {self.name!r} has mode = \"events\" and no event to end "
+                             f"on; one of {list(SKILL_EVENTS)}, or mode = \"continuous\" to run until "
+                             "interrupted or blocked")
 
 
 class ScheduleEntry(Config):
