@@ -239,6 +239,35 @@ def test_after_an_exploring_turn_the_search_turns_back():
     assert track.decide(perception(0.0, visible=False)).value == pytest.approx(0.25)
 
 
+@pytest.mark.parametrize("side, expected", [("last_turn", 0.25), ("centring", -0.25)])
+def test_a_centring_search_turns_where_the_world_models_bring_the_target_back(side, expected):
+    """A young satisfaction model that prefers the ball on the right (rising as the bearing
+    falls) turns left with the ball already on the right, and loses it there. Searching the
+    side last turned to turns away from it; centring asks the bearing model which turn
+    brings the ball back to the centre (right: -0.2 - 0.8 w is nearest 0 at w = -0.25)."""
+    models = perfect_models()
+    models.slots["s_satisfaction"].current = linear([0.0, -1.0], 0.0)
+    scan = ActionSelection(Imagination(DIVISION, models, "angular_speed"), ACTIONS, {}, NO_EXPLORATION,
+                           np.random.default_rng(0), UndecidedConfig(mode="scan", side=side))
+    turned = scan.decide(perception(-0.2))
+    assert (turned.why, turned.value) == ("imagined", pytest.approx(0.25))   # away from the ball
+    lost = scan.decide(perception(0.0, visible=False))
+    assert (lost.why, lost.value) == ("search", pytest.approx(expected))
+
+
+def test_a_centring_search_keeps_its_side_where_the_world_models_have_no_answer():
+    models = perfect_models()
+    scan = ActionSelection(Imagination(DIVISION, models, "angular_speed"), ACTIONS, {}, NO_EXPLORATION,
+                           np.random.default_rng(0), UndecidedConfig(mode="scan", side="centring"))
+    assert scan.decide(perception(0.2)).value == pytest.approx(0.25)
+    assert scan.scan_direction == 1.0                 # left centres it, as the turn taken
+    assert scan.decide(perception(0.0)).value == 0.0  # centred: no turn centres it better, the side stays
+    assert scan.scan_direction == 1.0
+    assert Imagination(DIVISION, models, "angular_speed").bearings() == ["ball_angle"]
+    with pytest.raises(ValueError, match="side"):
+        UndecidedConfig(side="left")
+
+
 def test_a_held_exploring_turn_is_kept_for_its_decisions_and_ends_with_a_lost_target():
     config = ExplorationConfig(explore_iterations=100, epsilon_start=1.0, epsilon_end=1.0, hold=3)
     sel = ActionSelection(Imagination(DIVISION, perfect_models(), "angular_speed"), ACTIONS, {}, config,

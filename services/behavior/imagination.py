@@ -103,6 +103,16 @@ class Imagination:
             return y
         return np.clip(y, stm.min(0), stm.max(0))
 
+    def bearings(self) -> list[str]:
+        """The targets' bearings (``<target>_angle``) the satisfaction model reads under its
+        motivation and a world model predicts: where the search looks for its target."""
+        if self.satisfaction is None:
+            return []
+        mask = self.division.satisfaction_masks.get(self.motivation)
+        predicted = {n for s in self.dynamics for n in s.outputs}
+        return [n for i, n in enumerate(self.satisfaction.inputs)
+                if n.endswith("_angle") and n in predicted and (mask is None or mask[i])]
+
     def ready(self) -> bool:
         """There is a satisfaction model to imagine with (its target may still be out of view)."""
         return self.satisfaction is not None and self.models.get(self.satisfaction.id) is not None

@@ -21,6 +21,7 @@ from services.behavior.imagination import Imagination, Imagined
 EXPLORATION_MODES = ("random", "novelty")
 NOVELTY_OF = ("satisfaction", "world", "both")
 UNDECIDED_MODES = ("random", "scan")
+SEARCH_SIDES = ("last_turn", "centring")
 
 
 class ExplorationConfig(Config):
@@ -93,15 +94,29 @@ class UndecidedConfig(Config):
     the side it turns to, so if the target leaves the view, turning back finds it; the
     search needs no knowledge of which way a turn moves the bearing (that is for the world
     models to learn). Without it the side is that of the last imagined decision, and while
-    the robot has only explored, a coin's."""
+    the robot has only explored, a coin's.
+
+    ``side`` (scan only) says where that side comes from. ``last_turn``: as above.
+    ``centring``: the world models' answer, at every decision in which they can tell, to
+    "which turn brings the target back to the centre": the sign of the candidate whose
+    imagined bearing of the satisfaction's target (each ``<target>_angle`` the satisfaction
+    model reads and a world model predicts) is nearest 0; the side of before where no world
+    model predicts it or that candidate is no turn. A turn that overshoots moves the target
+    out of view on the side opposite to the turn, and a young satisfaction model can prefer
+    a target on one side and turn it away; searching the side last turned to then turns
+    away from it, most of a full turn (traced in the full experiment: 4 of 5 docks lost on
+    the way in were searched for that way, 17-33 iterations each, against 4 for the one
+    searched towards). ``turn_back`` applies where centring has no answer."""
 
     mode: str = "random"
     tolerance: float = 1e-3
     turn_back: bool = False
+    side: str = "last_turn"
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(UNDECIDED_MODES))
         check_range("tolerance", self.tolerance, 0.0)
+        check_choice("side", self.side, list(SEARCH_SIDES))
 
 
 @dataclass
@@ -142,16 +157,32 @@ class ActionSelection:
             decision = Decision(self._scan(), "search", imagined)
         elif explore:
             decision = Decision(self._held_or_exploring(p, imagined), "explore", imagined)
-            if self.undecided.turn_back and decision.value != 0.0:
+            if not self._centre(imagined) and self.undecided.turn_back and decision.value != 0.0:
                 self.scan_direction = -float(np.sign(decision.value))
         else:
             decision = Decision(float(self.actions[imagined.best]), "imagined", imagined)
-            if decision.value != 0.0:
+            if not self._centre(imagined) and decision.value != 0.0:
                 self.scan_direction = float(np.sign(decision.value))
         if decision.why != "explore":
             self.held = None     # a lost or undecided target ends a held exploring action
         self.last = decision
         return decision
+
+    def _centre(self, imagined: Imagined) -> bool:
+        """With ``side = "centring"``: set the search's side to the turn the world models
+        imagine bringing the target nearest the centre; whether they had an answer."""
+        if self.undecided.side != "centring":
+            return False
+        off = [np.abs(imagined.predicted[n]) for n in self.imagination.bearings() if n in imagined.predicted]
+        off = [a for a in off if np.ptp(a) > 1e-9]    # a bearing no world model predicted stays as perceived
+        if not off:
+            return False
+        # Ties go to the gentlest turn, as in Imagined.best.
+        best = int(np.lexsort((np.abs(imagined.actions), np.sum(off, axis=0)))[0])
+        if imagined.actions[best] == 0.0:
+            return False
+        self.scan_direction = float(np.sign(imagined.actions[best]))
+        return True
 
     def _held_or_exploring(self, p: Perception, imagined: Imagined) -> float:
         if self.held is not None:
