@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -195,11 +196,10 @@ def summarize(per_seed: list[dict]) -> dict:
 
 def pooled_endings(per_seed: list[dict]) -> dict:
     """Per skill, how many of its runs each ending ended (Dms.endings), summed over seeds."""
-    pooled: dict[str, dict[str, int]] = {}
+    pooled: dict[str, Counter] = {}
     for endings in per_seed:
         for skill, whys in endings.items():
-            for why, n in whys.items():
-                pooled.setdefault(skill, {})[why] = pooled.get(skill, {}).get(why, 0) + n
+            pooled.setdefault(skill, Counter()).update(whys)
     return {s: dict(sorted(w.items())) for s, w in sorted(pooled.items())}
 
 

@@ -73,10 +73,6 @@ class DriveConfig(Config):
 
 SKILL_MODES = ("continuous", "periodic", "events")
 SKILL_EVENTS = ("caught",)
-# Why a skill's run ended (Dms.endings, the summary's skill_endings): its working mode's
-# period, an event of its ends_on, its max_iterations, its becoming blocked, or an
-# interruption by a change of the dominant motivation.
-SKILL_ENDINGS = ("period", *SKILL_EVENTS, "max_iterations", "blocked", "interrupted")
 
 
 class SkillConfig(Config):
@@ -368,7 +364,9 @@ class Dms:
     # (motivation at choice, skill) -> [ended runs, sum of their rewards, sum of their
     # iterations]: what each skill earned, under every policy (the Q update's reward).
     outcomes: dict[tuple[str, str], list[float]] = field(default_factory=dict)
-    # (skill, why it ended: one of SKILL_ENDINGS) -> runs; and (skill, why) of the run that
+    # (skill, why it ended) -> runs, why being its period, an event of its ends_on
+    # ("caught"), its max_iterations, its becoming "blocked", or its being "interrupted" by a
+    # change of the dominant motivation (see _ending); and (skill, why) of the run that
     # ended on the latest iteration, None when none did.
     endings: Counter = field(default_factory=Counter)
     ended: tuple[str, str] | None = None
@@ -557,7 +555,7 @@ class Dms:
         return self.config.reward != "change" or self.config.deficit_cost > 0
 
     def _ending(self, active: Decision, p: Perception, motivation: str, blocked: set[str]) -> str | None:
-        """Why the active skill's run ends on this iteration (one of SKILL_ENDINGS), or None
+        """Why the active skill's run ends on this iteration (see ``endings``), or None
         while it runs on. Its working mode's own end comes first (it was done anyway), then
         its becoming blocked, then an interruption by a change of the dominant motivation."""
         skill, ran = active.skill, self.iteration - active.iteration
