@@ -23,8 +23,8 @@ on a skill never tried there.
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
 Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``, ``dms.state_levels=...``,
 ``dms.reward_exponent=...``, ``dms.reward_knee=...``, ``dms.reward=...``, ``dms.deficit_cost=...``,
-``dms.q_tables=...``), which the two baselines do not use; any other setting must be the same
-as in PATH.
+``dms.shaping_discounted=...``, ``dms.q_tables=...``), which the two baselines do not use; any other
+setting must be the same as in PATH.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 # Settings only the learned policy reads: the random and oracle runs are the same to the digit
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
 LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.state_levels=", "dms.reward_exponent=", "dms.reward_knee=",
-                "dms.reward=", "dms.deficit_cost=", "dms.q_tables=")
+                "dms.reward=", "dms.deficit_cost=", "dms.shaping_discounted=", "dms.q_tables=")
 
 
 def _compared_settings(settings: list[str] | None) -> list[str]:

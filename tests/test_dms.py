@@ -517,6 +517,31 @@ def test_a_deficit_cost_leaves_the_change_of_the_drives_in_the_reward():
     assert total == pytest.approx(0.1 - 0.5 * deficits)
 
 
+@pytest.mark.parametrize("shaping_discounted", [False, True])
+def test_a_discounted_shaping_charges_the_end_comfort_as_the_next_state_value_is_discounted(shaping_discounted):
+    """The same charge, 0.6 to 0.8 in one run of one period: undiscounted, the change of
+    comfort (0.55 to 0.65); discounted, the end's potential (comfort - 1) times gamma, so the
+    run is not credited the comfort it ends at for the whole period it ran."""
+    period, gamma = 10, 0.9
+    config = DmsConfig(policy="oracle", decision_every=period, deficit_cost=0.5, shaping_discounted=shaping_discounted,
+                       q=QConfig(gamma=gamma),
+                       drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
+                               DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")])
+    dms = Dms(config)
+    dms.step(perception(1, battery=0.6, ball=(2.0, 1.0)))
+    for seq in range(2, period + 2):
+        dms.step(perception(seq, battery=0.8, ball=(2.0, 1.0)))
+    (_, total, _), = dms.outcomes.values()
+    deficits = 0.35 * sum(gamma ** (k / period) for k in range(period)) / period
+    change = gamma * (0.65 - 1.0) - (0.55 - 1.0) if shaping_discounted else 0.65 - 0.55
+    assert total == pytest.approx(change - 0.5 * deficits)
+
+
+def test_a_discounted_shaping_beside_a_cost_reward_is_a_clear_config_error():
+    with pytest.raises(ValueError, match="shaping_discounted: .*no change term"):
+        DmsConfig(shaping_discounted=True, reward="cost")
+
+
 @pytest.mark.parametrize("settings, what", [({"deficit_cost": -0.1}, "deficit_cost"),
                                             ({"deficit_cost": 0.1, "reward": "cost"}, "deficit_cost: adds")])
 def test_a_deficit_cost_below_zero_or_beside_a_cost_reward_is_a_clear_config_error(settings, what):

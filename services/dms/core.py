@@ -17,7 +17,8 @@ is object Q-learning (seed 001): it first updates the
 executed skill's value with reward = change of wellbeing since it was chosen (or, with
 ``reward_exponent`` > 1, of a convex function of the drives; or, ``reward = "cost"``,
 minus the discounted deficits of the iterations it ran, a semi-Markov update; or the
-change minus ``deficit_cost`` times those deficits). ``random``
+change minus ``deficit_cost`` times those deficits, the change's end discounted as the next
+state's value is with ``shaping_discounted``). ``random``
 (uniform over skills) and ``oracle`` (the skill of the dominant motivation, or the one
 ``oracle_skills`` names for it) are the baselines the DMS benchmark compares it with.
 
@@ -226,6 +227,16 @@ class DmsConfig(Config):
     # a cost. 0: seed 001's change alone. Measured (README, "The DMS"): the full experiment
     # ships 0.2, with [dms.q] count_bonus.
     deficit_cost: float = 0.0
+    # reward = "change" only. False: the change of comfort as it is, comfort(s') - comfort(s).
+    # True: the comfort the run ends at discounted as the next state's value is,
+    # gamma^k (comfort(s') - 1) - (comfort(s) - 1) for a run of k choices (k = 1 without
+    # deficit_cost): the potential-based shaping of Ng et al. 1999, which leaves the policy
+    # the deficit term's. Undiscounted, the change adds (1 - gamma^k) times the deficit the
+    # run ends at, a cost of that end state's deficit over the whole run: a run that ends
+    # better than it went (a recharge, a chase ending in a catch) is charged as if the robot
+    # had been that comfortable all along, one that ends worse (a rest) as if it had been
+    # that short of it, and by more the longer it ran.
+    shaping_discounted: bool = False
     q: QConfig = QConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
 
@@ -252,6 +263,9 @@ class DmsConfig(Config):
         if self.deficit_cost and self.reward != "change":
             raise ValueError(f"deficit_cost: adds the deficits to the change reward only; reward = "
                              f"{self.reward!r} is made of them already")
+        if self.shaping_discounted and self.reward != "change":
+            raise ValueError(f"shaping_discounted: discounts the change reward's end comfort; reward = "
+                             f"{self.reward!r} has no change term")
         names = [d.name for d in self.drives]
         if len(set(names)) != len(names):
             raise ValueError(f"drives: duplicate names {names}")
@@ -547,7 +561,13 @@ class Dms:
         discount = self.config.q.gamma ** self._periods(active) if self._accrues else None
         if self.config.reward != "change":
             return -active.cost, discount
-        return self.comfort() - active.comfort - self.config.deficit_cost * active.cost, discount
+        end = self.comfort()
+        if self.config.shaping_discounted:
+            # comfort - 1 is the potential (minus the deficit): a constant shift of a
+            # discounted potential is a constant reward per iteration, which no policy
+            # changes, and from 0 the values stay near the undiscounted change's.
+            end = 1.0 + (self.config.q.gamma if discount is None else discount) * (end - 1.0)
+        return end - active.comfort - self.config.deficit_cost * active.cost, discount
 
     @property
     def _accrues(self) -> bool:
