@@ -500,41 +500,43 @@ def test_a_deficit_cost_charges_a_lasting_deficit_every_run_the_change_alone_cha
     assert dms._reward(dms.active) == ((0.0, 1.0) if deficit_cost else (0.0, None))
 
 
-def test_a_deficit_cost_leaves_the_change_of_the_drives_in_the_reward():
-    """A battery charged from 0.6 to 0.8 in one run: the change of wellbeing (+0.1) minus the
-    deficit cost of the run's iterations."""
-    period = 10
-    config = DmsConfig(policy="oracle", decision_every=period, deficit_cost=0.5,
+CHARGE_PERIOD = 10
+
+
+def _charged_reward(**settings) -> float:
+    """The reward of one run of one period (decision_every = 10) in which the battery went
+    from 0.6 to 0.8 at its first step, with a deficit cost of 0.5 (play held at 0.5)."""
+    config = DmsConfig(policy="oracle", decision_every=CHARGE_PERIOD, deficit_cost=0.5, **settings,
                        drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
                                DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")])
     dms = Dms(config)
     dms.step(perception(1, battery=0.6, ball=(2.0, 1.0)))
-    for seq in range(2, period + 2):
+    for seq in range(2, CHARGE_PERIOD + 2):
         dms.step(perception(seq, battery=0.8, ball=(2.0, 1.0)))
     (_, total, _), = dms.outcomes.values()
-    gamma = config.q.gamma
-    deficits = 0.35 * sum(gamma ** (k / period) for k in range(period)) / period   # play 0.5, energy 0.2
-    assert total == pytest.approx(0.1 - 0.5 * deficits)
+    return total
+
+
+def _charge_deficits(gamma: float) -> float:
+    """The run's discounted deficits in periods: play 0.5, energy 0.2 on every iteration."""
+    return 0.35 * sum(gamma ** (k / CHARGE_PERIOD) for k in range(CHARGE_PERIOD)) / CHARGE_PERIOD
+
+
+def test_a_deficit_cost_leaves_the_change_of_the_drives_in_the_reward():
+    """A battery charged from 0.6 to 0.8 in one run: the change of wellbeing (+0.1) minus the
+    deficit cost of the run's iterations."""
+    assert _charged_reward() == pytest.approx(0.1 - 0.5 * _charge_deficits(QConfig().gamma))
 
 
 @pytest.mark.parametrize("shaping_discounted", [False, True])
 def test_a_discounted_shaping_charges_the_end_comfort_as_the_next_state_value_is_discounted(shaping_discounted):
-    """The same charge, 0.6 to 0.8 in one run of one period: undiscounted, the change of
-    comfort (0.55 to 0.65); discounted, the end's potential (comfort - 1) times gamma, so the
-    run is not credited the comfort it ends at for the whole period it ran."""
-    period, gamma = 10, 0.9
-    config = DmsConfig(policy="oracle", decision_every=period, deficit_cost=0.5, shaping_discounted=shaping_discounted,
-                       q=QConfig(gamma=gamma),
-                       drives=[DriveConfig(name="play", target="ball", initial=0.5, growth_per_s=0.0),
-                               DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")])
-    dms = Dms(config)
-    dms.step(perception(1, battery=0.6, ball=(2.0, 1.0)))
-    for seq in range(2, period + 2):
-        dms.step(perception(seq, battery=0.8, ball=(2.0, 1.0)))
-    (_, total, _), = dms.outcomes.values()
-    deficits = 0.35 * sum(gamma ** (k / period) for k in range(period)) / period
+    """The same charge: undiscounted, the change of comfort (0.55 to 0.65); discounted, the
+    end's potential (comfort - 1) times gamma, so the run is not credited the comfort it ends
+    at for the whole period it ran."""
+    gamma = 0.9
+    total = _charged_reward(shaping_discounted=shaping_discounted, q=QConfig(gamma=gamma))
     change = gamma * (0.65 - 1.0) - (0.55 - 1.0) if shaping_discounted else 0.65 - 0.55
-    assert total == pytest.approx(change - 0.5 * deficits)
+    assert total == pytest.approx(change - 0.5 * _charge_deficits(gamma))
 
 
 def test_a_discounted_shaping_beside_a_cost_reward_is_a_clear_config_error():
