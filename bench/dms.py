@@ -5,7 +5,11 @@ battery that goes flat within the run unless the robot recharges, the dock, Q-le
 chase_ball / recharge / rest) in lockstep on the services' own code (mdb.lab), three times:
 with the learned DMS (`policy = "q"`), with a uniform-random skill choice and with the
 hand-written oracle policy (recharge when energy dominates, chase when play does, rest
-otherwise). Per seed: mean wellbeing over the second half for each policy;
+otherwise, or the skill `[dms] oracle_skills` names for a motivation: the full experiment's
+oracle recharges when rested, standing still once the battery is full). Per seed: mean wellbeing over the second half for each policy, and beside it the
+mean comfort (`comfort_second_half`: 1 - the mean of the drives raised to
+`dms.reward_exponent`, what the Q update's reward is the change of, so that each policy is
+also scored as the learner scores it);
 `normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
 battery; the greedy Q policy in each visited state against the oracle's choice
 (`policy_agreement`), with the Q updates the greedy skill has had there (`greedy_updates`;
@@ -98,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         span = w["oracle"] - w["random"]
         normalized = (w["q"] - w["random"]) / span if abs(span) > 1e-9 else None
         per_seed.append({"seed": seed, "wellbeing_second_half": w, "normalized_wellbeing": normalized,
+                         # Older result files, reused as baselines, have no comfort: None.
+                         "comfort_second_half": {p: by[p].get("comfort", {}).get("second_half") for p in POLICIES},
                          "flat_battery_iterations": {p: by[p]["flat_battery_iterations"] for p in POLICIES},
                          "policy_agreement": by["q"]["policy_agreement"],
                          "skill_switches_per_100": {p: by[p]["skill_switches_per_100"] for p in POLICIES},
@@ -157,6 +163,7 @@ def load_baselines(paths: list[str], config: str, iterations: int, seeds: list[i
         r = by_seed[seed]
         for p in ("random", "oracle"):
             out[(seed, p)] = {"wellbeing": {"second_half": r["wellbeing_second_half"][p]},
+                              "comfort": {"second_half": r.get("comfort_second_half", {}).get(p)},
                               "flat_battery_iterations": r["flat_battery_iterations"][p],
                               "skill_switches_per_100": r["skill_switches_per_100"][p],
                               "catches": r["catches"][p], "battery_end": r["battery_end"][p],
@@ -188,6 +195,8 @@ def summarize(per_seed: list[dict]) -> dict:
                                           for p in POLICIES},
               "median_wellbeing_second_half": {p: _median([r["wellbeing_second_half"][p] for r in per_seed])
                                                for p in POLICIES},
+              "median_comfort_second_half": {p: _median([r.get("comfort_second_half", {}).get(p) for r in per_seed])
+                                             for p in POLICIES},
               "median_skill_switches_per_100": {p: _median([r["skill_switches_per_100"][p] for r in per_seed])
                                                 for p in POLICIES},
               "skill_rewards": {p: pooled_rewards([r["skill_rewards"][p] for r in per_seed]) for p in POLICIES},
@@ -236,6 +245,9 @@ def report(result: dict) -> None:
           f"{fmt(result['median_policy_agreement'], '.2f')}; flat-battery iterations (all seeds) "
           + ", ".join(f"{p} {n}" for p, n in result["flat_battery_iterations"].items())
           + f" ({result.get('wall_s', '-')} s)")
+    comfort = result["median_comfort_second_half"]
+    print("median comfort of the second half (what the Q reward is the change of: 1 - the mean of the drives "
+          "raised to dms.reward_exponent; the wellbeing at 1): " + ", ".join(f"{p} {fmt(v)}" for p, v in comfort.items()))
     print(f"visited states (all seeds) where the greedy policy differs from the oracle's: "
           f"{result['states_disagreeing']}, in {result['states_disagreeing_never_tried']} of them on a skill "
           "never tried there (its initial Q value)")

@@ -346,6 +346,29 @@ def test_every_ended_skill_run_is_tallied_with_its_reward_under_any_policy():
     assert tallied == {"runs": runs, "mean_reward": pytest.approx(total / runs), "mean_iterations": 2.0}
 
 
+@pytest.mark.parametrize("exponent", [1.0, 2.0])
+def test_the_record_scores_a_run_by_the_q_rewards_comfort_beside_the_wellbeing(exponent):
+    """The second half's mean comfort is the mean of Dms.comfort (the drives raised to
+    reward_exponent) as the mean wellbeing is of the linear drives: equal at 1, above it at 2
+    while every drive is below 1."""
+    dms = Dms(DmsConfig(policy="oracle", decision_every=2, reward_exponent=exponent), seed=3)
+    record = DmsRecord(block=2)
+    comforts, wellbeings = [], []
+    for seq in range(1, 9):
+        skill, _ = dms.step(perception(seq, battery=0.7))
+        record.add(dms, dms.dominant(), skill.name, dms.state(perception(seq), dms.dominant()), 0.7)
+        comforts.append(dms.comfort())
+        wellbeings.append(dms.wellbeing())
+    summary = record.summary(dms)
+    assert summary["comfort"]["second_half"] == pytest.approx(float(np.mean(comforts[4:])))
+    assert summary["wellbeing"]["second_half"] == pytest.approx(float(np.mean(wellbeings[4:])))
+    if exponent == 1.0:
+        assert summary["comfort"]["second_half"] == pytest.approx(summary["wellbeing"]["second_half"])
+    else:
+        assert summary["comfort"]["second_half"] > summary["wellbeing"]["second_half"]
+    assert DmsRecord().summary(Dms(DmsConfig(), seed=0))["comfort"]["second_half"] is None
+
+
 def test_the_record_says_from_which_iteration_the_q_values_were_final():
     from services.dms.record import DmsRecord
 

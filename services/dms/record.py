@@ -21,12 +21,17 @@ class DmsRecord:
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
     exploiting_from: int | None = None    # the iteration the exploitation phase began (alpha at its minimum)
     _sums: list[float] = field(default_factory=list)
+    # The same per block of Dms.comfort: what the Q update's reward is made of (wellbeing
+    # itself at reward_exponent 1), so that a run can be scored as the learner scores it.
+    _comfort_sums: list[float] = field(default_factory=list)
     _last_skill: str | None = None
 
     def add(self, dms: Dms, motivation: str, skill: str, state: dict[str, int], battery: float | None) -> None:
         if self.iterations % self.block == 0:
             self._sums.append(0.0)
+            self._comfort_sums.append(0.0)
         self._sums[-1] += dms.wellbeing()
+        self._comfort_sums[-1] += dms.comfort()
         self.iterations += 1
         self.skill_iterations[(motivation, skill)] += 1
         if self._last_skill is not None and skill != self._last_skill:
@@ -40,12 +45,19 @@ class DmsRecord:
 
     def mean_wellbeing(self, start: float, end: float) -> float | None:
         """Mean wellbeing over the fraction [start, end) of the run, at block resolution."""
-        n = len(self._sums)
+        return self._mean(self._sums, start, end)
+
+    def mean_comfort(self, start: float, end: float) -> float | None:
+        """Mean :meth:`Dms.comfort` over the fraction [start, end) of the run."""
+        return self._mean(self._comfort_sums, start, end)
+
+    def _mean(self, sums: list[float], start: float, end: float) -> float | None:
+        n = len(sums)
         lo, hi = int(round(start * n)), int(round(end * n))
         if hi <= lo:
             return None
         counts = [min(self.block, self.iterations - i * self.block) for i in range(lo, hi)]
-        return sum(self._sums[lo:hi]) / max(sum(counts), 1)
+        return sum(sums[lo:hi]) / max(sum(counts), 1)
 
     def policy(self, dms: Dms) -> list[dict]:
         """The greedy Q policy in each visited state, beside the oracle's choice there, with
@@ -78,6 +90,7 @@ class DmsRecord:
                 "wellbeing": {"first_third": self.mean_wellbeing(0, 1 / 3),
                               "last_third": self.mean_wellbeing(2 / 3, 1),
                               "second_half": self.mean_wellbeing(0.5, 1)},
+                "comfort": {"second_half": self.mean_comfort(0.5, 1)},
                 "flat_battery_iterations": self.flat_battery,
                 "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
