@@ -26,7 +26,7 @@ on a skill never tried there.
 ``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
 Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``, ``dms.state_levels=...``,
-``dms.reward_exponent=...``, ``dms.reward_knee=...``, ``dms.reward=...``, ``dms.deficit_cost=...``,
+``dms.rested_levels=...``, ``dms.reward_exponent=...``, ``dms.reward_knee=...``, ``dms.reward=...``, ``dms.deficit_cost=...``,
 ``dms.shaping_discounted=...``, ``dms.q_tables=...``), which the two baselines do not use; any other
 setting must be the same as in PATH.
 """
@@ -127,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
 
 # Settings only the learned policy reads: the random and oracle runs are the same to the digit
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
-LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.state_levels=", "dms.reward_exponent=", "dms.reward_knee=",
+LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.state_levels=", "dms.rested_levels=", "dms.reward_exponent=",
+                "dms.reward_knee=",
                 "dms.reward=", "dms.deficit_cost=", "dms.shaping_discounted=", "dms.q_tables=")
 
 

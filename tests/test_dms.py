@@ -319,6 +319,34 @@ def test_a_run_that_deepens_its_drive_is_learned_towards_the_deeper_state_and_ru
     assert any("energy@1 ->" in line for line in report(summary))
 
 
+def test_with_rested_levels_resting_with_a_fuller_battery_is_another_q_state():
+    """rested_levels = {energy = 0.1}: rested with the battery's deficit at 0.05 and at 0.15
+    are two states (level bit 0 for energy, state 2 * (2 + 3 * level)); the drives' own
+    states keep their layout, and a step learns towards the state the drives reached."""
+    dms = Dms(DmsConfig(state_in_view=False, q_tables="one", rested_levels={"energy": 0.1}))
+    assert dms.q.q["skills"].shape == (12, 3)   # 3 motivations x 2 levels x (in view or not)
+    p = perception(1)
+    dms.drives = {"play": 0.1, "energy": 0.05}
+    assert dms.state(p, "rest") == {"skills": 4} and dms.state_level({"skills": 4}) == 0
+    dms.drives = {"play": 0.1, "energy": 0.1}                   # a threshold reached is a level
+    assert dms.state(p, "rest") == {"skills": 10} and dms.state_level({"skills": 10}) == 1
+    dms.drives = {"play": 0.15, "energy": 0.9}
+    assert dms.state(p, "energy") == {"skills": 2}              # a dominant drive: no rested level
+    two = Dms(DmsConfig(state_in_view=False, q_tables="one", rested_levels={"play": 0.1, "energy": 0.1}))
+    assert two.q.q["skills"].shape == (24, 3)                   # 4 combinations of the two drives
+    two.drives = {"play": 0.15, "energy": 0.05}
+    assert two.state(p, "rest") == {"skills": 2 * (2 + 3 * 2)}  # bits in name order: energy 0, play 1
+
+
+@pytest.mark.parametrize("levels, what", [({"sleep": 0.1}, "rested_levels: 'sleep' is no drive"),
+                                          ({"energy": 0.2}, r"rested_levels.energy: .*\(0, rest_below = 0.2\)"),
+                                          ({"energy": float("nan")}, "rested_levels.energy"),
+                                          ({"energy": 0.0}, "rested_levels.energy")])
+def test_bad_rested_levels_are_a_clear_config_error(levels, what):
+    with pytest.raises(ValueError, match=what):
+        DmsConfig(rested_levels=levels)
+
+
 @pytest.mark.parametrize("levels, what", [([0.0], r"state_levels\[0\]: .*\(0, 1\)"),
                                           ([0.3, float("nan")], r"state_levels\[1\]"),
                                           ([0.5, 0.3], "state_levels: thresholds must increase")])

@@ -172,6 +172,16 @@ class DmsConfig(Config):
     # (README, "The DMS"), [0.4]: chasing was greedy in the deep energy state on 13 of the 19
     # seeds that visited it, agreement in every visited state on 7 of 36 (13). Not shipped.
     state_levels: list[float] = msgspec.field(default_factory=list)
+    # Thresholds of drives in the rested state (every drive below rest_below): the state
+    # says, for each drive named, whether it is at or above its threshold (bit i of the
+    # level, drives in name order), so that resting with a full battery and resting with
+    # one that is nearly low are two states. {}: one rested state (seed 001). Without it a
+    # chase when rested leads back to the same state whatever battery it spent, and the
+    # recharge that keeps the battery full is valued as if it bought nothing beyond its run:
+    # over 36 seeds the oracle that recharges when rested beat the one that chases then on
+    # the squared drives the Q reward is made of too (README, "the benchmark's oracle
+    # recharges when rested"), while the learned DMS chased when rested on 22 seeds.
+    rested_levels: dict[str, float] = {}
     # "per_target": seed 001's object Q-learning, a table per target over the skills acting
     # on it, each update adding the collateral change of the other tables' values. "one": a
     # single table over the skills (Q-learning over options), the state the dominant
@@ -254,6 +264,14 @@ class DmsConfig(Config):
         if any(b <= a for a, b in zip(self.state_levels, self.state_levels[1:])):
             raise ValueError(f"state_levels: thresholds must increase, got {self.state_levels}")
         check_range("rest_below", self.rest_below, 0.0, 1.0)
+        drive_names = [d.name for d in self.drives]
+        for name, level in self.rested_levels.items():
+            if name not in drive_names:
+                raise ValueError(f"rested_levels: {name!r} is no drive (expected one of {drive_names})")
+            if not (math.isfinite(level) and 0.0 < level < self.rest_below):
+                # At or above rest_below the drive is dominant, never rested: nothing to split.
+                raise ValueError(f"rested_levels.{name}: a rested drive's threshold must be in (0, rest_below "
+                                 f"= {self.rest_below}), got {level}")
         check_range("reward_exponent", self.reward_exponent, 1.0)
         check_range("reward_knee", self.reward_knee, 0.0, 1.0)
         if self.reward_knee and self.reward_exponent == 1.0:
@@ -295,6 +313,12 @@ class DmsConfig(Config):
     @property
     def motivations(self) -> list[str]:
         return [*(d.name for d in self.drives), REST]
+
+    @property
+    def levels(self) -> int:
+        """Levels a motivation's Q state has: its drive's (state_levels) or, rested, every
+        combination of the rested_levels drives."""
+        return max(len(self.state_levels) + 1, 2 ** len(self.rested_levels))
 
     @property
     def targets(self) -> list[str]:
@@ -397,7 +421,7 @@ class Dms:
         else:
             self.actions = {t: [s.name for s in self.skills if s.target == t] for t in self.targets}
         if self.q is None:
-            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * (len(c.state_levels) + 1) * 2
+            self.q = ObjectQLearning(c.q, {t: len(c.motivations) * c.levels * 2
                                            for t in self.actions},
                                      {t: len(a) for t, a in self.actions.items()})
         self.rng = np.random.default_rng(self.seed)
@@ -463,7 +487,11 @@ class Dms:
         return {t: 2 * m + (1 if c.state_in_view and p.visible.get(t, False) else 0) for t in self.actions}
 
     def level(self, motivation: str) -> int:
-        """How many of ``state_levels`` the drive of ``motivation`` has reached (0 at rest)."""
+        """How many of ``state_levels`` the drive of ``motivation`` has reached; at rest, bit i
+        set for the i-th drive of ``rested_levels`` (by name) at or above its threshold."""
+        if motivation == REST:
+            return sum(1 << i for i, (name, at) in enumerate(sorted(self.config.rested_levels.items()))
+                       if self.drives.get(name, 0.0) >= at)
         drive = self.drives.get(motivation)
         return 0 if drive is None else bisect.bisect_right(self.config.state_levels, drive)
 
