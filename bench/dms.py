@@ -6,11 +6,11 @@ chase_ball / recharge / rest) in lockstep on the services' own code (mdb.lab), t
 with the learned DMS (`policy = "q"`), with a uniform-random skill choice and with the
 hand-written oracle policy (recharge when energy dominates, chase when play does, rest
 otherwise, or the skill `[dms] oracle_skills` names for a motivation: the full experiment's
-oracle recharges when rested, standing still once the battery is full). Per seed: mean wellbeing over the second half for each policy, and beside it the
-mean comfort (`comfort_second_half`: 1 - the mean of the drives raised to
-`dms.reward_exponent`, what the Q update's reward is the change of, so that each policy is
-also scored as the learner scores it);
-`normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
+oracle recharges when rested, standing still once the battery is full). Per seed: mean
+wellbeing over the second half for each policy, and beside it the mean comfort
+(`comfort_second_half`: 1 - the mean of the drives raised to `dms.reward_exponent`, what
+the Q update's reward is the change of, so that each policy is also scored as the learner
+scores it); `normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
 battery; the greedy Q policy in each visited state against the oracle's choice
 (`policy_agreement`), with the Q updates the greedy skill has had there (`greedy_updates`;
 0: never tried, greedy on its initial value); skill switches per 100 iterations; each

@@ -240,8 +240,8 @@ class DmsConfig(Config):
     # reward = "change" only. False: the change of comfort as it is, comfort(s') - comfort(s).
     # True: the comfort the run ends at discounted as the next state's value is,
     # gamma^k (comfort(s') - 1) - (comfort(s) - 1) for a run of k periods of decision_every
-    # iterations (k = 1, one choice, without deficit_cost): the potential-based shaping of Ng et al. 1999, which leaves the policy
-    # the deficit term's. Undiscounted, the change adds (1 - gamma^k) times the deficit the
+    # iterations (k = 1, one choice, without deficit_cost): the potential-based shaping of
+    # Ng et al. 1999, which leaves the policy the deficit term's. Undiscounted, the change adds (1 - gamma^k) times the deficit the
     # run ends at, a cost of that end state's deficit over the whole run: a run that ends
     # better than it went (a recharge, a chase ending in a catch) is charged as if the robot
     # had been that comfortable all along, one that ends worse (a rest) as if it had been
