@@ -10,8 +10,8 @@ oracle recharges when rested, standing still once the battery is full). Per seed
 wellbeing over the second half for each policy, and beside it the mean comfort
 (`comfort_second_half`: 1 - the mean of the drives raised to `dms.reward_exponent`, what
 the Q update's reward is the change of, so that each policy is also scored as the learner
-scores it); `normalized_wellbeing` = (learned - random) / (oracle - random); iterations with a flat
-battery; the greedy Q policy in each visited state against the oracle's choice
+scores it); `normalized_wellbeing` = (learned - random) / (oracle - random); iterations
+with a flat battery; the greedy Q policy in each visited state against the oracle's choice
 (`policy_agreement`), with the Q updates the greedy skill has had there (`greedy_updates`;
 0: never tried, greedy on its initial value); skill switches per 100 iterations; each
 skill's runs by what ended them (`skill_endings`: its period, a catch, its max_iterations,
@@ -26,8 +26,8 @@ on a skill never tried there.
 ``--baselines PATH`` (repeatable) takes the random and oracle runs from earlier results of the same
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
 Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``, ``dms.state_levels=...``,
-``dms.rested_levels=...``, ``dms.reward_exponent=...``, ``dms.reward_knee=...``, ``dms.reward=...``, ``dms.deficit_cost=...``,
-``dms.shaping_discounted=...``, ``dms.q_tables=...``), which the two baselines do not use; any other
+``dms.rested_levels=...``, ``dms.reward_exponent=...``, ``dms.reward_knee=...``, ``dms.reward=...``,
+``dms.deficit_cost=...``, ``dms.shaping_discounted=...``, ``dms.q_tables=...``), which the two baselines do not use; any other
 setting must be the same as in PATH.
 """
 
@@ -128,8 +128,7 @@ def main(argv: list[str] | None = None) -> int:
 # Settings only the learned policy reads: the random and oracle runs are the same to the digit
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
 LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.state_levels=", "dms.rested_levels=", "dms.reward_exponent=",
-                "dms.reward_knee=",
-                "dms.reward=", "dms.deficit_cost=", "dms.shaping_discounted=", "dms.q_tables=")
+                "dms.reward_knee=", "dms.reward=", "dms.deficit_cost=", "dms.shaping_discounted=", "dms.q_tables=")
 
 
 def _compared_settings(settings: list[str] | None) -> list[str]:

@@ -181,6 +181,8 @@ class DmsConfig(Config):
     # over 36 seeds the oracle that recharges when rested beat the one that chases then on
     # the squared drives the Q reward is made of too (README, "the benchmark's oracle
     # recharges when rested"), while the learned DMS chased when rested on 22 seeds.
+    # Measured (README, "The DMS"), {energy = 0.1}: each rested state learned from half the
+    # choices, the lower one still chased, worse on 10 of the 12 tuned seeds. Not shipped.
     rested_levels: dict[str, float] = {}
     # "per_target": seed 001's object Q-learning, a table per target over the skills acting
     # on it, each update adding the collateral change of the other tables' values. "one": a
@@ -241,8 +243,8 @@ class DmsConfig(Config):
     # True: the comfort the run ends at discounted as the next state's value is,
     # gamma^k (comfort(s') - 1) - (comfort(s) - 1) for a run of k periods of decision_every
     # iterations (k = 1, one choice, without deficit_cost): the potential-based shaping of
-    # Ng et al. 1999, which leaves the policy the deficit term's. Undiscounted, the change adds (1 - gamma^k) times the deficit the
-    # run ends at, a cost of that end state's deficit over the whole run: a run that ends
+    # Ng et al. 1999, which leaves the policy the deficit term's. Undiscounted, the change
+    # adds (1 - gamma^k) times the deficit the run ends at, a cost of that end state's deficit over the whole run: a run that ends
     # better than it went (a recharge, a chase ending in a catch) is charged as if the robot
     # had been that comfortable all along, one that ends worse (a rest) as if it had been
     # that short of it, and by more the longer it ran.

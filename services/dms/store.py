@@ -52,11 +52,12 @@ class QStore:
         for t, s, a, *_ in rows:
             table = ql.q.get(t)
             if table is not None and (s >= table.shape[0] or a >= table.shape[1]):
-                # States of more drive levels ([dms] state_levels, rested_levels) or skills that are gone
-                # would be dropped in silence.
+                # States of more drive levels ([dms] state_levels, rested_levels) or skills
+                # that are gone would be dropped in silence.
                 raise ValueError(f"{self.path}: holds Q table {t!r} state {s} action {a}, beyond this "
                                  f"configuration's {table.shape[0]} states x {table.shape[1]} actions "
-                                 f"([dms] state_levels, rested_levels, skills); move the file away or set them back")
+                                 f"([dms] state_levels, rested_levels, skills); move the file away or set "
+                                 "them back")
         for t, s, a, v in rows:   # every row fits: checked above
             table = ql.q.get(t)
             if table is not None:
