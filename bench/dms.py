@@ -27,7 +27,8 @@ on a skill never tried there.
 deployment, iterations and seeds, and runs the learned DMS only: for variants of the
 Q-learning (``--set dms.q.FIELD=...``, ``dms.state_in_view=...``, ``dms.state_levels=...``,
 ``dms.rested_levels=...``, ``dms.reward_exponent=...``, ``dms.reward_knee=...``, ``dms.reward=...``,
-``dms.deficit_cost=...``, ``dms.shaping_discounted=...``, ``dms.q_tables=...``), which the two baselines do not use; any other
+``dms.deficit_cost=...``, ``dms.shaping_discounted=...``, ``dms.q_tables=...``, ``dms.values=...``,
+``dms.drive_model.FIELD=...``), which the two baselines do not use; any other
 setting must be the same as in PATH.
 """
 
@@ -127,8 +128,9 @@ def main(argv: list[str] | None = None) -> int:
 
 # Settings only the learned policy reads: the random and oracle runs are the same to the digit
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
-LEARNED_ONLY = ("dms.q.", "dms.state_in_view=", "dms.state_levels=", "dms.rested_levels=", "dms.reward_exponent=",
-                "dms.reward_knee=", "dms.reward=", "dms.deficit_cost=", "dms.shaping_discounted=", "dms.q_tables=")
+LEARNED_ONLY = ("dms.q.", "dms.values=", "dms.drive_model.", "dms.state_in_view=", "dms.state_levels=",
+                "dms.rested_levels=", "dms.reward_exponent=", "dms.reward_knee=", "dms.reward=", "dms.deficit_cost=",
+                "dms.shaping_discounted=", "dms.q_tables=")
 
 
 def _compared_settings(settings: list[str] | None) -> list[str]:

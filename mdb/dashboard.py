@@ -39,7 +39,7 @@ def blueprint(robot: str = "aibo") -> rrb.Blueprint:
             rrb.Horizontal(
                 rrb.TimeSeriesView(name="drives and wellbeing", contents=["dms/drives/**", "dms/wellbeing",
                                                                           "dms/satisfaction"]),
-                rrb.TimeSeriesView(name="Q values", origin="dms/q"),
+                rrb.TimeSeriesView(name="Q values and planned values", contents=["dms/q/**", "dms/planned/**"]),
                 rrb.TextLogView(name="motivation and decisions",
                                contents=["dms/motivation", "dms/skill_endings", "behavior/decision"]),
             ),

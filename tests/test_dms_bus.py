@@ -20,9 +20,11 @@ def perception(seq, battery):
                                "battery": battery, "head_angle": 0.0, "bump": 0.0})
 
 
-def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router, session, tmp_path):
+@pytest.mark.parametrize("values", ["q", "drive_model"])
+def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router, session, tmp_path, values):
+    """values = "drive_model": the drive model's runs are kept across the restart too."""
     conf = tmp_path / "dms.toml"
-    conf.write_text(f'[dms]\ndb_path = "{tmp_path / "q.sqlite"}"\ndecision_every = 2\n')
+    conf.write_text(f'[dms]\ndb_path = "{tmp_path / "q.sqlite"}"\ndecision_every = 2\nvalues = "{values}"\n')
     watch = AliveWatch(session, keys.alive("aibo"))
     proc = spawn(["run", "dms", "--config", str(conf)], router)
     try:
@@ -44,6 +46,8 @@ def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router
         assert st.counters.get("skill_endings.period", 0) >= 1
         updates = st.extra["q_updates"]
         assert updates > 0
+        runs = st.extra.get("drive_model_runs")
+        assert (runs is None) == (values == "q") and (runs is None or runs > 0)
         assert terminate(proc) == 0
         proc = spawn(["run", "dms", "--config", str(conf)], router)
         watch.wait_join("dms")
@@ -51,6 +55,8 @@ def test_dms_publishes_satisfaction_per_seq_learns_and_keeps_its_q_tables(router
         pub.put(encode(perception(41, battery=0.2)))
         st = wait_status(session, "aibo", "dms", lambda st: st.extra.get("q_updates", 0) >= updates)
         assert st.extra["q_updates"] >= updates  # restored, not started from scratch
+        if runs is not None:
+            assert st.extra["drive_model_runs"] >= runs  # the drive model's runs restored too
     finally:
         terminate(proc)
         watch.close()

@@ -42,12 +42,14 @@ import numpy as np
 
 from mdb.config import Config, check_choice, check_range
 from mdb.messages import Perception
+from services.dms.drive_model import DriveModel, DriveModelConfig, RunTrace
 from services.dms.qlearning import ObjectQLearning, QConfig
 
 REST = "rest"
 POLICIES = ("q", "random", "oracle")
 REWARDS = ("change", "cost", "excess_cost")
 Q_TABLES = ("per_target", "one")
+VALUES = ("q", "drive_model")
 ONE_TABLE = "skills"   # the single table's name (q_tables = "one"): in the store and in q_values
 DriveKind = Literal["growing", "deficit"]
 SkillState = Literal["ready", "activated", "blocked"]
@@ -250,12 +252,24 @@ class DmsConfig(Config):
     # that short of it, and by more the longer it ran.
     shaping_discounted: bool = False
     q: QConfig = QConfig()
+    # What the q policy chooses by. "q": the Q tables (seed 001). "drive_model": once every
+    # skill has run drive_model.min_runs times (the Q tables' exploration until then), the
+    # values planned at the robot's actual drives with a model of what each skill does to
+    # them, learned from its runs under every motivation (services/dms/drive_model.py): a
+    # chase when rested is valued by the battery it spends, which the rested Q state, the
+    # same whatever the battery, cannot see. The Q tables go on learning beside it.
+    values: str = "q"
+    drive_model: DriveModelConfig = DriveModelConfig()
     db_path: str = ""                 # "": dms.sqlite in the run directory
 
     def __post_init__(self) -> None:
         check_choice("policy", self.policy, POLICIES)
         check_choice("reward", self.reward, REWARDS)
         check_choice("q_tables", self.q_tables, list(Q_TABLES))
+        check_choice("values", self.values, VALUES)
+        if self.values == "drive_model" and self.reward == "excess_cost":
+            raise ValueError("values: \"drive_model\" replays runs from other drives, where the mean deficit "
+                             "so far that reward = \"excess_cost\" subtracts is not known; use \"change\" or \"cost\"")
         if self.q_tables == "one" and self.state_in_view:
             raise ValueError("q_tables: \"one\" holds the dominant motivation alone as its state; set "
                              "state_in_view = false (each target's view is a per-target table's state)")
@@ -385,6 +399,7 @@ class Decision:
     iteration: int
     allowed: dict[str, list[int]] | None = None   # per target, the actions not blocked at the choice
     cost: float = 0.0       # the discounted deficits of the iterations it ran (cost rewards, deficit_cost)
+    trace: RunTrace | None = None   # what each iteration of it did (values = "drive_model")
 
 
 @dataclass
@@ -430,6 +445,9 @@ class Dms:
         self.drives = self.drives or {d.name: d.initial for d in c.drives}
         self.states = {s.name: "ready" for s in self.skills}
         self._blocks = {s.name: dict(s.blocked_above) for s in c.skills}
+        self.model = DriveModel(c) if c.values == "drive_model" else None
+        self._sensors: dict[str, float] = {}   # the deficit drives' sensors at the last iteration
+        self.at: tuple[bool, ...] = ()          # per drive model target, whether the robot is at it now
 
     # --- drives ---------------------------------------------------------------------
 
@@ -462,7 +480,8 @@ class Dms:
         return (p.visible.get(target, False) and p.sensors.get(f"{target}_distance", 1e9) < c.catch_distance
                 and abs(p.sensors.get(f"{target}_angle", 1e9)) < c.catch_angle)
 
-    def _update_drives(self, p: Perception) -> None:
+    def _update_drives(self, p: Perception) -> float:
+        """Update the drives from ``p``; the seconds since the last perception."""
         dt = 0.0 if self.last_stamp is None else max(0.0, p.stamp - self.last_stamp)
         self.last_stamp = p.stamp
         for d in self.config.drives:
@@ -475,6 +494,17 @@ class Dms:
             else:
                 continue
             self.drives[d.name] = float(min(max(value, 0.0), 1.0))
+        return dt
+
+    def _trace(self, p: Perception, dt: float) -> None:
+        """Add this iteration to the active run's trace (the drive model learns from it)."""
+        model = self.model
+        changes = [p.sensors[s] - self._sensors[s] if s in p.sensors and s in self._sensors else 0.0
+                   for s in model.sensors]
+        self._sensors.update({s: p.sensors[s] for s in model.sensors if s in p.sensors})
+        self.at = tuple(self._caught(p, t) for t in model.targets)
+        if self.active is not None and self.active.trace is not None:
+            self.active.trace.add(dt, changes, list(self.at))
 
     # --- skills ---------------------------------------------------------------------
 
@@ -519,7 +549,9 @@ class Dms:
     def step(self, p: Perception) -> tuple[Skill, bool]:
         """One iteration: update drives; learn and choose when due. (active skill, changed)."""
         self.iteration += 1
-        self._update_drives(p)
+        dt = self._update_drives(p)
+        if self.model is not None:
+            self._trace(p, dt)
         if self._accrues:
             deficit = 1.0 - self.comfort()
             if self.active is not None:
@@ -550,6 +582,8 @@ class Dms:
             tally[0] += 1
             tally[1] += reward
             tally[2] += self.iteration - self.active.iteration
+            if self.model is not None and self.active.trace is not None:
+                self.model.add(self.active.skill.name, self.active.trace)
             if self.config.policy == "q":
                 table = self._table(self.active.skill)
                 self.q.update(table, self.actions[table].index(self.active.skill.name), self.active.state, state,
@@ -559,7 +593,8 @@ class Dms:
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:
             self.motivation_changes += 1
-        self.active = Decision(skill, state, self.comfort(), self.iteration, allowed)
+        self.active = Decision(skill, state, self.comfort(), self.iteration, allowed,
+                               trace=RunTrace(at=self.at) if self.model is not None else None)
         self.motivation_at_choice = motivation
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
@@ -632,11 +667,19 @@ class Dms:
             names = sorted({s.name for s in self.skills if s.name not in blocked})
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
+        if self.planning:
+            name = self.model.best(self.drives, blocked, self.at)
+            return next(s for s in self.skills if s.name == name)
         by_skill = {name: [(t, a) for t in self.actions for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
         table, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))
         name = self.actions[table][action]
         return next(s for s in self.skills if s.name == name and self._table(s) == table)
+
+    @property
+    def planning(self) -> bool:
+        """Whether the q policy chooses by the drive model's planned values now."""
+        return self.config.policy == "q" and self.model is not None and self.model.ready
 
     def _table(self, skill: Skill) -> str:
         """The Q table that holds ``skill``: its target's, or the one table."""
@@ -650,6 +693,20 @@ class Dms:
         """The skill the Q tables value most in ``state`` (no exploration)."""
         target, action = self.q.greedy(state, self._allowed(set(blocked)))
         return self.actions[target][action]
+
+    def planned(self, visited: list[tuple[dict[str, float], tuple[bool, ...]]],
+                motivation: str) -> tuple[str, str, int]:
+        """With the drive model planning: the skill its values choose most often at the
+        ``visited`` drives (and the targets the robot was at) of a state, the oracle's most
+        frequent choice there, each with the skills blocked at those drives, and the runs
+        the model holds of the former."""
+        planned, oracle = Counter(), Counter()
+        for drives, at in visited:
+            blocked = self.model.blocked_at(drives)
+            planned[self.model.best(drives, blocked, at)] += 1
+            oracle[self.oracle(motivation, blocked)] += 1
+        greedy = planned.most_common(1)[0][0]
+        return greedy, oracle.most_common(1)[0][0], len(self.model.runs[greedy])
 
     def updates(self, state: dict[str, int], skill: str) -> int:
         """The Q updates ``skill`` has had in ``state``, over every Q table that holds it:

@@ -19,6 +19,9 @@ class DmsRecord:
     switches: int = 0
     flat_battery: int = 0
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
+    # Q state -> the drives of every iteration in it and the targets the robot was at (with
+    # the DMS's drive model only: its choice depends on them, not on the state alone)
+    visited_drives: dict[tuple, list[tuple[dict[str, float], tuple[bool, ...]]]] = field(default_factory=dict)
     exploiting_from: int | None = None    # the iteration the exploitation phase began (alpha at its minimum)
     _sums: list[float] = field(default_factory=list)
     # The same per block of Dms.comfort: what the Q update's reward is made of (wellbeing
@@ -39,7 +42,10 @@ class DmsRecord:
         self._last_skill = skill
         if battery is not None and battery <= self.flat_below:
             self.flat_battery += 1
-        self.visited[tuple(sorted(state.items()))] = motivation
+        key = tuple(sorted(state.items()))
+        self.visited[key] = motivation
+        if dms.model is not None:
+            self.visited_drives.setdefault(key, []).append((dict(dms.drives), dms.at))
         if self.exploiting_from is None and dms.q.exploiting:
             self.exploiting_from = self.iterations
 
@@ -62,15 +68,23 @@ class DmsRecord:
     def policy(self, dms: Dms) -> list[dict]:
         """The greedy Q policy in each visited state, beside the oracle's choice there, with
         the Q updates the greedy skill has had in that state (0: it was never tried there, and
-        it is greedy on its initial value)."""
+        it is greedy on its initial value). Once the drive model plans (values =
+        "drive_model"), the greedy choice depends on the drives: a row holds the skill the
+        planned values choose most often at the drives of the iterations in that state, the
+        oracle's most frequent choice at the same drives, both with the skills blocked there
+        (and the planned values at the targets the robot was at),
+        and the runs the model holds of the former as its updates."""
         rows = []
         for state, motivation in sorted(self.visited.items()):
             s = dict(state)
             in_view = {t: bool(v % 2) for t, v in s.items()} if dms.config.state_in_view else {}
-            greedy = dms.greedy(s)
+            if dms.planning:
+                greedy, oracle, updates = dms.planned(self.visited_drives[state], motivation)
+            else:
+                greedy = dms.greedy(s)
+                oracle, updates = dms.oracle(motivation), dms.updates(s, greedy)
             rows.append({"motivation": motivation, "in_view": in_view, "level": dms.state_level(s),
-                         "greedy": greedy, "oracle": dms.oracle(motivation),
-                         "greedy_updates": dms.updates(s, greedy)})
+                         "greedy": greedy, "oracle": oracle, "greedy_updates": updates})
         return rows
 
     def summary(self, dms: Dms) -> dict:

@@ -28,6 +28,9 @@ class DmsService:
         self.store = QStore(path)
         if self.store.load(self.dms.q):
             rt.log.info("Q tables restored from %s (%d updates)", path, self.dms.q.updates)
+        if self.dms.model is not None and self.store.load_runs(self.dms.model):
+            rt.log.info("drive model restored from %s (%s runs)", path,
+                        ", ".join(f"{k} {len(v)}" for k, v in self.dms.model.runs.items()))
         self.record = DmsRecord()
         self.needs = sorted({d.sensor for d in conf.drives if d.kind == "deficit"})
         self.tracer = Tracer(rt.recording(f"{NAME}-{rt.instance}"))
@@ -45,6 +48,8 @@ class DmsService:
         skill, changed = self.dms.step(p)
         if self.dms.q.updates != updates:
             self.store.save(self.dms.q)
+            if self.dms.model is not None:
+                self.store.save_runs(self.dms.model)
         if changed:
             self.rt.log.info("iteration %d: skill %s (motivation %s), drives %s", p.seq, skill.name,
                              skill.motivation, {k: round(v, 2) for k, v in self.dms.drives.items()})
@@ -60,10 +65,14 @@ class DmsService:
         self.mot_pub.put(Motivation(stamp=p.stamp, seq=p.seq, motivation=skill.motivation, skill=skill.name,
                                     skill_state=self.dms.states[skill.name], drives=dict(self.dms.drives),
                                     wellbeing=wellbeing, q_values=q_values, actuators=dict(skill.actuators)))
+        model = self.dms.model
         self.rt.set_status(skill=skill.name, motivation=skill.motivation, wellbeing=wellbeing,
-                           drives=dict(self.dms.drives), q_updates=self.dms.q.updates)
+                           drives=dict(self.dms.drives), q_updates=self.dms.q.updates,
+                           **({} if model is None else {"drive_model_runs": sum(map(len, model.runs.values()))}))
         drives = dict(self.dms.drives)
         ended = self.dms.ended
+        # What the drive model's values say at these drives, once they choose ([dms] values).
+        planned = self.dms.model.skill_values(drives, self.dms.at) if self.dms.planning else {}
 
         def log(rec: rr.RecordingStream) -> None:
             rec.set_time("iteration", sequence=p.seq)
@@ -74,6 +83,8 @@ class DmsService:
             for target, row in q_values.items():
                 for action, v in row.items():
                     rec.log(f"dms/q/{target}/{action}", rr.Scalars(v))
+            for name, v in planned.items():
+                rec.log(f"dms/planned/{name}", rr.Scalars(v))
             if changed:
                 rec.log("dms/motivation", rr.TextLog(f"{skill.name} ({skill.motivation})"))
             if ended is not None:
@@ -90,6 +101,8 @@ class DmsService:
 
     def close(self) -> None:
         self.store.save(self.dms.q)
+        if self.dms.model is not None:
+            self.store.save_runs(self.dms.model)
         self.store.close()
         self.tracer.close()
         if self.rt.context.run_dir is not None:

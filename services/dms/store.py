@@ -1,10 +1,15 @@
-"""Q tables in SQLite, so that what the DMS learned survives restarts."""
+"""Q tables, and the drive model's runs, in SQLite, so that what the DMS learned survives
+restarts."""
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
+
+from services.dms.drive_model import DriveModel, Run
 from services.dms.qlearning import ObjectQLearning
 
 SCHEMA = """
@@ -13,6 +18,8 @@ CREATE TABLE IF NOT EXISTS q (target TEXT, state INTEGER, action INTEGER, value 
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value REAL);
 CREATE TABLE IF NOT EXISTS visits (target TEXT, state INTEGER, action INTEGER, n INTEGER,
                                    PRIMARY KEY (target, state, action));
+CREATE TABLE IF NOT EXISTS drive_runs (n INTEGER PRIMARY KEY, skill TEXT, at TEXT, iterations INTEGER,
+                                       seconds BLOB, sensors BLOB, caught BLOB);
 """
 
 
@@ -72,6 +79,38 @@ class QStore:
         ql.temperature = meta.get("temperature", ql.temperature)
         ql.updates = int(meta.get("updates", ql.updates))
         return True
+
+    def save_runs(self, model: DriveModel) -> None:
+        """Replace the stored runs with the drive model's kept runs (oldest first per skill)."""
+        rows = [(skill, json.dumps(list(run.at)), len(run.seconds), run.seconds.astype("<f8").tobytes(),
+                 run.sensors.astype("<f8").tobytes(), run.caught.astype(np.uint8).tobytes())
+                for skill, runs in model.runs.items() for run in runs]
+        with self.db:
+            self.db.execute("BEGIN")
+            self.db.execute("DELETE FROM drive_runs")
+            self.db.executemany("INSERT INTO drive_runs (skill, at, iterations, seconds, sensors, caught) "
+                                "VALUES (?,?,?,?,?,?)", rows)
+            self.db.execute("COMMIT")
+
+    def load_runs(self, model: DriveModel) -> int:
+        """Give the drive model the stored runs; how many there were."""
+        runs = []
+        widths = (len(model.deficits), len(model.targets))
+        for n, skill, at, k, seconds, sensors, caught in self.db.execute(
+                "SELECT n, skill, at, iterations, seconds, sensors, caught FROM drive_runs ORDER BY n"):
+            if skill not in model.runs:
+                raise ValueError(f"{self.path}: holds drive model runs of skill {skill!r}, which this "
+                                 f"configuration does not have ({sorted(model.runs)}); move the file away")
+            run = Run(np.frombuffer(seconds, "<f8").copy(), np.frombuffer(sensors, "<f8").copy(),
+                      np.frombuffer(caught, np.uint8).astype(bool), tuple(json.loads(at)))
+            if run.sensors.size != k * widths[0] or run.caught.size != k * widths[1] or len(run.at) not in (0, widths[1]):
+                raise ValueError(f"{self.path}: drive model run {n} ({skill}) is not of {widths[0]} deficit "
+                                 f"drives and {widths[1]} targets, as this configuration's drives and skills "
+                                 "are; move the file away")
+            run.sensors, run.caught = run.sensors.reshape(k, widths[0]), run.caught.reshape(k, widths[1])
+            runs.append((skill, run))
+        model.restore(runs)
+        return len(runs)
 
     def close(self) -> None:
         self.db.close()

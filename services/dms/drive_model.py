@@ -1,0 +1,342 @@
+"""A learned model of what each skill does to the drives, and the values planned with it.
+
+Seed 001's Q-learning values a skill in a state (the dominant motivation) by the rewards of
+its runs there. With the state the motivation alone, a chase when rested leads back to the
+rested state whatever battery it spent, so its cost (the dock search it brings nearer) is
+never seen, and a rested state is visited too seldom for the values to separate anyway.
+
+This model keeps, for each skill, the newest runs it made under any motivation and policy,
+each as what happened on every iteration of it: the seconds that passed, the change of each
+deficit drive's sensor (the battery) and which targets were caught. A run is replayed from
+any drives: the growing drives grow with the seconds and drop at each catch of their target,
+the deficit drives follow the sensor's changes, and the run ends where the DMS would end it
+(its working mode, its becoming blocked, a change of the dominant motivation), its reward
+counted as the Q update counts it. Replaying every kept run from every point of a grid over
+the drives gives a semi-Markov decision process on the drives themselves, which value
+iteration solves: the value of each skill at the robot's actual drives (Dyna's planning with
+a learned model, Sutton 1990; the options' model of Sutton, Precup and Singh 1999).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mdb.config import Config, check_range
+
+if TYPE_CHECKING:  # the DMS's configuration; core imports this module
+    from services.dms.core import DmsConfig
+
+MAX_GRID_POINTS = 20_000   # grid ** drives: three drives at 27 points per drive
+
+
+class DriveModelConfig(Config):
+    grid: int = 21          # points per drive on [0, 1]: the drives' grid the values are planned on
+    runs_kept: int = 30     # the newest runs kept per skill
+    min_runs: int = 3       # every skill this many runs before the planned values choose
+    sweeps: int = 60        # value-iteration sweeps after each new run (from the last values)
+    # Plan on the drives and the place: which targets the robot is at (caught: near and in
+    # front). Resting beside the ball keeps the play drive at 0 and resting on the dock
+    # charges, resting elsewhere does neither, and the drives alone cannot say where the
+    # robot is; a recharge ends on the dock, a chase at the ball. A skill is valued at a
+    # place from its runs that began there (all its runs while it has fewer than min_runs
+    # there), each leading to the drives and the place it ended at. False: the drives
+    # alone, every run of a skill counting wherever the robot is.
+    at_targets: bool = True
+
+    def __post_init__(self) -> None:
+        check_range("grid", self.grid, 2)
+        check_range("runs_kept", self.runs_kept, 1)
+        check_range("min_runs", self.min_runs, 1)
+        check_range("sweeps", self.sweeps, 1)
+
+
+@dataclass
+class Run:
+    """What one skill run did, iteration by iteration (the iteration it ended on last)."""
+
+    seconds: np.ndarray      # (k,) robot time of each iteration
+    sensors: np.ndarray      # (k, deficit drives) change of each deficit drive's sensor
+    caught: np.ndarray       # (k, targets) bool
+    at: tuple[bool, ...] = ()   # per target, whether the robot was at it when the skill was chosen
+
+
+@dataclass
+class RunTrace:
+    """A run being recorded: one :meth:`add` per iteration after the choice."""
+
+    at: tuple[bool, ...] = ()   # per target, whether the robot was at it at the choice
+    seconds: list[float] = field(default_factory=list)
+    sensors: list[list[float]] = field(default_factory=list)
+    caught: list[list[bool]] = field(default_factory=list)
+
+    def add(self, seconds: float, sensor_changes: list[float], caught: list[bool]) -> None:
+        self.seconds.append(seconds)
+        self.sensors.append(sensor_changes)
+        self.caught.append(caught)
+
+    def run(self, deficits: int, targets: int) -> Run:
+        return Run(np.asarray(self.seconds, float), np.asarray(self.sensors, float).reshape(-1, deficits),
+                   np.asarray(self.caught, bool).reshape(-1, targets), tuple(self.at))
+
+
+class DriveModel:
+    """The kept runs of every skill and the values planned from them (see the module)."""
+
+    def __init__(self, config: "DmsConfig") -> None:
+        self.config = config
+        c = config.drive_model
+        self.names = list(dict.fromkeys(s.name for s in config.skills))
+        self.skills = {name: next(s for s in config.skills if s.name == name) for name in self.names}
+        self.drives = list(config.drives)
+        self.deficits = [d for d in self.drives if d.kind == "deficit"]
+        self.sensors = [d.sensor for d in self.deficits]
+        self.targets = list(dict.fromkeys([*(d.target for d in self.drives), *(s.target for s in config.skills)]))
+        n = len(self.drives)
+        if c.grid ** n > MAX_GRID_POINTS:
+            raise ValueError(f"drive_model.grid: {c.grid} points for each of {n} drives is {c.grid ** n} grid "
+                             f"points, more than {MAX_GRID_POINTS}")
+        self.axis = np.linspace(0.0, 1.0, c.grid)
+        self.points = np.array(list(itertools.product(self.axis, repeat=n)), float)   # (P, n)
+        self.runs: dict[str, list[Run]] = {name: [] for name in self.names}
+        # Per skill, per kept run, replayed from every grid point: (reward, discount, corner
+        # indices, corner weights) of the point it ends at.
+        self._outcomes: dict[str, list[tuple[np.ndarray, ...]]] = {name: [] for name in self.names}
+        # The places planned on: every combination of being at each target, or (at_targets
+        # off) None, one place for everywhere.
+        self.places: list[tuple[bool, ...] | None] = (
+            list(itertools.product((False, True), repeat=len(self.targets))) if c.at_targets else [None])
+        # Per skill, per place (``Run.at``; None: every run): the replays stacked for a sweep.
+        self._stacked: dict[str, dict[tuple | None, tuple[np.ndarray, ...]]] = {}
+        self.available = {name: ~self._blocked(name, self.points) for name in self.names}
+        self.values = np.zeros((len(self.places), len(self.points)))   # per place, per grid point
+        # (skill, place) -> its value at every grid point
+        self.q: dict[tuple[str, tuple | None], np.ndarray] = {}
+
+    # --- learning -------------------------------------------------------------------
+
+    def add(self, skill: str, trace: RunTrace) -> None:
+        """Keep an ended run of ``skill`` (one iteration at least) and plan again."""
+        if trace.seconds:
+            self.keep(skill, trace.run(len(self.deficits), len(self.targets)))
+
+    def restore(self, runs: list[tuple[str, Run]]) -> None:
+        """Keep stored runs, oldest first, and plan once (the DMS's store at a restart)."""
+        for skill, run in runs:
+            self.keep(skill, run, plan=False)
+        if runs:
+            self._plan(self.config.drive_model.sweeps * 10)
+
+    def keep(self, skill: str, run: Run, plan: bool = True) -> None:
+        kept, outcomes = self.runs[skill], self._outcomes[skill]
+        kept.append(run)
+        outcomes.append(self._replay(skill, run, self.points))
+        if len(kept) > self.config.drive_model.runs_kept:
+            del kept[0], outcomes[0]
+        self._stacked[skill] = {None: self._stack(outcomes)}
+        if self.config.drive_model.at_targets:
+            for place in set(self._place(r.at) for r in kept):
+                mine = [o for r, o in zip(kept, outcomes) if self._place(r.at) == place]
+                if len(mine) >= self.config.drive_model.min_runs:
+                    self._stacked[skill][place] = self._stack(mine)
+        if plan:
+            self._plan(self.config.drive_model.sweeps)
+
+    def _stack(self, outcomes: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
+        """Q = the runs' mean reward + the sum over (run, corner) of discount * weight / runs
+        * V[corner]: the mean reward, and the corners and coefficients, for one gather a sweep."""
+        r, d, idx, w = (np.stack(parts) for parts in zip(*outcomes))
+        coef = d[:, :, None] * w / len(outcomes)
+        return (r.mean(axis=0), idx.transpose(1, 0, 2).reshape(len(self.points), -1),
+                coef.transpose(1, 0, 2).reshape(len(self.points), -1))
+
+    def _place(self, at: tuple[bool, ...]) -> tuple[bool, ...] | None:
+        """The place planned on for the targets ``at`` (none known: at no target)."""
+        if not self.config.drive_model.at_targets:
+            return None
+        return tuple(bool(x) for x in at) if len(at) == len(self.targets) else (False,) * len(self.targets)
+
+    @property
+    def ready(self) -> bool:
+        return all(len(self.runs[name]) >= self.config.drive_model.min_runs for name in self.names)
+
+    # --- replaying a run from other drives --------------------------------------------
+
+    def _comfort(self, drives: np.ndarray) -> np.ndarray:
+        c = self.config
+        weights = np.array([d.weight for d in self.drives])
+        total = weights.sum()
+        if total <= 0:
+            return np.ones(len(drives))
+        power, knee = c.reward_exponent, c.reward_knee
+        if knee:
+            offset = (power - 1.0) * knee ** power
+            cost = np.where(drives >= knee, drives ** power + offset, power * knee ** (power - 1.0) * drives)
+        else:
+            cost = drives ** power
+        return 1.0 - cost @ weights / total
+
+    def _dominant(self, drives: np.ndarray) -> np.ndarray:
+        """Index of the dominant drive, or -1 for rest (Dms.dominant: the first largest)."""
+        best = np.argmax(drives, axis=1)
+        return np.where(drives[np.arange(len(drives)), best] >= self.config.rest_below, best, -1)
+
+    def _blocked(self, skill: str, drives: np.ndarray) -> np.ndarray:
+        """Where ``skill`` is blocked: a limit on a deficit drive's sensor (1 - the drive)
+        reached; a limit on any other sensor is not known from the drives (never blocked)."""
+        blocked = np.zeros(len(drives), bool)
+        for sensor, limit in self.skills[skill].blocked_above.items():
+            if sensor in self.sensors:
+                i = self.drives.index(self.deficits[self.sensors.index(sensor)])
+                blocked |= 1.0 - drives[:, i] >= limit
+        return blocked
+
+    def _replay(self, skill: str, run: Run, start: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``run`` replayed from each row of ``start``: the Q update's reward (Dms._reward),
+        the next state's discount, and where it ends (drives and place) as corners of the
+        places' grids (place index * grid points + grid point) and their weights."""
+        c, s = self.config, self.skills[skill]
+        gamma, every = c.q.gamma, c.decision_every
+        drives = start.copy()
+        first = self._comfort(drives)
+        at_choice = self._dominant(drives)
+        own = [d.name for d in self.drives].index(s.motivation) if s.motivation in [d.name for d in self.drives] else -1
+        running = np.ones(len(drives), bool)
+        cost = np.zeros(len(drives))
+        ran = np.zeros(len(drives))
+        end = drives.copy()
+        end_place = np.zeros(len(drives), int)
+        k = len(run.seconds)
+        # Where the recorded run ended (blocked, interrupted) and the replay runs on, it goes
+        # on as its last iteration went, no catch, up to the length the skill may run, if
+        # that iteration relieved the skill's own drive (at the dock: charging): a recharge
+        # that filled the battery from 0.75 is not taken to stop a quarter short when
+        # replayed from 0.5, as if a second search had to follow. A run that ended still
+        # searching ends where it did: what the search would have found is not known.
+        length = k
+        if self._relieved_last(s, run):
+            length = max(k, every if s.mode == "periodic" else s.max_iterations or 4 * k)
+        for i in range(length):
+            t = min(i, k - 1)
+            caught = run.caught[i] if i < k else np.zeros(len(self.targets), bool)
+            for j, d in enumerate(self.drives):
+                if d.kind == "growing":
+                    relief = d.relief if caught[self.targets.index(d.target)] else 0.0
+                    drives[:, j] += d.growth_per_s * run.seconds[t] - relief
+                else:
+                    drives[:, j] -= run.sensors[t, self.deficits.index(d)]
+            np.clip(drives, 0.0, 1.0, out=drives)
+            cost += running * (1.0 - self._comfort(drives)) * gamma ** (i / every) / every
+            ran += running
+            # Dms._ending, in its order: the working mode, blocked, then an interruption.
+            n = i + 1
+            if s.mode == "periodic":
+                ends = np.full(len(drives), n >= every)
+            elif s.max_iterations and n >= s.max_iterations:
+                ends = np.ones(len(drives), bool)
+            elif "caught" in s.ends_on and caught[self.targets.index(s.target)]:
+                ends = np.ones(len(drives), bool)
+            else:
+                ends = np.zeros(len(drives), bool)
+            now = self._dominant(drives)
+            relieving = (not c.relief_interrupts) & (now == -1) & (at_choice == own)
+            ends |= self._blocked(skill, drives) | ((now != at_choice) & ~relieving)
+            if i == length - 1:
+                ends[:] = True
+            stop = running & ends
+            end[stop] = drives[stop]
+            if self.config.drive_model.at_targets:
+                # Carried on past the record, the robot is still where it last was (on the
+                # dock), though the catches that relieved a drive are not repeated.
+                where = run.caught[t]
+                end_place[stop] = self.places.index(tuple(bool(x) for x in where))
+            running &= ~stop
+            if not running.any():
+                break
+        accrues = c.reward != "change" or c.deficit_cost > 0
+        discount = gamma ** (ran / every) if accrues else np.full(len(drives), gamma)
+        last = self._comfort(end)
+        if c.reward != "change":
+            reward = -cost
+        else:
+            if c.shaping_discounted:
+                last = 1.0 + discount * (last - 1.0)
+            reward = last - first - c.deficit_cost * cost
+        corners, weights = self._corners(end)
+        return reward, discount, corners + end_place[:, None] * len(self.points), weights
+
+    def _relieved_last(self, skill, run: Run) -> bool:
+        """Whether the last iteration of ``run`` relieved the drive ``skill`` serves (a deficit
+        drive's sensor rose, a growing drive's target was caught); a skill of rest has no drive
+        and always goes on."""
+        drive = next((d for d in self.drives if d.name == skill.motivation), None)
+        if drive is None:
+            return True
+        if drive.kind == "deficit":
+            return bool(run.sensors[-1, self.deficits.index(drive)] > 0.0)
+        return bool(run.caught[-1, self.targets.index(drive.target)])
+
+    def _corners(self, drives: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Multilinear interpolation on the grid: for each row of ``drives`` the indices of
+        the 2^n grid points around it and their weights."""
+        g = self.config.drive_model.grid
+        n = drives.shape[1]
+        x = np.clip(drives, 0.0, 1.0) * (g - 1)
+        lo = np.minimum(np.floor(x).astype(int), g - 2)
+        frac = x - lo
+        corners, weights = [], []
+        for bits in itertools.product((0, 1), repeat=n):
+            b = np.array(bits)
+            index = np.zeros(len(drives), int)
+            for j in range(n):
+                index = index * g + lo[:, j] + b[j]
+            corners.append(index)
+            weights.append(np.prod(np.where(b, frac, 1.0 - frac), axis=1))
+        return np.stack(corners, axis=1), np.stack(weights, axis=1)
+
+    # --- planning -------------------------------------------------------------------
+
+    def _plan(self, sweeps: int) -> None:
+        """Value iteration on the grid: at each place, each skill's value is the mean over its
+        kept runs from there of the reward plus the discounted value of the drives and the
+        place the run ends at; a point's value at a place is its best skill's there, among
+        those not blocked."""
+        for _ in range(sweeps):
+            values = np.zeros_like(self.values)
+            flat = self.values.reshape(-1)
+            for i, place in enumerate(self.places):
+                best = np.full(len(self.points), -np.inf)
+                for name, stacks in self._stacked.items():
+                    reward, idx, coef = stacks.get(place) or stacks[None]
+                    q = reward + (flat[idx] * coef).sum(axis=1)
+                    self.q[(name, place)] = q
+                    best = np.maximum(best, np.where(self.available[name], q, -np.inf))
+                values[i] = np.where(np.isfinite(best), best, 0.0)
+            self.values = values
+
+    def skill_values(self, drives: dict[str, float], at: tuple[bool, ...] = ()) -> dict[str, float]:
+        """Each skill's planned value at ``drives`` with the robot at the targets ``at``
+        (interpolated on the grid); a skill not run yet is worth nothing."""
+        point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
+        idx, w = self._corners(point)
+        place = self._place(at)
+        out = {}
+        for name in self.names:
+            q = self.q.get((name, place))
+            out[name] = float((q[idx[0]] * w[0]).sum()) if q is not None else -np.inf
+        return out
+
+    def blocked_at(self, drives: dict[str, float]) -> set[str]:
+        """The skills blocked at ``drives``, as far as the drives tell (see :meth:`_blocked`)."""
+        point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
+        return {name for name in self.names if self._blocked(name, point)[0]}
+
+    def best(self, drives: dict[str, float], blocked: set[str], at: tuple[bool, ...] = ()) -> str:
+        """The skill of the highest planned value at ``drives`` (and the targets ``at``)
+        among those not blocked."""
+        values = self.skill_values(drives, at)
+        open_ = [n for n in self.names if n not in blocked] or self.names
+        return max(open_, key=lambda n: values[n])

@@ -1,0 +1,201 @@
+"""The DMS's drive model ([dms] values = "drive_model"): runs replayed from other drives,
+and the values planned on the drives' grid (pure)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mdb.config import ConfigError, convert
+from services.dms.core import Dms, DmsConfig, SkillConfig
+from services.dms.drive_model import DriveModel, DriveModelConfig, RunTrace
+from services.dms.record import DmsRecord
+from services.dms.store import QStore
+from tests.test_dms import perception
+
+
+def trace(iterations: int, battery_change: float, catch_at: int | None = None, seconds: float = 0.8,
+          at: tuple[bool, ...] = ()) -> RunTrace:
+    """A run of ``iterations``, the battery changing by ``battery_change`` on each, the ball
+    caught on iteration ``catch_at`` (targets: ball, dock), chosen at the targets ``at``."""
+    t = RunTrace(at=at)
+    for i in range(iterations):
+        t.add(seconds, [battery_change], [i == catch_at, False])
+    return t
+
+
+def test_a_run_replayed_from_its_own_start_earns_the_reward_the_q_update_gave_it():
+    """The replay follows the DMS's own rules (drives, ending, reward with the deficit cost
+    and the squared drives), so from the drives the run started at it gives back the
+    recorded reward to the digit."""
+    c = DmsConfig(values="drive_model", policy="oracle", decision_every=1000, reward_exponent=2.0,
+                  deficit_cost=0.2, q_tables="one", state_in_view=False)
+    dms = Dms(c)
+    dms.drives["play"] = 0.6
+    battery = 0.7
+    assert dms.step(perception(1, battery=battery))[0].name == "chase_ball"
+    start = dict(dms.drives)
+    for seq in range(2, 40):
+        battery -= 0.004
+        dms.step(perception(seq, battery=battery, ball=(0.2 if seq == 30 else 1.0, 0.1)))
+        if dms.outcomes:
+            break
+    (runs, reward, ran), = dms.outcomes.values()
+    assert runs == 1 and ran == 29          # caught on iteration 30, 29 iterations after the choice
+    point = np.array([[start["play"], start["energy"]]])
+    replayed, discount, _, _ = dms.model._replay("chase_ball", dms.model.runs["chase_ball"][0], point)
+    assert replayed[0] == pytest.approx(reward, abs=1e-12)
+    assert discount[0] == pytest.approx(c.q.gamma ** (29 / 1000))
+
+
+@pytest.mark.parametrize("relief_interrupts, energy_at_end, iterations", [(False, 0.0, 13), (True, 0.18, 8)])
+def test_a_charge_replayed_from_a_lower_battery_runs_on_charging_past_the_recorded_end(
+        relief_interrupts, energy_at_end, iterations):
+    """A recharge recorded over 5 iterations until the battery was full (blocked) stops
+    there; from 0.5 it goes on at its last iteration's rate (0.04 an iteration), not a
+    second search short of full: to 0.99 and over (1.0), where it is blocked, or (relief
+    interrupting) to where energy gives way to rest (0.18)."""
+    c = DmsConfig(values="drive_model", decision_every=30, relief_interrupts=relief_interrupts, deficit_cost=0.2,
+                  skills=[SkillConfig(name="chase_ball", motivation="play", target="ball", mode="events",
+                                      ends_on=["caught"], max_iterations=60),
+                          SkillConfig(name="recharge", motivation="energy", target="dock", mode="continuous",
+                                      max_iterations=120, blocked_above={"battery": 0.99}),
+                          SkillConfig(name="rest", motivation="rest", target="ball")])
+    model = DriveModel(c)
+    model.add("recharge", trace(5, 0.04))
+    start = np.array([[0.0, 0.5]])    # play 0, energy 0.5: battery 0.5
+    _, discount, corners, weights = model._replay("recharge", model.runs["recharge"][0], start)
+    end = (model.points[corners[0]] * weights[0][:, None]).sum(axis=0)
+    assert end[1] == pytest.approx(energy_at_end, abs=1e-9)
+    assert discount[0] == pytest.approx(c.q.gamma ** (iterations / 30))
+
+
+def test_the_planned_values_recharge_a_low_battery_and_chase_a_high_play_drive():
+    c = DmsConfig(values="drive_model", decision_every=30, drive_model=DriveModelConfig(min_runs=1))
+    model = DriveModel(c)
+    for _ in range(3):
+        model.add("chase_ball", trace(10, -0.004, catch_at=9))   # a catch, a little battery
+        model.add("recharge", trace(30, 0.01))                  # a third of the battery back
+        model.add("rest", trace(30, -0.0002))                   # the idle drain
+    assert model.ready
+    low = {"play": 0.1, "energy": 0.6}
+    assert model.best(low, model.blocked_at(low)) == "recharge"
+    bored = {"play": 0.7, "energy": 0.05}
+    assert model.best(bored, model.blocked_at(bored)) == "chase_ball"
+    full = {"play": 0.05, "energy": 0.0}
+    assert model.blocked_at(full) == {"recharge"}            # battery 1.0 >= 0.99
+    assert model.best(full, model.blocked_at(full)) != "recharge"
+
+
+def test_the_dms_explores_by_its_q_tables_until_every_skill_has_run_then_plans():
+    c = DmsConfig(values="drive_model", decision_every=5, drive_model=DriveModelConfig(min_runs=2))
+    dms = Dms(c, seed=3)
+    record = DmsRecord()
+    rng = np.random.default_rng(0)
+    battery, planned_from = 0.9, None
+    for seq in range(1, 250):
+        skill, _ = dms.step(perception(seq, battery=battery, ball=(rng.uniform(0.2, 2.0), 0.1)))
+        record.add(dms, dms.dominant(seq), skill.name, dms.state(perception(seq), dms.dominant(seq)), battery)
+        battery = min(1.0, battery + 0.01) if skill.name == "recharge" else max(0.0, battery - 0.003)
+        if planned_from is None and dms.planning:
+            planned_from = seq
+            assert all(len(runs) >= 2 for runs in dms.model.runs.values())
+    assert planned_from is not None and dms.q.updates > 0    # the Q tables learned on beside it
+    rows = record.summary(dms)["greedy_policy"]
+    assert rows and all(r["greedy_updates"] == len(dms.model.runs[r["greedy"]]) for r in rows)
+    assert all(r["greedy"] in dms.model.names and r["oracle"] in dms.model.names for r in rows)
+
+
+def test_a_run_without_iterations_is_not_kept():
+    model = DriveModel(DmsConfig(values="drive_model"))
+    model.add("rest", RunTrace())
+    assert model.runs["rest"] == []
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"values": "model"}, "key 'values': expected one of 'q', 'drive_model', got 'model'"),
+    ({"values": "drive_model", "reward": "excess_cost"}, "key 'values': \"drive_model\" replays runs"),
+    ({"drive_model": {"grid": 1}}, "key 'drive_model.grid': expected a value in [2, inf], got 1"),
+    ({"drive_model": {"min_runs": 0}}, "key 'drive_model.min_runs': expected a value in [1, inf]"),
+    ({"drive_model": {"sweep": 3}}, "drive_model.sweep"),
+])
+def test_bad_drive_model_settings_are_named(settings, message):
+    with pytest.raises(ConfigError) as err:
+        convert(settings, DmsConfig, "dms.toml")
+    assert str(err.value).startswith("dms.toml: ") and message in str(err.value)
+
+
+def test_a_grid_too_large_for_the_drives_is_named():
+    with pytest.raises(ValueError, match="drive_model.grid: 200 points for each of 2 drives is 40000"):
+        Dms(DmsConfig(values="drive_model", drive_model=DriveModelConfig(grid=200)))
+
+
+@pytest.mark.parametrize("at_targets", [True, False])
+def test_resting_on_the_dock_is_valued_apart_from_resting_elsewhere(at_targets):
+    """Resting on the dock charges, resting elsewhere drains: told apart by the targets the
+    robot was at when it chose (at_targets), resting is the best skill on the dock only;
+    mixed, it is valued the same everywhere."""
+    c = DmsConfig(values="drive_model", decision_every=30, deficit_cost=0.2,
+                  drive_model=DriveModelConfig(min_runs=2, at_targets=at_targets))
+    model = DriveModel(c)
+    elsewhere, on_dock = (False, False), (False, True)      # targets: ball, dock
+    for _ in range(3):
+        model.add("chase_ball", trace(10, -0.004, catch_at=9, at=elsewhere))
+        model.add("recharge", trace(40, 0.005, at=elsewhere))
+        model.add("rest", trace(30, -0.0002, at=elsewhere))
+        model.add("rest", trace(30, 0.01, at=on_dock))
+    low = {"play": 0.1, "energy": 0.5}
+    best = {at: model.best(low, set(), at) for at in (elsewhere, on_dock)}
+    if at_targets:
+        assert best == {elsewhere: "recharge", on_dock: "rest"}
+    else:
+        assert best[elsewhere] == best[on_dock]
+
+
+def test_the_drive_models_runs_survive_a_restart_in_the_store(tmp_path):
+    c = DmsConfig(values="drive_model", drive_model=DriveModelConfig(min_runs=1))
+    model = DriveModel(c)
+    model.add("chase_ball", trace(10, -0.004, catch_at=9, at=(False, False)))
+    model.add("recharge", trace(40, 0.005, at=(False, True)))
+    model.add("rest", trace(30, -0.0002, at=(True, False)))
+    QStore(tmp_path / "q.sqlite").save_runs(model)
+    again = DriveModel(c)
+    assert QStore(tmp_path / "q.sqlite").load_runs(again) == 3
+    for skill, runs in model.runs.items():
+        (run,), (back,) = runs, again.runs[skill]
+        assert back.at == run.at
+        for name in ("seconds", "sensors", "caught"):
+            np.testing.assert_array_equal(getattr(back, name), getattr(run, name))
+    assert again.ready
+    low = {"play": 0.1, "energy": 0.6}
+    assert again.best(low, set(), (False, False)) == model.best(low, set(), (False, False))
+
+
+def test_stored_runs_of_a_skill_this_configuration_lacks_are_a_clear_error(tmp_path):
+    model = DriveModel(DmsConfig(values="drive_model"))
+    model.add("rest", trace(30, -0.0002))
+    QStore(tmp_path / "q.sqlite").save_runs(model)
+    fewer = DmsConfig(values="drive_model", skills=[
+        SkillConfig(name="chase_ball", motivation="play", target="ball"),
+        SkillConfig(name="recharge", motivation="energy", target="dock"),
+        SkillConfig(name="idle", motivation="rest", target="ball")])
+    with pytest.raises(ValueError, match="holds drive model runs of skill 'rest'"):
+        QStore(tmp_path / "q.sqlite").load_runs(DriveModel(fewer))
+
+
+def test_a_replayed_run_leads_to_the_place_it_ended_at():
+    """A recharge that ends on the dock leads to the dock's place (where resting charges),
+    a chase that ends in a catch to the ball's; planned on the drives alone, to the one
+    place."""
+    for at_targets, expected in ((True, [(False, True), (True, False)]), (False, [None, None])):
+        model = DriveModel(DmsConfig(values="drive_model", drive_model=DriveModelConfig(at_targets=at_targets)))
+        docked = RunTrace()
+        for i in range(5):
+            docked.add(0.8, [0.02], [False, i >= 3])     # on the dock from the 4th iteration
+        model.add("recharge", docked)
+        model.add("chase_ball", trace(4, -0.004, catch_at=3))
+        ends = []
+        for skill in ("recharge", "chase_ball"):
+            _, _, corners, _ = model._replay(skill, model.runs[skill][0], np.array([[0.1, 0.5]]))
+            ends.append(model.places[int(corners[0, 0]) // len(model.points)])
+        assert ends == expected
