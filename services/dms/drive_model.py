@@ -12,9 +12,10 @@ any drives: the growing drives grow with the seconds and drop at each catch of t
 the deficit drives follow the sensor's changes, and the run ends where the DMS would end it
 (its working mode, its becoming blocked, a change of the dominant motivation), its reward
 counted as the Q update counts it. Replaying every kept run from every point of a grid over
-the drives gives a semi-Markov decision process on the drives themselves, which value
-iteration solves: the value of each skill at the robot's actual drives (Dyna's planning with
-a learned model, Sutton 1990; the options' model of Sutton, Precup and Singh 1999).
+the drives (and of the places: which targets the robot is at, see ``at_targets``) gives a
+semi-Markov decision process on the drives themselves, which value iteration solves: the
+value of each skill at the robot's actual drives and place (Dyna's planning with a learned
+model, Sutton 1990; the options' model of Sutton, Precup and Singh 1999).
 """
 
 from __future__ import annotations
@@ -44,7 +45,11 @@ class DriveModelConfig(Config):
     # robot is; a recharge ends on the dock, a chase at the ball. A skill is valued at a
     # place from its runs that began there (all its runs while it has fewer than min_runs
     # there), each leading to the drives and the place it ended at. False: the drives
-    # alone, every run of a skill counting wherever the robot is.
+    # alone, every run of a skill counting wherever the robot is. Measured (README, "the DMS
+    # plans with a model of its drives"), 36 seeds: on the drives alone a little better than
+    # the Q tables (median wellbeing 0.900 against 0.893, better on 21) and agreeing with the
+    # oracle no more often, a rest anywhere taken for one beside the ball or on the dock
+    # (seed 9 rested under energy for 120 iterations); with the places 0.904, better on 25.
     at_targets: bool = True
 
     def __post_init__(self) -> None:
