@@ -1,5 +1,6 @@
 """The DMS process: perceptions in; the satisfaction of every iteration and the motivation
-state out; Q tables in SQLite; traces to Rerun; a summary of what it chose and learned."""
+state out; Q tables and the drive model's runs in SQLite; traces to Rerun; a summary of what
+it chose and learned."""
 
 from __future__ import annotations
 
@@ -120,5 +121,7 @@ PORTS = (
     Port("publishes", keys.motivation, "Motivation", note="motivation, skill, drives, wellbeing, Q values"),
 )
 
-SPEC = ServiceSpec(ports=PORTS, name=NAME, summary="drives, wellbeing, motivation and object Q-learning; satisfaction per iteration",
+SPEC = ServiceSpec(ports=PORTS, name=NAME,
+                   summary="drives, wellbeing, motivation, object Q-learning and a drive model to plan with; "
+                           "satisfaction per iteration",
                    config=DmsConfig, setup=setup, nice=5)

@@ -103,7 +103,8 @@ class QStore:
                                  f"configuration does not have ({sorted(model.runs)}); move the file away")
             run = Run(np.frombuffer(seconds, "<f8").copy(), np.frombuffer(sensors, "<f8").copy(),
                       np.frombuffer(caught, np.uint8).astype(bool), tuple(json.loads(at)))
-            if run.sensors.size != k * widths[0] or run.caught.size != k * widths[1] or len(run.at) not in (0, widths[1]):
+            if (run.sensors.size != k * widths[0] or run.caught.size != k * widths[1]
+                    or len(run.at) not in (0, widths[1])):
                 raise ValueError(f"{self.path}: drive model run {n} ({skill}) is not of {widths[0]} deficit "
                                  f"drives and {widths[1]} targets, as this configuration's drives and skills "
                                  "are; move the file away")
