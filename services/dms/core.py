@@ -35,7 +35,7 @@ import bisect
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Iterable, Literal
 
 import msgspec
 import numpy as np
@@ -694,7 +694,7 @@ class Dms:
         target, action = self.q.greedy(state, self._allowed(set(blocked)))
         return self.actions[target][action]
 
-    def planned(self, visited: list[tuple[dict[str, float], tuple[bool, ...]]],
+    def planned(self, visited: Iterable[tuple[dict[str, float], tuple[bool, ...]]],
                 motivation: str) -> tuple[str, str, int]:
         """With the drive model planning: the skill its values choose most often at the
         ``visited`` drives (and the targets the robot was at) of a state, the oracle's most

@@ -99,6 +99,7 @@ class DriveModel:
         self.drives = list(config.drives)
         self.deficits = [d for d in self.drives if d.kind == "deficit"]
         self.sensors = [d.sensor for d in self.deficits]
+        self._weights = np.array([d.weight for d in self.drives])
         self.targets = list(dict.fromkeys([*(d.target for d in self.drives), *(s.target for s in config.skills)]))
         n = len(self.drives)
         if c.grid ** n > MAX_GRID_POINTS:
@@ -172,8 +173,7 @@ class DriveModel:
 
     def _comfort(self, drives: np.ndarray) -> np.ndarray:
         c = self.config
-        weights = np.array([d.weight for d in self.drives])
-        total = weights.sum()
+        weights, total = self._weights, self._weights.sum()
         if total <= 0:
             return np.ones(len(drives))
         power, knee = c.reward_exponent, c.reward_knee
@@ -208,7 +208,8 @@ class DriveModel:
         drives = start.copy()
         first = self._comfort(drives)
         at_choice = self._dominant(drives)
-        own = [d.name for d in self.drives].index(s.motivation) if s.motivation in [d.name for d in self.drives] else -1
+        names = [d.name for d in self.drives]
+        own = names.index(s.motivation) if s.motivation in names else -1
         running = np.ones(len(drives), bool)
         cost = np.zeros(len(drives))
         ran = np.zeros(len(drives))
@@ -312,11 +313,17 @@ class DriveModel:
         for _ in range(sweeps):
             values = np.zeros_like(self.values)
             flat = self.values.reshape(-1)
+            shared: dict[tuple[str, tuple | None], np.ndarray] = {}
             for i, place in enumerate(self.places):
                 best = np.full(len(self.points), -np.inf)
                 for name, stacks in self._stacked.items():
-                    reward, idx, coef = stacks.get(place) or stacks[None]
-                    q = reward + (flat[idx] * coef).sum(axis=1)
+                    # A place without runs of its own shares the skill's every-run values:
+                    # computed once a sweep.
+                    key = place if place in stacks else None
+                    q = shared.get((name, key))
+                    if q is None:
+                        reward, idx, coef = stacks[key]
+                        q = shared[(name, key)] = reward + (flat[idx] * coef).sum(axis=1)
                     self.q[(name, place)] = q
                     best = np.maximum(best, np.where(self.available[name], q, -np.inf))
                 values[i] = np.where(np.isfinite(best), best, 0.0)

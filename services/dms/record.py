@@ -4,7 +4,7 @@ the greedy Q policy in every state visited against the hand-written oracle's cho
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from services.dms.core import Dms
@@ -19,9 +19,11 @@ class DmsRecord:
     switches: int = 0
     flat_battery: int = 0
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
-    # Q state -> the drives of every iteration in it and the targets the robot was at (with
-    # the DMS's drive model only: its choice depends on them, not on the state alone)
-    visited_drives: dict[tuple, list[tuple[dict[str, float], tuple[bool, ...]]]] = field(default_factory=dict)
+    # Q state -> the drives of its newest iterations and the targets the robot was at (with
+    # the DMS's drive model only: its choice depends on them, not on the state alone); the
+    # newest visited_kept per state, so that a robot's lifelong DMS does not grow without bound
+    visited_drives: dict[tuple, deque] = field(default_factory=dict)
+    visited_kept: int = 5000
     exploiting_from: int | None = None    # the iteration the exploitation phase began (alpha at its minimum)
     _sums: list[float] = field(default_factory=list)
     # The same per block of Dms.comfort: what the Q update's reward is made of (wellbeing
@@ -45,7 +47,8 @@ class DmsRecord:
         key = tuple(sorted(state.items()))
         self.visited[key] = motivation
         if dms.model is not None:
-            self.visited_drives.setdefault(key, []).append((dict(dms.drives), dms.at))
+            kept = self.visited_drives.setdefault(key, deque(maxlen=self.visited_kept))
+            kept.append((dict(dms.drives), dms.at))
         if self.exploiting_from is None and dms.q.exploiting:
             self.exploiting_from = self.iterations
 
@@ -70,10 +73,10 @@ class DmsRecord:
         the Q updates the greedy skill has had in that state (0: it was never tried there, and
         it is greedy on its initial value). Once the drive model plans (values =
         "drive_model"), the greedy choice depends on the drives: a row holds the skill the
-        planned values choose most often at the drives of the iterations in that state, the
-        oracle's most frequent choice at the same drives, both with the skills blocked there
-        (and the planned values at the targets the robot was at),
-        and the runs the model holds of the former as its updates."""
+        planned values choose most often at the drives of the iterations in that state (the
+        newest ``visited_kept``), the oracle's most frequent choice at the same drives, both
+        with the skills blocked there (and the planned values at the targets the robot was
+        at), and the runs the model holds of the former as its updates."""
         rows = []
         for state, motivation in sorted(self.visited.items()):
             s = dict(state)
