@@ -12,7 +12,8 @@ wellbeing over the second half for each policy, and beside it the mean comfort
 the Q update's reward is the change of, so that each policy is also scored as the learner
 scores it); `normalized_wellbeing` = (learned - random) / (oracle - random); iterations
 with a flat battery; the greedy Q policy in each visited state against the oracle's choice
-(`policy_agreement`), with the Q updates the greedy skill has had there (`greedy_updates`;
+(`policy_agreement`; by iterations, `iteration_agreement`: the share of the visited
+iterations on which the learner's choice is the oracle's), with the Q updates the greedy skill has had there (`greedy_updates`;
 0: never tried, greedy on its initial value); skill switches per 100 iterations; each
 skill's runs by what ended them (`skill_endings`: its period, a catch, its max_iterations,
 its becoming blocked, an interruption). Over all seeds: the visited states where the
@@ -72,6 +73,11 @@ def _median(values: list[float | None]) -> float | None:
     return float(np.median(finite)) if finite else None
 
 
+def _mean(values: list[float | None]) -> float | None:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 seeds x 150 iterations (under a minute on 2 cores)")
@@ -107,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                          "comfort_second_half": {p: by[p].get("comfort", {}).get("second_half") for p in POLICIES},
                          "flat_battery_iterations": {p: by[p]["flat_battery_iterations"] for p in POLICIES},
                          "policy_agreement": by["q"]["policy_agreement"],
+                         # Older result files, reused as baselines, have none: None.
+                         "iteration_agreement": by["q"].get("iteration_agreement"),
                          "skill_switches_per_100": {p: by[p]["skill_switches_per_100"] for p in POLICIES},
                          "catches": {p: by[p]["catches"] for p in POLICIES},
                          "battery_end": {p: by[p]["battery_end"] for p in POLICIES},
@@ -191,6 +199,12 @@ def summarize(per_seed: list[dict]) -> dict:
             "seeds_where_oracle_beats_random": [r["seed"] for r in valid],
             "median_normalized_wellbeing_where_valid": _median([r["normalized_wellbeing"] for r in valid]),
               "median_policy_agreement": _median([r["policy_agreement"] for r in per_seed]),
+              "median_iteration_agreement": _median([r.get("iteration_agreement") for r in per_seed]),
+              # How near a tie the disagreeing states are: the mean, over them, of the share of
+              # their iterations on which the two would choose the same, and of the value the
+              # learner expects to gain by differing (the Q update's reward).
+              "disagreeing_states_agreeing": _mean([g.get("agreeing") for g in wrong]),
+              "disagreeing_states_value_gap": _mean([g.get("value_gap") for g in wrong]),
               "states_disagreeing": len(wrong),
               "states_disagreeing_never_tried": sum(g.get("greedy_updates") == 0 for g in wrong),
               "flat_battery_iterations": {p: int(sum(r["flat_battery_iterations"][p] for r in per_seed))
@@ -253,6 +267,10 @@ def report(result: dict) -> None:
     print(f"visited states (all seeds) where the greedy policy differs from the oracle's: "
           f"{result['states_disagreeing']}, in {result['states_disagreeing_never_tried']} of them on a skill "
           "never tried there (its initial Q value)")
+    print(f"  the learner's choice is the oracle's on {fmt(result.get('median_iteration_agreement'), '.2f')} of "
+          f"the visited iterations (median over seeds); in the disagreeing states on "
+          f"{fmt(result.get('disagreeing_states_agreeing'), '.2f')} of theirs, the learner expecting to gain "
+          f"{fmt(result.get('disagreeing_states_value_gap'), '.4f')} by differing (mean)")
     print("reward (the Q update's: the change of wellbeing, or of the drives' powers with dms.reward_exponent, "
           "minus dms.deficit_cost times their deficits, or minus the deficits alone with dms.reward=\"cost\") "
           "per ended skill run, all seeds: runs, mean reward, mean length")

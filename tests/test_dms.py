@@ -639,6 +639,11 @@ def test_the_record_says_how_often_the_greedy_skill_was_updated_in_each_state():
         expected = sum(int(dms.q.visits[t][s[t], a]) for t in dms.targets
                        for a, name in enumerate(dms.actions[t]) if name == names[0])
         assert row["greedy_updates"] == expected and (expected > 0) == (lift == 1.0)
+        # With the Q tables a state agrees on all its iterations or none, and the gap is the
+        # Q values' difference.
+        assert row["agreeing"] == float(row["greedy"] == row["oracle"])
+        assert row["value_gap"] == pytest.approx(dms.q_value(s, row["greedy"]) - dms.q_value(s, row["oracle"]))
+        assert row["value_gap"] >= 0.0 and row["iterations"] == seq
 
 
 def test_one_q_table_holds_every_skill_once_and_learns_each_run_there():

@@ -106,6 +106,35 @@ def test_the_dms_explores_by_its_q_tables_until_every_skill_has_run_then_plans()
     assert all(r["greedy"] in dms.model.names and r["oracle"] in dms.model.names for r in rows)
 
 
+def test_the_summary_says_on_how_many_iterations_and_by_how_much_the_planner_differs_from_the_oracle():
+    """A state's row counts the iterations on which the planned choice is the oracle's, at the
+    drives of each, and the value the planner expects to gain by differing: never below 0
+    (its choice is the best it values among the skills open there), 0 where every choice
+    agrees; the summary weighs the states' shares by their iterations."""
+    c = DmsConfig(values="drive_model", decision_every=5, drive_model=DriveModelConfig(min_runs=2))
+    dms = Dms(c, seed=3)
+    record = DmsRecord()
+    rng = np.random.default_rng(1)
+    battery = 0.9
+    for seq in range(1, 250):
+        skill, _ = dms.step(perception(seq, battery=battery, ball=(rng.uniform(0.2, 2.0), 0.1)))
+        record.add(dms, dms.dominant(seq), skill.name, dms.state(perception(seq), dms.dominant(seq)), battery)
+        battery = min(1.0, battery + 0.01) if skill.name == "recharge" else max(0.0, battery - 0.003)
+    assert dms.planning
+    summary = record.summary(dms)
+    rows = summary["greedy_policy"]
+    assert sum(r["iterations"] for r in rows) == record.iterations == 249
+    for (state, motivation), row in zip(sorted(record.visited.items()), rows):
+        same = 0
+        for drives, at in record.visited_drives[state]:
+            blocked = dms.model.blocked_at(drives)
+            same += dms.model.best(drives, blocked, at) == dms.oracle(motivation, blocked)
+        assert row["agreeing"] == pytest.approx(same / row["iterations"])
+        assert row["value_gap"] >= 0.0 and (row["value_gap"] == 0.0 or row["agreeing"] < 1.0)
+    assert summary["iteration_agreement"] == pytest.approx(
+        sum(r["agreeing"] * r["iterations"] for r in rows) / record.iterations)
+
+
 def test_a_run_without_iterations_is_not_kept():
     model = DriveModel(DmsConfig(values="drive_model"))
     model.add("rest", RunTrace())

@@ -35,7 +35,7 @@ import bisect
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Iterable, Literal
+from typing import Iterable, Literal, NamedTuple
 
 import msgspec
 import numpy as np
@@ -402,6 +402,19 @@ class Decision:
     trace: RunTrace | None = None   # what each iteration of it did (values = "drive_model")
 
 
+class PlannedChoice(NamedTuple):
+    """The drive model's choice in one Q state, over the drives of the iterations spent there."""
+
+    greedy: str          # the skill the planned values choose most often
+    oracle: str          # the oracle's most frequent choice at the same drives
+    updates: int         # the runs the model holds of ``greedy``
+    agreeing: float      # the share of those iterations on which the two choose the same
+    # The mean, over those iterations, of the planned value of the planner's choice less
+    # that of the oracle's, in the units of the Q update's reward: how much the planner
+    # expects to gain by differing (0 where they agree); a small gap is a near tie.
+    value_gap: float
+
+
 @dataclass
 class Dms:
     config: DmsConfig
@@ -695,18 +708,30 @@ class Dms:
         return self.actions[target][action]
 
     def planned(self, visited: Iterable[tuple[dict[str, float], tuple[bool, ...]]],
-                motivation: str) -> tuple[str, str, int]:
+                motivation: str) -> PlannedChoice:
         """With the drive model planning: the skill its values choose most often at the
-        ``visited`` drives (and the targets the robot was at) of a state, the oracle's most
-        frequent choice there, each with the skills blocked at those drives, and the runs
-        the model holds of the former."""
+        ``visited`` drives (and the targets the robot was at) of a state, beside the oracle's
+        most frequent choice there, each with the skills blocked at those drives (see
+        :class:`PlannedChoice`)."""
         planned, oracle = Counter(), Counter()
+        same, gap, n = 0, 0.0, 0
         for drives, at in visited:
             blocked = self.model.blocked_at(drives)
-            planned[self.model.best(drives, blocked, at)] += 1
-            oracle[self.oracle(motivation, blocked)] += 1
+            values = self.model.skill_values(drives, at)
+            mine, theirs = self.model.best(drives, blocked, at), self.oracle(motivation, blocked)
+            planned[mine] += 1
+            oracle[theirs] += 1
+            same += mine == theirs
+            gap += values[mine] - values[theirs]
+            n += 1
         greedy = planned.most_common(1)[0][0]
-        return greedy, oracle.most_common(1)[0][0], len(self.model.runs[greedy])
+        return PlannedChoice(greedy, oracle.most_common(1)[0][0], len(self.model.runs[greedy]),
+                             same / max(n, 1), gap / max(n, 1))
+
+    def q_value(self, state: dict[str, int], skill: str) -> float:
+        """The Q value of ``skill`` in ``state``: the highest over the Q tables that hold it."""
+        return max(float(self.q.q[t][state[t], a]) for t in self.actions
+                   for a, name in enumerate(self.actions[t]) if name == skill)
 
     def updates(self, state: dict[str, int], skill: str) -> int:
         """The Q updates ``skill`` has had in ``state``, over every Q table that holds it:

@@ -19,6 +19,7 @@ class DmsRecord:
     switches: int = 0
     flat_battery: int = 0
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
+    visits: Counter = field(default_factory=Counter)               # Q state -> iterations spent in it
     # Q state -> the drives of its newest iterations and the targets the robot was at (with
     # the DMS's drive model only: its choice depends on them, not on the state alone); the
     # newest visited_kept per state, so that a robot's lifelong DMS does not grow without bound
@@ -46,6 +47,7 @@ class DmsRecord:
             self.flat_battery += 1
         key = tuple(sorted(state.items()))
         self.visited[key] = motivation
+        self.visits[key] += 1
         if dms.model is not None:
             kept = self.visited_drives.setdefault(key, deque(maxlen=self.visited_kept))
             kept.append((dict(dms.drives), dms.at))
@@ -76,18 +78,24 @@ class DmsRecord:
         planned values choose most often at the drives of the iterations in that state (the
         newest ``visited_kept``), the oracle's most frequent choice at the same drives, both
         with the skills blocked there (and the planned values at the targets the robot was
-        at), and the runs the model holds of the former as its updates."""
+        at), and the runs the model holds of the former as its updates. Each row also has the
+        share of the state's iterations on which the two choose the same (``agreeing``; with
+        the Q tables 1 or 0) and how much more the learner values its choice than the
+        oracle's (``value_gap``, in the Q update's reward; with the drive model the mean over
+        those iterations): a small gap is a near tie."""
         rows = []
         for state, motivation in sorted(self.visited.items()):
             s = dict(state)
             in_view = {t: bool(v % 2) for t, v in s.items()} if dms.config.state_in_view else {}
             if dms.planning:
-                greedy, oracle, updates = dms.planned(self.visited_drives[state], motivation)
+                greedy, oracle, updates, agreeing, gap = dms.planned(self.visited_drives[state], motivation)
             else:
                 greedy = dms.greedy(s)
                 oracle, updates = dms.oracle(motivation), dms.updates(s, greedy)
+                agreeing, gap = float(greedy == oracle), dms.q_value(s, greedy) - dms.q_value(s, oracle)
             rows.append({"motivation": motivation, "in_view": in_view, "level": dms.state_level(s),
-                         "greedy": greedy, "oracle": oracle, "greedy_updates": updates})
+                         "greedy": greedy, "oracle": oracle, "greedy_updates": updates,
+                         "iterations": self.visits[state], "agreeing": agreeing, "value_gap": gap})
         return rows
 
     def summary(self, dms: Dms) -> dict:
@@ -96,6 +104,10 @@ class DmsRecord:
         for (motivation, skill), n in sorted(self.skill_iterations.items()):
             per_motivation.setdefault(motivation, {})[skill] = n
         agreement = sum(r["greedy"] == r["oracle"] for r in policy) / len(policy) if policy else None
+        # The same by iterations: the share of the visited iterations on which the learner's
+        # choice would be the oracle's (each state's share weighted by its iterations).
+        spent = sum(r["iterations"] for r in policy)
+        by_iteration = sum(r["agreeing"] * r["iterations"] for r in policy) / spent if spent else None
         rewards: dict[str, dict[str, dict]] = {}
         for (motivation, skill), (n, total, ran) in sorted(dms.outcomes.items()):
             rewards.setdefault(motivation, {})[skill] = {"runs": int(n), "mean_reward": total / n,
@@ -113,6 +125,7 @@ class DmsRecord:
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
                 "exploiting_from_iteration": self.exploiting_from,
                 "greedy_policy": policy, "policy_agreement": agreement,
+                "iteration_agreement": by_iteration,
                 # The reward (Dms.comfort's change) of each skill run that ended, by the
                 # motivation it was chosen under: what Q-learning learns from.
                 "skill_rewards": rewards, "skill_endings": endings}
