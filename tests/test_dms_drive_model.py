@@ -126,9 +126,9 @@ def test_the_summary_says_on_how_many_iterations_and_by_how_much_the_planner_dif
     assert sum(r["iterations"] for r in rows) == record.iterations == 249
     for (state, motivation), row in zip(sorted(record.visited.items()), rows):
         same = 0
-        for drives, at in record.visited_drives[state]:
+        for drives, at, view in record.visited_drives[state]:
             blocked = dms.model.blocked_at(drives)
-            same += dms.model.best(drives, blocked, at) == dms.oracle(motivation, blocked)
+            same += dms.model.best(drives, blocked, at, view) == dms.oracle(motivation, blocked)
         assert row["agreeing"] == pytest.approx(same / row["iterations"])
         assert row["value_gap"] >= 0.0 and (row["value_gap"] == 0.0 or row["agreeing"] < 1.0)
     assert summary["iteration_agreement"] == pytest.approx(
@@ -228,3 +228,98 @@ def test_a_replayed_run_leads_to_the_place_it_ended_at():
             _, _, corners, _ = model._replay(skill, model.runs[skill][0], np.array([[0.1, 0.5]]))
             ends.append(model.places[int(corners[0, 0]) // len(model.points)])
         assert ends == expected
+
+
+def test_with_in_view_a_recharge_with_the_dock_in_sight_is_valued_apart_from_a_search():
+    """in_view: of a target the robot is not at, whether it is in view makes another place.
+    A recharge chosen with the dock in view walks to it and charges, one chosen out of view
+    searches and finds nothing: with the view the first is the better skill where the dock
+    is seen, the second loses to a chase where it is not; without it both are one place."""
+    def walk_and_charge() -> RunTrace:
+        t = RunTrace(at=(False, False), view=(False, True))
+        for i in range(30):
+            t.add(0.8, [-0.002 if i < 10 else 0.02], [False, i >= 10], [False, True])
+        return t
+
+    def search() -> RunTrace:
+        t = RunTrace(at=(False, False), view=(False, False))
+        for _ in range(60):
+            t.add(0.8, [-0.002], [False, False], [False, False])
+        return t
+
+    low = {"play": 0.3, "energy": 0.4}
+    seen, unseen = ((False, True), (False, False))
+    for in_view in (True, False):
+        model = DriveModel(DmsConfig(values="drive_model", decision_every=30, deficit_cost=0.2,
+                                     drive_model=DriveModelConfig(min_runs=2, in_view=in_view)))
+        for _ in range(3):
+            model.add("recharge", walk_and_charge())
+            model.add("recharge", search())
+            model.add("chase_ball", trace(8, -0.002, catch_at=7, at=(False, False)))
+            model.add("rest", trace(30, -0.0002, at=(False, False)))
+        values = {where: model.skill_values(low, (False, False), where) for where in (seen, unseen)}
+        if in_view:
+            assert len(model.places) == 9
+            assert values[seen]["recharge"] > values[unseen]["recharge"]
+            assert model.best(low, set(), (False, False), seen) == "recharge"
+            assert model.best(low, set(), (False, False), unseen) == "chase_ball"
+        else:
+            assert values[seen] == values[unseen]
+
+
+def test_with_in_view_a_search_cut_short_leads_to_where_it_left_the_dock():
+    """A recharge interrupted once the dock came into view leads to the in-view place (from
+    which the next recharge is a walk), one ending on the dock to the place at it."""
+    model = DriveModel(DmsConfig(values="drive_model", drive_model=DriveModelConfig(in_view=True)))
+    found = RunTrace(at=(False, False), view=(False, False))
+    for i in range(6):
+        found.add(0.8, [-0.002], [False, False], [False, i >= 4])
+    docked = RunTrace(at=(False, False), view=(False, True))
+    for i in range(6):
+        docked.add(0.8, [0.02], [False, i >= 3], [False, True])
+    ends = []
+    for t in (found, docked):
+        model.add("recharge", t)
+        _, _, corners, _ = model._replay("recharge", model.runs["recharge"][-1], np.array([[0.1, 0.5]]))
+        ends.append(model.places[int(corners[0, 0]) // len(model.points)])
+    assert ends == [(0, 1), (0, 2)]
+
+
+def test_in_view_without_at_targets_is_a_clear_config_error():
+    with pytest.raises((ValueError, ConfigError), match="in_view"):
+        DriveModelConfig(in_view=True, at_targets=False)
+
+
+def test_the_view_survives_the_store_and_a_store_from_before_it_still_loads(tmp_path):
+    """The runs' view is stored beside them; a store written before it was kept (no such
+    columns) gains them and its runs load without a view, read as seen where the robot was
+    at the target."""
+    import sqlite3
+
+    c = DmsConfig(values="drive_model", drive_model=DriveModelConfig(min_runs=1, in_view=True))
+    model = DriveModel(c)
+    t = RunTrace(at=(False, False), view=(True, False))
+    for i in range(4):
+        t.add(0.8, [-0.002], [i == 3, False], [True, i >= 2])
+    model.add("chase_ball", t)
+    QStore(tmp_path / "q.sqlite").save_runs(model)
+    again = DriveModel(c)
+    assert QStore(tmp_path / "q.sqlite").load_runs(again) == 1
+    (run,), (back,) = model.runs["chase_ball"], again.runs["chase_ball"]
+    assert back.view == run.view == (True, False)
+    np.testing.assert_array_equal(back.visible, run.visible)
+
+    old = tmp_path / "old.sqlite"
+    db = sqlite3.connect(old)
+    db.execute("CREATE TABLE drive_runs (n INTEGER PRIMARY KEY, skill TEXT, at TEXT, iterations INTEGER, "
+               "seconds BLOB, sensors BLOB, caught BLOB)")
+    db.execute("INSERT INTO drive_runs (skill, at, iterations, seconds, sensors, caught) VALUES (?,?,?,?,?,?)",
+               ("rest", "[false, true]", 2, np.array([0.8, 0.8]).tobytes(), np.array([0.01, 0.01]).tobytes(),
+                np.array([0, 1, 0, 1], np.uint8).tobytes()))
+    db.commit()
+    db.close()
+    restored = DriveModel(c)
+    assert QStore(old).load_runs(restored) == 1
+    (rest,) = restored.runs["rest"]
+    assert rest.view == () and rest.visible is None
+    assert restored._place(rest.at, rest.view) == (0, 2)   # on the dock, so in view of it

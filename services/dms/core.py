@@ -461,6 +461,7 @@ class Dms:
         self.model = DriveModel(c) if c.values == "drive_model" else None
         self._sensors: dict[str, float] = {}   # the deficit drives' sensors at the last iteration
         self.at: tuple[bool, ...] = ()          # per drive model target, whether the robot is at it now
+        self.view: tuple[bool, ...] = ()        # per drive model target, whether it is in view now
 
     # --- drives ---------------------------------------------------------------------
 
@@ -516,8 +517,9 @@ class Dms:
                    for s in model.sensors]
         self._sensors.update({s: p.sensors[s] for s in model.sensors if s in p.sensors})
         self.at = tuple(self._caught(p, t) for t in model.targets)
+        self.view = tuple(bool(p.visible.get(t, False)) for t in model.targets)
         if self.active is not None and self.active.trace is not None:
-            self.active.trace.add(dt, changes, list(self.at))
+            self.active.trace.add(dt, changes, list(self.at), list(self.view))
 
     # --- skills ---------------------------------------------------------------------
 
@@ -607,7 +609,7 @@ class Dms:
         if changed and previous is not None:
             self.motivation_changes += 1
         self.active = Decision(skill, state, self.comfort(), self.iteration, allowed,
-                               trace=RunTrace(at=self.at) if self.model is not None else None)
+                               trace=RunTrace(at=self.at, view=self.view) if self.model is not None else None)
         self.motivation_at_choice = motivation
         self.states = {s.name: "blocked" if s.name in blocked else "ready" for s in self.skills}
         self.states[skill.name] = "activated"
@@ -681,7 +683,7 @@ class Dms:
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
         if self.planning:
-            name = self.model.best(self.drives, blocked, self.at)
+            name = self.model.best(self.drives, blocked, self.at, self.view)
             return next(s for s in self.skills if s.name == name)
         by_skill = {name: [(t, a) for t in self.actions for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
@@ -707,18 +709,18 @@ class Dms:
         target, action = self.q.greedy(state, self._allowed(set(blocked)))
         return self.actions[target][action]
 
-    def planned(self, visited: Iterable[tuple[dict[str, float], tuple[bool, ...]]],
+    def planned(self, visited: Iterable[tuple[dict[str, float], tuple[bool, ...], tuple[bool, ...]]],
                 motivation: str) -> PlannedChoice:
         """With the drive model planning: the skill its values choose most often at the
-        ``visited`` drives (and the targets the robot was at) of a state, beside the oracle's
+        ``visited`` drives (and the targets the robot was at and saw) of a state, beside the oracle's
         most frequent choice there, each with the skills blocked at those drives (see
         :class:`PlannedChoice`)."""
         planned, oracle = Counter(), Counter()
         same, gap, n = 0, 0.0, 0
-        for drives, at in visited:
+        for drives, at, view in visited:
             blocked = self.model.blocked_at(drives)
-            values = self.model.skill_values(drives, at)
-            mine, theirs = self.model.best(drives, blocked, at), self.oracle(motivation, blocked)
+            values = self.model.skill_values(drives, at, view)
+            mine, theirs = self.model.best(drives, blocked, at, view), self.oracle(motivation, blocked)
             planned[mine] += 1
             oracle[theirs] += 1
             same += mine == theirs

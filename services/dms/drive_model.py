@@ -51,12 +51,20 @@ class DriveModelConfig(Config):
     # oracle no more often, a rest anywhere taken for one beside the ball or on the dock
     # (seed 9 rested under energy for 120 iterations); with the places 0.904, better on 25.
     at_targets: bool = True
+    # With at_targets: also tell, of each target the robot is not at, whether it is in view,
+    # so that a place per target is out of view, in view or at it. A recharge chosen with the
+    # dock in view is a walk to it, one chosen with the dock out of view a search first; and a
+    # search cut short by a change of motivation that found the dock leaves the robot where
+    # the next recharge is short, which "not at the dock" alone cannot say.
+    in_view: bool = False
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
         check_range("runs_kept", self.runs_kept, 1)
         check_range("min_runs", self.min_runs, 1)
         check_range("sweeps", self.sweeps, 1)
+        if self.in_view and not self.at_targets:
+            raise ValueError("drive_model.in_view: the view refines the places of at_targets; set at_targets = true")
 
 
 @dataclass
@@ -67,25 +75,35 @@ class Run:
     sensors: np.ndarray      # (k, deficit drives) change of each deficit drive's sensor
     caught: np.ndarray       # (k, targets) bool
     at: tuple[bool, ...] = ()   # per target, whether the robot was at it when the skill was chosen
+    # Per target, whether it was in view when the skill was chosen, and (k, targets) on each
+    # iteration; () and None for a run recorded without them (a store written before they
+    # were kept), read as in view where the robot was at it.
+    view: tuple[bool, ...] = ()
+    visible: np.ndarray | None = None
 
 
 @dataclass
 class RunTrace:
     """A run being recorded: one :meth:`add` per iteration after the choice."""
 
-    at: tuple[bool, ...] = ()   # per target, whether the robot was at it at the choice
+    at: tuple[bool, ...] = ()     # per target, whether the robot was at it at the choice
+    view: tuple[bool, ...] = ()   # per target, whether it was in view at the choice
     seconds: list[float] = field(default_factory=list)
     sensors: list[list[float]] = field(default_factory=list)
     caught: list[list[bool]] = field(default_factory=list)
+    visible: list[list[bool]] = field(default_factory=list)
 
-    def add(self, seconds: float, sensor_changes: list[float], caught: list[bool]) -> None:
+    def add(self, seconds: float, sensor_changes: list[float], caught: list[bool],
+            visible: list[bool] | None = None) -> None:
         self.seconds.append(seconds)
         self.sensors.append(sensor_changes)
         self.caught.append(caught)
+        self.visible.append(caught if visible is None else visible)
 
     def run(self, deficits: int, targets: int) -> Run:
         return Run(np.asarray(self.seconds, float), np.asarray(self.sensors, float).reshape(-1, deficits),
-                   np.asarray(self.caught, bool).reshape(-1, targets), tuple(self.at))
+                   np.asarray(self.caught, bool).reshape(-1, targets), tuple(self.at), tuple(self.view),
+                   np.asarray(self.visible, bool).reshape(-1, targets))
 
 
 class DriveModel:
@@ -111,10 +129,12 @@ class DriveModel:
         # Per skill, per kept run, replayed from every grid point: (reward, discount, corner
         # indices, corner weights) of the point it ends at.
         self._outcomes: dict[str, list[tuple[np.ndarray, ...]]] = {name: [] for name in self.names}
-        # The places planned on: every combination of being at each target, or (at_targets
-        # off) None, one place for everywhere.
-        self.places: list[tuple[bool, ...] | None] = (
-            list(itertools.product((False, True), repeat=len(self.targets))) if c.at_targets else [None])
+        # The places planned on: every combination of being at each target (with in_view, of
+        # being out of view of it, 0, in view, 1, or at it, 2), or (at_targets off) None, one
+        # place for everywhere.
+        where = (0, 1, 2) if c.in_view else (False, True)
+        self.places: list[tuple | None] = (
+            list(itertools.product(where, repeat=len(self.targets))) if c.at_targets else [None])
         # Per skill, per place (``Run.at``; None: every run): the replays stacked for a sweep.
         self._stacked: dict[str, dict[tuple | None, tuple[np.ndarray, ...]]] = {}
         self.available = {name: ~self._blocked(name, self.points) for name in self.names}
@@ -144,8 +164,8 @@ class DriveModel:
             del kept[0], outcomes[0]
         self._stacked[skill] = {None: self._stack(outcomes)}
         if self.config.drive_model.at_targets:
-            for place in set(self._place(r.at) for r in kept):
-                mine = [o for r, o in zip(kept, outcomes) if self._place(r.at) == place]
+            for place in set(self._place(r.at, r.view) for r in kept):
+                mine = [o for r, o in zip(kept, outcomes) if self._place(r.at, r.view) == place]
                 if len(mine) >= self.config.drive_model.min_runs:
                     self._stacked[skill][place] = self._stack(mine)
         if plan:
@@ -159,11 +179,18 @@ class DriveModel:
         return (r.mean(axis=0), idx.transpose(1, 0, 2).reshape(len(self.points), -1),
                 coef.transpose(1, 0, 2).reshape(len(self.points), -1))
 
-    def _place(self, at: tuple[bool, ...]) -> tuple[bool, ...] | None:
-        """The place planned on for the targets ``at`` (none known: at no target)."""
-        if not self.config.drive_model.at_targets:
+    def _place(self, at: tuple[bool, ...], view: tuple[bool, ...] = ()) -> tuple | None:
+        """The place planned on for the targets ``at`` and those in ``view`` (none known: at
+        no target; no view known: in view where at)."""
+        c = self.config.drive_model
+        if not c.at_targets:
             return None
-        return tuple(bool(x) for x in at) if len(at) == len(self.targets) else (False,) * len(self.targets)
+        n = len(self.targets)
+        at = tuple(bool(x) for x in at) if len(at) == n else (False,) * n
+        if not c.in_view:
+            return at
+        view = tuple(bool(x) for x in view) if len(view) == n else at
+        return tuple(2 if a else int(v) for a, v in zip(at, view))
 
     @property
     def ready(self) -> bool:
@@ -257,8 +284,8 @@ class DriveModel:
             if self.config.drive_model.at_targets:
                 # Carried on past the record, the robot is still where it last was (on the
                 # dock), though the catches that relieved a drive are not repeated.
-                where = run.caught[t]
-                end_place[stop] = self.places.index(tuple(bool(x) for x in where))
+                seen = run.visible[t] if run.visible is not None else ()
+                end_place[stop] = self.places.index(self._place(run.caught[t], seen))
             running &= ~stop
             if not running.any():
                 break
@@ -329,12 +356,14 @@ class DriveModel:
                 values[i] = np.where(np.isfinite(best), best, 0.0)
             self.values = values
 
-    def skill_values(self, drives: dict[str, float], at: tuple[bool, ...] = ()) -> dict[str, float]:
-        """Each skill's planned value at ``drives`` with the robot at the targets ``at``
-        (interpolated on the grid); a skill not run yet is worth nothing."""
+    def skill_values(self, drives: dict[str, float], at: tuple[bool, ...] = (),
+                     view: tuple[bool, ...] = ()) -> dict[str, float]:
+        """Each skill's planned value at ``drives`` with the robot at the targets ``at`` and
+        the targets ``view`` in view (interpolated on the grid); a skill not run yet is worth
+        nothing."""
         point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
         idx, w = self._corners(point)
-        place = self._place(at)
+        place = self._place(at, view)
         out = {}
         for name in self.names:
             q = self.q.get((name, place))
@@ -346,9 +375,10 @@ class DriveModel:
         point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
         return {name for name in self.names if self._blocked(name, point)[0]}
 
-    def best(self, drives: dict[str, float], blocked: set[str], at: tuple[bool, ...] = ()) -> str:
-        """The skill of the highest planned value at ``drives`` (and the targets ``at``)
-        among those not blocked."""
-        values = self.skill_values(drives, at)
+    def best(self, drives: dict[str, float], blocked: set[str], at: tuple[bool, ...] = (),
+             view: tuple[bool, ...] = ()) -> str:
+        """The skill of the highest planned value at ``drives`` (and the targets ``at`` and
+        in ``view``) among those not blocked."""
+        values = self.skill_values(drives, at, view)
         open_ = [n for n in self.names if n not in blocked] or self.names
         return max(open_, key=lambda n: values[n])

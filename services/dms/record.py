@@ -20,7 +20,7 @@ class DmsRecord:
     flat_battery: int = 0
     visited: dict[tuple, str] = field(default_factory=dict)      # Q state -> dominant motivation
     visits: Counter = field(default_factory=Counter)               # Q state -> iterations spent in it
-    # Q state -> the drives of its newest iterations and the targets the robot was at (with
+    # Q state -> the drives of its newest iterations and the targets the robot was at and saw (with
     # the DMS's drive model only: its choice depends on them, not on the state alone); the
     # newest visited_kept per state, so that a robot's lifelong DMS does not grow without bound
     visited_drives: dict[tuple, deque] = field(default_factory=dict)
@@ -50,7 +50,7 @@ class DmsRecord:
         self.visits[key] += 1
         if dms.model is not None:
             kept = self.visited_drives.setdefault(key, deque(maxlen=self.visited_kept))
-            kept.append((dict(dms.drives), dms.at))
+            kept.append((dict(dms.drives), dms.at, dms.view))
         if self.exploiting_from is None and dms.q.exploiting:
             self.exploiting_from = self.iterations
 

@@ -73,7 +73,7 @@ class DmsService:
         drives = dict(self.dms.drives)
         ended = self.dms.ended
         # What the drive model's values say at these drives, once they choose ([dms] values).
-        planned = self.dms.model.skill_values(drives, self.dms.at) if self.dms.planning else {}
+        planned = self.dms.model.skill_values(drives, self.dms.at, self.dms.view) if self.dms.planning else {}
 
         def log(rec: rr.RecordingStream) -> None:
             rec.set_time("iteration", sequence=p.seq)
