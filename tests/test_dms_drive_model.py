@@ -323,3 +323,34 @@ def test_the_view_survives_the_store_and_a_store_from_before_it_still_loads(tmp_
     (rest,) = restored.runs["rest"]
     assert rest.view == () and rest.visible is None
     assert restored._place(rest.at, rest.view) == (0, 2)   # on the dock, so in view of it
+
+
+@pytest.mark.parametrize("bonus", [0.0, 0.02, 1.0])
+def test_the_count_bonus_adds_to_a_skills_value_by_the_runs_it_comes_from(bonus):
+    """The choice ranks by the planned value plus bonus / sqrt(1 + the runs it comes from):
+    with a large bonus the skill of the fewest runs is chosen, with none the best valued."""
+    c = DmsConfig(values="drive_model", decision_every=30,
+                  drive_model=DriveModelConfig(min_runs=1, bonus=bonus))
+    model = DriveModel(c)
+    here = (False, False)
+    for i in range(8):
+        model.add("chase_ball", trace(10, -0.004, catch_at=9, at=here))
+        model.add("rest", trace(30, -0.0002, at=here))
+        if i < 1:
+            model.add("recharge", trace(30, 0.01, at=here))
+    drives = {"play": 0.5, "energy": 0.1}
+    plain, ranked = model.skill_values(drives, here), model.choice_values(drives, here)
+    runs = {name: len(model.runs[name]) for name in model.names}
+    for name in model.names:
+        assert ranked[name] == pytest.approx(plain[name] + bonus / np.sqrt(1 + runs[name]))
+    chosen = model.best(drives, set(), here)
+    assert chosen == max(ranked, key=ranked.get)
+    if bonus == 1.0:
+        assert chosen == "recharge"          # one run against eight
+    if bonus == 0.0:
+        assert chosen == max(plain, key=plain.get) == "chase_ball"
+
+
+def test_a_negative_count_bonus_is_a_clear_config_error():
+    with pytest.raises((ValueError, ConfigError), match="bonus"):
+        DriveModelConfig(bonus=-0.1)

@@ -410,7 +410,8 @@ class PlannedChoice(NamedTuple):
     updates: int         # the runs the model holds of ``greedy``
     agreeing: float      # the share of those iterations on which the two choose the same
     # The mean, over those iterations, of the planned value of the planner's choice less
-    # that of the oracle's, in the units of the Q update's reward: how much the planner
+    # that of the oracle's (with the model's count bonus, what the choice ranks by), in the
+    # units of the Q update's reward: how much the planner
     # expects to gain by differing (0 where they agree); a small gap is a near tie.
     value_gap: float
 
@@ -719,7 +720,7 @@ class Dms:
         same, gap, n = 0, 0.0, 0
         for drives, at, view in visited:
             blocked = self.model.blocked_at(drives)
-            values = self.model.skill_values(drives, at, view)
+            values = self.model.choice_values(drives, at, view)
             mine, theirs = self.model.best(drives, blocked, at, view), self.oracle(motivation, blocked)
             planned[mine] += 1
             oracle[theirs] += 1

@@ -57,12 +57,19 @@ class DriveModelConfig(Config):
     # search cut short by a change of motivation that found the dock leaves the robot where
     # the next recharge is short, which "not at the dock" alone cannot say.
     in_view: bool = False
+    # The choice adds bonus / sqrt(1 + n) to each skill's planned value, n being the kept runs
+    # its value at the robot's place comes from (MBIE-EB's bonus, Strehl and Littman 2008,
+    # at the choice): a skill judged on a few runs, an unlucky search among them, is tried
+    # again rather than left on them for life. It fades as every skill's kept runs fill
+    # (runs_kept); 0: none.
+    bonus: float = 0.0
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
         check_range("runs_kept", self.runs_kept, 1)
         check_range("min_runs", self.min_runs, 1)
         check_range("sweeps", self.sweeps, 1)
+        check_range("bonus", self.bonus, 0.0)
         if self.in_view and not self.at_targets:
             raise ValueError("drive_model.in_view: the view refines the places of at_targets; set at_targets = true")
 
@@ -137,10 +144,12 @@ class DriveModel:
             list(itertools.product(where, repeat=len(self.targets))) if c.at_targets else [None])
         # Per skill, per place (``Run.at``; None: every run): the replays stacked for a sweep.
         self._stacked: dict[str, dict[tuple | None, tuple[np.ndarray, ...]]] = {}
+        self._stacked_runs: dict[str, dict[tuple | None, int]] = {}
         self.available = {name: ~self._blocked(name, self.points) for name in self.names}
         self.values = np.zeros((len(self.places), len(self.points)))   # per place, per grid point
-        # (skill, place) -> its value at every grid point
+        # (skill, place) -> its value at every grid point, and the kept runs it comes from
         self.q: dict[tuple[str, tuple | None], np.ndarray] = {}
+        self.q_runs: dict[tuple[str, tuple | None], int] = {}
 
     # --- learning -------------------------------------------------------------------
 
@@ -163,11 +172,13 @@ class DriveModel:
         if len(kept) > self.config.drive_model.runs_kept:
             del kept[0], outcomes[0]
         self._stacked[skill] = {None: self._stack(outcomes)}
+        self._stacked_runs[skill] = {None: len(outcomes)}
         if self.config.drive_model.at_targets:
             for place in set(self._place(r.at, r.view) for r in kept):
                 mine = [o for r, o in zip(kept, outcomes) if self._place(r.at, r.view) == place]
                 if len(mine) >= self.config.drive_model.min_runs:
                     self._stacked[skill][place] = self._stack(mine)
+                    self._stacked_runs[skill][place] = len(mine)
         if plan:
             self._plan(self.config.drive_model.sweeps)
 
@@ -352,6 +363,7 @@ class DriveModel:
                         reward, idx, coef = stacks[key]
                         q = shared[(name, key)] = reward + (flat[idx] * coef).sum(axis=1)
                     self.q[(name, place)] = q
+                    self.q_runs[(name, place)] = self._stacked_runs[name][key]
                     best = np.maximum(best, np.where(self.available[name], q, -np.inf))
                 values[i] = np.where(np.isfinite(best), best, 0.0)
             self.values = values
@@ -370,6 +382,18 @@ class DriveModel:
             out[name] = float((q[idx[0]] * w[0]).sum()) if q is not None else -np.inf
         return out
 
+    def choice_values(self, drives: dict[str, float], at: tuple[bool, ...] = (),
+                      view: tuple[bool, ...] = ()) -> dict[str, float]:
+        """What the choice ranks the skills by: their planned values plus the count bonus of
+        the runs each value comes from at the robot's place (``bonus``)."""
+        values = self.skill_values(drives, at, view)
+        bonus = self.config.drive_model.bonus
+        if bonus:
+            place = self._place(at, view)
+            values = {name: v + bonus / np.sqrt(1.0 + self.q_runs.get((name, place), 0))
+                      for name, v in values.items()}
+        return values
+
     def blocked_at(self, drives: dict[str, float]) -> set[str]:
         """The skills blocked at ``drives``, as far as the drives tell (see :meth:`_blocked`)."""
         point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
@@ -379,6 +403,6 @@ class DriveModel:
              view: tuple[bool, ...] = ()) -> str:
         """The skill of the highest planned value at ``drives`` (and the targets ``at`` and
         in ``view``) among those not blocked."""
-        values = self.skill_values(drives, at, view)
+        values = self.choice_values(drives, at, view)
         open_ = [n for n in self.names if n not in blocked] or self.names
         return max(open_, key=lambda n: values[n])
