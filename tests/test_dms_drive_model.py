@@ -354,3 +354,25 @@ def test_the_count_bonus_adds_to_a_skills_value_by_the_runs_it_comes_from(bonus)
 def test_a_negative_count_bonus_is_a_clear_config_error():
     with pytest.raises((ValueError, ConfigError), match="bonus"):
         DriveModelConfig(bonus=-0.1)
+
+
+def test_the_models_own_discount_plans_further_ahead_than_the_q_learnings():
+    """[dms.drive_model] gamma: the replays discount by it per decision_every iterations;
+    unset, by the Q-learning's gamma."""
+    runs = trace(60, -0.002)
+    discounts = {}
+    for gamma in (None, 0.97):
+        c = DmsConfig(values="drive_model", decision_every=30, deficit_cost=0.2,
+                      drive_model=DriveModelConfig(gamma=gamma))
+        model = DriveModel(c)
+        model.add("rest", runs)
+        _, discount, _, _ = model._replay("rest", model.runs["rest"][0], np.array([[0.05, 0.1]]))
+        discounts[gamma] = float(discount[0])
+    assert discounts[None] == pytest.approx(DmsConfig().q.gamma)
+    assert discounts[0.97] == pytest.approx(0.97)
+
+
+@pytest.mark.parametrize("gamma", [1.0, 1.5, -0.1, float("nan")])
+def test_a_discount_outside_zero_to_below_one_is_a_clear_config_error(gamma):
+    with pytest.raises((ValueError, ConfigError), match="gamma"):
+        DriveModelConfig(gamma=gamma)

@@ -63,6 +63,11 @@ class DriveModelConfig(Config):
     # again rather than left on them for life. It fades as every skill's kept runs fill
     # (runs_kept); 0: none.
     bonus: float = 0.0
+    # The discount per decision_every iterations the values are planned with; None: the
+    # Q-learning's gamma. Seed 001's 0.9 looks some 300 iterations ahead at decision_every
+    # 30, while the robot's wellbeing is what it keeps over its life: a battery topped up
+    # now pays back over longer than that.
+    gamma: float | None = None
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
@@ -70,6 +75,11 @@ class DriveModelConfig(Config):
         check_range("min_runs", self.min_runs, 1)
         check_range("sweeps", self.sweeps, 1)
         check_range("bonus", self.bonus, 0.0)
+        if self.gamma is not None:
+            check_range("gamma", self.gamma, 0.0, 1.0)
+            if self.gamma >= 1.0:
+                raise ValueError(f"gamma: expected a discount below 1 (the values of a life without end "
+                                 f"diverge at 1), got {self.gamma!r}")
         if self.in_view and not self.at_targets:
             raise ValueError("drive_model.in_view: the view refines the places of at_targets; set at_targets = true")
 
@@ -130,6 +140,7 @@ class DriveModel:
         if c.grid ** n > MAX_GRID_POINTS:
             raise ValueError(f"drive_model.grid: {c.grid} points for each of {n} drives is {c.grid ** n} grid "
                              f"points, more than {MAX_GRID_POINTS}")
+        self.gamma = config.q.gamma if c.gamma is None else c.gamma
         self.axis = np.linspace(0.0, 1.0, c.grid)
         self.points = np.array(list(itertools.product(self.axis, repeat=n)), float)   # (P, n)
         self.runs: dict[str, list[Run]] = {name: [] for name in self.names}
@@ -242,7 +253,7 @@ class DriveModel:
         the next state's discount, and where it ends (drives and place) as corners of the
         places' grids (place index * grid points + grid point) and their weights."""
         c, s = self.config, self.skills[skill]
-        gamma, every = c.q.gamma, c.decision_every
+        gamma, every = self.gamma, c.decision_every
         drives = start.copy()
         first = self._comfort(drives)
         at_choice = self._dominant(drives)
