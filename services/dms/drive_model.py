@@ -55,18 +55,24 @@ class DriveModelConfig(Config):
     # so that a place per target is out of view, in view or at it. A recharge chosen with the
     # dock in view is a walk to it, one chosen with the dock out of view a search first; and a
     # search cut short by a change of motivation that found the dock leaves the robot where
-    # the next recharge is short, which "not at the dock" alone cannot say.
+    # the next recharge is short, which "not at the dock" alone cannot say. Measured (README,
+    # "Measured since, not shipped: how near a tie the disagreements are"), seeds 0-11:
+    # median wellbeing 0.893 against 0.902, every visited state on 2 (3); each of the nine
+    # places held too few runs of its own.
     in_view: bool = False
     # The choice adds bonus / sqrt(1 + n) to each skill's planned value, n being the kept runs
     # its value at the robot's place comes from (MBIE-EB's bonus, Strehl and Littman 2008,
     # at the choice): a skill judged on a few runs, an unlucky search among them, is tried
     # again rather than left on them for life. It fades as every skill's kept runs fill
-    # (runs_kept); 0: none.
+    # (runs_kept); 0: none. Measured (the same README entry), 36 seeds at 0.03: mean
+    # wellbeing 0.903 against 0.896 but better on 18 and worse on 17 (seed 210 0.913 against
+    # 0.787, seed 7 0.859 against 0.901), every visited state on 10 (11).
     bonus: float = 0.0
     # The discount per decision_every iterations the values are planned with; None: the
     # Q-learning's gamma. Seed 001's 0.9 looks some 300 iterations ahead at decision_every
     # 30, while the robot's wellbeing is what it keeps over its life: a battery topped up
-    # now pays back over longer than that.
+    # now pays back over longer than that. The full experiment plans with 0.97, about 1,000
+    # iterations ahead (README, "Shipped: the drive model plans a life ahead").
     gamma: float | None = None
 
     def __post_init__(self) -> None:
