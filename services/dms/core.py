@@ -720,8 +720,8 @@ class Dms:
         same, gap, n = 0, 0.0, 0
         for drives, at, view in visited:
             blocked = self.model.blocked_at(drives)
-            values = self.model.choice_values(drives, at, view)
-            mine, theirs = self.model.best(drives, blocked, at, view), self.oracle(motivation, blocked)
+            mine, values = self.model.ranked(drives, blocked, at, view)
+            theirs = self.oracle(motivation, blocked)
             planned[mine] += 1
             oracle[theirs] += 1
             same += mine == theirs

@@ -161,12 +161,11 @@ class DriveModel:
             list(itertools.product(where, repeat=len(self.targets))) if c.at_targets else [None])
         # Per skill, per place (``Run.at``; None: every run): the replays stacked for a sweep.
         self._stacked: dict[str, dict[tuple | None, tuple[np.ndarray, ...]]] = {}
-        self._stacked_runs: dict[str, dict[tuple | None, int]] = {}
+        self._stacked_runs: dict[str, dict[tuple | None, int]] = {}   # the same: the runs each stack holds
         self.available = {name: ~self._blocked(name, self.points) for name in self.names}
         self.values = np.zeros((len(self.places), len(self.points)))   # per place, per grid point
-        # (skill, place) -> its value at every grid point, and the kept runs it comes from
+        # (skill, place) -> its value at every grid point
         self.q: dict[tuple[str, tuple | None], np.ndarray] = {}
-        self.q_runs: dict[tuple[str, tuple | None], int] = {}
 
     # --- learning -------------------------------------------------------------------
 
@@ -380,7 +379,6 @@ class DriveModel:
                         reward, idx, coef = stacks[key]
                         q = shared[(name, key)] = reward + (flat[idx] * coef).sum(axis=1)
                     self.q[(name, place)] = q
-                    self.q_runs[(name, place)] = self._stacked_runs[name][key]
                     best = np.maximum(best, np.where(self.available[name], q, -np.inf))
                 values[i] = np.where(np.isfinite(best), best, 0.0)
             self.values = values
@@ -407,8 +405,9 @@ class DriveModel:
         bonus = self.config.drive_model.bonus
         if bonus:
             place = self._place(at, view)
-            values = {name: v + bonus / np.sqrt(1.0 + self.q_runs.get((name, place), 0))
-                      for name, v in values.items()}
+            # a place without a stack of its own is valued from every run, as in _plan
+            runs = {name: n.get(place, n[None]) for name, n in self._stacked_runs.items()}
+            values = {name: v + bonus / np.sqrt(1.0 + runs.get(name, 0)) for name, v in values.items()}
         return values
 
     def blocked_at(self, drives: dict[str, float]) -> set[str]:
@@ -420,6 +419,11 @@ class DriveModel:
              view: tuple[bool, ...] = ()) -> str:
         """The skill of the highest planned value at ``drives`` (and the targets ``at`` and
         in ``view``) among those not blocked."""
+        return self.ranked(drives, blocked, at, view)[0]
+
+    def ranked(self, drives: dict[str, float], blocked: set[str], at: tuple[bool, ...] = (),
+               view: tuple[bool, ...] = ()) -> tuple[str, dict[str, float]]:
+        """:meth:`best`, with the :meth:`choice_values` it chose by."""
         values = self.choice_values(drives, at, view)
         open_ = [n for n in self.names if n not in blocked] or self.names
-        return max(open_, key=lambda n: values[n])
+        return max(open_, key=lambda n: values[n]), values
