@@ -376,3 +376,78 @@ def test_the_models_own_discount_plans_further_ahead_than_the_q_learnings():
 def test_a_discount_outside_zero_to_below_one_is_a_clear_config_error(gamma):
     with pytest.raises((ValueError, ConfigError), match="gamma"):
         DriveModelConfig(gamma=gamma)
+
+
+def test_the_staleness_bonus_grows_with_the_periods_since_a_skill_last_ran_and_a_run_resets_it():
+    """[dms.drive_model] staleness_bonus (Dyna-Q+'s bonus at the choice): each skill gains
+    kappa * sqrt(tau), tau the decision periods since a run of it ended; a skill its runs
+    undervalue is chosen again once left untried long enough, and its next run resets the
+    bonus. Without the DMS's iteration (``now``) there is none."""
+    kappa, every = 0.01, 30
+    c = DmsConfig(values="drive_model", decision_every=every,
+                  drive_model=DriveModelConfig(min_runs=1, staleness_bonus=kappa))
+    model = DriveModel(c)
+    here = (False, False)
+    model.add("recharge", trace(30, 0.01, at=here), now=30)
+    for i in range(4):
+        model.add("chase_ball", trace(10, -0.004, catch_at=9, at=here), now=100 + 10 * i)
+        model.add("rest", trace(30, -0.0002, at=here), now=140 + 30 * i)
+    drives = {"play": 0.5, "energy": 0.1}
+    plain = model.skill_values(drives, here)
+    assert model.choice_values(drives, here) == plain           # no clock, no bonus
+    assert model.best(drives, set(), here) == max(plain, key=plain.get) == "chase_ball"
+    now = 270
+    ranked = model.choice_values(drives, here, now=now)
+    last = {"recharge": 30, "chase_ball": 130, "rest": 230}
+    for name in model.names:
+        assert ranked[name] == pytest.approx(plain[name] + kappa * np.sqrt((now - last[name]) / every))
+    # Choosing greedily, one run a period: the skills chosen keep their bonus small, and
+    # recharge's grows until it covers its gap to the best valued (not before it grew).
+    late, chosen = now, model.best(drives, set(), here, now=now)
+    while chosen != "recharge" and late < 100_000:
+        model.add(chosen, trace(10, -0.004, catch_at=9, at=here) if chosen == "chase_ball"
+                  else trace(30, -0.0002, at=here), now=late)
+        late += every
+        chosen = model.best(drives, set(), here, now=late)
+    assert chosen == "recharge" and late > now
+    plain = model.skill_values(drives, here)
+    bonus = kappa * np.sqrt((late - last["recharge"]) / every)
+    assert plain["recharge"] + bonus >= max(plain.values())
+    model.add("recharge", trace(30, 0.01, at=here), now=late)     # a run resets its bonus
+    assert model.choice_values(drives, here, now=late)["recharge"] == pytest.approx(
+        model.skill_values(drives, here)["recharge"])
+
+
+def test_the_dms_clocks_each_skills_runs_and_its_summary_leaves_the_staleness_bonus_out():
+    """The DMS passes its iteration: a run ending on iteration n sets that skill's clock to
+    n. The greedy rows of the summary rank by what the model values (and the count bonus),
+    not by the staleness bonus, which is exploration."""
+    c = DmsConfig(values="drive_model", policy="oracle", decision_every=30,
+                  drive_model=DriveModelConfig(min_runs=1, staleness_bonus=1.0))
+    dms = Dms(c)
+    dms.drives["play"] = 0.6
+    battery = 0.9
+    for seq in range(1, 40):
+        battery -= 0.002
+        dms.step(perception(seq, battery=battery, ball=(0.2 if seq == 20 else 1.0, 0.1)))
+        if dms.ended:
+            break
+    assert dms.ended is not None and dms.ended[0] == "chase_ball"
+    assert dms.model.last_ran["chase_ball"] == dms.iteration > 1
+    assert dms.model.last_ran["recharge"] == 0
+    for name in ("recharge", "rest"):
+        dms.model.add(name, trace(30, 0.01 if name == "recharge" else -0.0002))
+    visited = [({"play": 0.5, "energy": 0.1}, (False, False), (False, False))] * 3
+    row = dms.planned(visited, "play")
+    plain = dms.model.skill_values(*visited[0][:2])
+    assert row.greedy == max(plain, key=plain.get) == "chase_ball"
+    assert row.value_gap == pytest.approx(plain[row.greedy] - plain[row.oracle])
+    dms.model.last_ran["chase_ball"] = 10_000          # chased just now, the others long ago
+    assert dms.model.best(visited[0][0], set(), visited[0][1], now=10_000) != "chase_ball"
+    assert dms.planned(visited, "play").greedy == "chase_ball"
+
+
+@pytest.mark.parametrize("kappa", [-0.01, float("nan")])
+def test_a_negative_or_nan_staleness_bonus_is_a_clear_config_error(kappa):
+    with pytest.raises((ValueError, ConfigError), match="staleness_bonus"):
+        DriveModelConfig(staleness_bonus=kappa)

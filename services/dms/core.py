@@ -599,7 +599,7 @@ class Dms:
             tally[1] += reward
             tally[2] += self.iteration - self.active.iteration
             if self.model is not None and self.active.trace is not None:
-                self.model.add(self.active.skill.name, self.active.trace)
+                self.model.add(self.active.skill.name, self.active.trace, self.iteration)
             if self.config.policy == "q":
                 table = self._table(self.active.skill)
                 self.q.update(table, self.actions[table].index(self.active.skill.name), self.active.state, state,
@@ -684,7 +684,7 @@ class Dms:
             name = names[int(self.rng.integers(len(names)))]
             return next(s for s in self.skills if s.name == name)
         if self.planning:
-            name = self.model.best(self.drives, blocked, self.at, self.view)
+            name = self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
             return next(s for s in self.skills if s.name == name)
         by_skill = {name: [(t, a) for t in self.actions for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}

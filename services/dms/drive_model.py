@@ -74,6 +74,16 @@ class DriveModelConfig(Config):
     # now pays back over longer than that. The full experiment plans with 0.97, about 1,000
     # iterations ahead (README, "Shipped: the drive model plans a life ahead").
     gamma: float | None = None
+    # The choice adds staleness_bonus * sqrt(tau) to each skill's planned value, tau the
+    # decision periods (decision_every iterations) since a run of it last ended (Dyna-Q+'s
+    # bonus, Sutton 1990, at the choice as in Sutton and Barto's exercise 8.4): what a skill
+    # does is not fixed, since the behaviour that runs it learns all life (a dock search
+    # failed while the energy satisfaction model was young succeeds later), and a greedy
+    # choice never tries again a skill its old runs undervalue. Unlike ``bonus`` it does not
+    # fade: it grows while a skill is left untried, and a run resets it. The summary's greedy
+    # rows leave it out (it is exploration, not what the model values). Counted from the
+    # DMS's start (a restart counts every skill as just run). 0: none.
+    staleness_bonus: float = 0.0
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
@@ -81,6 +91,7 @@ class DriveModelConfig(Config):
         check_range("min_runs", self.min_runs, 1)
         check_range("sweeps", self.sweeps, 1)
         check_range("bonus", self.bonus, 0.0)
+        check_range("staleness_bonus", self.staleness_bonus, 0.0)
         if self.gamma is not None:
             check_range("gamma", self.gamma, 0.0, 1.0)
             if self.gamma >= 1.0:
@@ -166,11 +177,15 @@ class DriveModel:
         self.values = np.zeros((len(self.places), len(self.points)))   # per place, per grid point
         # (skill, place) -> its value at every grid point
         self.q: dict[tuple[str, tuple | None], np.ndarray] = {}
+        self.last_ran = {name: 0 for name in self.names}   # the DMS iteration each skill's last run ended on
 
     # --- learning -------------------------------------------------------------------
 
-    def add(self, skill: str, trace: RunTrace) -> None:
-        """Keep an ended run of ``skill`` (one iteration at least) and plan again."""
+    def add(self, skill: str, trace: RunTrace, now: int | None = None) -> None:
+        """Keep an ended run of ``skill`` (one iteration at least) and plan again; ``now``:
+        the DMS iteration it ended on (the staleness bonus's clock)."""
+        if now is not None:
+            self.last_ran[skill] = now
         if trace.seconds:
             self.keep(skill, trace.run(len(self.deficits), len(self.targets)))
 
@@ -398,11 +413,17 @@ class DriveModel:
         return out
 
     def choice_values(self, drives: dict[str, float], at: tuple[bool, ...] = (),
-                      view: tuple[bool, ...] = ()) -> dict[str, float]:
+                      view: tuple[bool, ...] = (), now: int | None = None) -> dict[str, float]:
         """What the choice ranks the skills by: their planned values plus the count bonus of
-        the runs each value comes from at the robot's place (``bonus``)."""
+        the runs each value comes from at the robot's place (``bonus``) and, given the DMS
+        iteration ``now``, the staleness bonus (``staleness_bonus``)."""
         values = self.skill_values(drives, at, view)
-        bonus = self.config.drive_model.bonus
+        c = self.config.drive_model
+        bonus = c.bonus
+        if c.staleness_bonus and now is not None:
+            every = self.config.decision_every
+            values = {name: v + c.staleness_bonus * np.sqrt(max(now - self.last_ran[name], 0) / every)
+                      for name, v in values.items()}
         if bonus:
             place = self._place(at, view)
             # a place without a stack of its own is valued from every run, as in _plan
@@ -416,14 +437,14 @@ class DriveModel:
         return {name for name in self.names if self._blocked(name, point)[0]}
 
     def best(self, drives: dict[str, float], blocked: set[str], at: tuple[bool, ...] = (),
-             view: tuple[bool, ...] = ()) -> str:
+             view: tuple[bool, ...] = (), now: int | None = None) -> str:
         """The skill of the highest planned value at ``drives`` (and the targets ``at`` and
-        in ``view``) among those not blocked."""
-        return self.ranked(drives, blocked, at, view)[0]
+        in ``view``) among those not blocked, with the bonuses of :meth:`choice_values`."""
+        return self.ranked(drives, blocked, at, view, now)[0]
 
     def ranked(self, drives: dict[str, float], blocked: set[str], at: tuple[bool, ...] = (),
-               view: tuple[bool, ...] = ()) -> tuple[str, dict[str, float]]:
+               view: tuple[bool, ...] = (), now: int | None = None) -> tuple[str, dict[str, float]]:
         """:meth:`best`, with the :meth:`choice_values` it chose by."""
-        values = self.choice_values(drives, at, view)
+        values = self.choice_values(drives, at, view, now)
         open_ = [n for n in self.names if n not in blocked] or self.names
         return max(open_, key=lambda n: values[n]), values
