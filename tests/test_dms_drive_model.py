@@ -285,6 +285,34 @@ def test_with_in_view_a_search_cut_short_leads_to_where_it_left_the_dock():
     assert ends == [(0, 1), (0, 2)]
 
 
+def test_with_in_view_a_place_of_too_few_runs_backs_off_to_its_at_or_not_place():
+    """A place (in view or not) holding fewer than min_runs runs of a skill values it from
+    the runs chosen at the same at-or-not place, not from every run: rests on the dock
+    charge, rests elsewhere do not, and a rest chosen on the dock out of view of the ball
+    (no run of its own there) is valued as the rests on the dock, not as every rest."""
+    c = DmsConfig(values="drive_model", decision_every=30, deficit_cost=0.2,
+                  drive_model=DriveModelConfig(min_runs=2, in_view=True))
+    model = DriveModel(c)
+    on_dock_ball_seen, on_dock_ball_unseen, elsewhere = ((False, True), (True, True)), ((False, True), (False, True)), \
+        ((False, False), (True, False))
+    for _ in range(3):
+        for (at, view), charge in ((on_dock_ball_seen, 0.02), (elsewhere, -0.0002)):
+            t = RunTrace(at=at, view=view)
+            for _ in range(30):
+                t.add(0.8, [charge], [False, at[1]], list(view))
+            model.add("rest", t)
+        model.add("chase_ball", trace(8, -0.002, catch_at=7, at=(False, False)))
+        model.add("recharge", trace(30, 0.01, at=(False, False)))
+    assert model._place(*on_dock_ball_unseen) == (0, 2)
+    assert (0, 2) not in model._stacked["rest"] and ("at", False, True) in model._stacked["rest"]
+    low = {"play": 0.1, "energy": 0.5}
+    values = {name: model.skill_values(low, *where)["rest"]
+              for name, where in (("seen", on_dock_ball_seen), ("unseen", on_dock_ball_unseen),
+                                  ("elsewhere", elsewhere))}
+    assert values["unseen"] == pytest.approx(values["seen"])
+    assert values["unseen"] > values["elsewhere"] + 0.01
+
+
 def test_in_view_without_at_targets_is_a_clear_config_error():
     with pytest.raises((ValueError, ConfigError), match="in_view"):
         DriveModelConfig(in_view=True, at_targets=False)

@@ -55,10 +55,13 @@ class DriveModelConfig(Config):
     # so that a place per target is out of view, in view or at it. A recharge chosen with the
     # dock in view is a walk to it, one chosen with the dock out of view a search first; and a
     # search cut short by a change of motivation that found the dock leaves the robot where
-    # the next recharge is short, which "not at the dock" alone cannot say. Measured (README,
-    # "Measured since, not shipped: how near a tie the disagreements are"), seeds 0-11:
-    # median wellbeing 0.893 against 0.902, every visited state on 2 (3); each of the nine
-    # places held too few runs of its own.
+    # the next recharge is short, which "not at the dock" alone cannot say. A place holding
+    # fewer than min_runs runs of a skill values it from the runs of its at-or-not place
+    # (those chosen at the same targets, whatever was in view), and only where that too has
+    # fewer, from every run. Measured before that back-off (README, "Measured since, not
+    # shipped: how near a tie the disagreements are"), seeds 0-11: median wellbeing 0.893
+    # against 0.902, every visited state on 2 (3); each of the nine places held too few runs
+    # of its own, and valued a skill from every run.
     in_view: bool = False
     # The choice adds bonus / sqrt(1 + n) to each skill's planned value, n being the kept runs
     # its value at the robot's place comes from (MBIE-EB's bonus, Strehl and Littman 2008,
@@ -205,11 +208,15 @@ class DriveModel:
         self._stacked[skill] = {None: self._stack(outcomes)}
         self._stacked_runs[skill] = {None: len(outcomes)}
         if self.config.drive_model.at_targets:
-            for place in set(self._place(r.at, r.view) for r in kept):
-                mine = [o for r, o in zip(kept, outcomes) if self._place(r.at, r.view) == place]
+            keys = [self._place(r.at, r.view) for r in kept]
+            if self.config.drive_model.in_view:
+                keys += [self._coarse(place) for place in keys]
+                outcomes = outcomes + outcomes
+            for key in set(keys):
+                mine = [o for k, o in zip(keys, outcomes) if k == key]
                 if len(mine) >= self.config.drive_model.min_runs:
-                    self._stacked[skill][place] = self._stack(mine)
-                    self._stacked_runs[skill][place] = len(mine)
+                    self._stacked[skill][key] = self._stack(mine)
+                    self._stacked_runs[skill][key] = len(mine)
         if plan:
             self._plan(self.config.drive_model.sweeps)
 
@@ -233,6 +240,21 @@ class DriveModel:
             return at
         view = tuple(bool(x) for x in view) if len(view) == n else at
         return tuple(2 if a else int(v) for a, v in zip(at, view))
+
+    @staticmethod
+    def _coarse(place: tuple) -> tuple:
+        """With in_view: the stack key of the place's at-or-not place (only which targets the
+        robot is at), the one a place of fewer than min_runs runs backs off to."""
+        return ("at", *(x == 2 for x in place))
+
+    def _source(self, stacks: dict, place: tuple | None) -> tuple | None:
+        """The stack a skill is valued from at ``place``: the place's own, or (in_view) its
+        at-or-not place's, or every run's."""
+        if place in stacks:
+            return place
+        if self.config.drive_model.in_view and place is not None and self._coarse(place) in stacks:
+            return self._coarse(place)
+        return None
 
     @property
     def ready(self) -> bool:
@@ -386,9 +408,10 @@ class DriveModel:
             for i, place in enumerate(self.places):
                 best = np.full(len(self.points), -np.inf)
                 for name, stacks in self._stacked.items():
-                    # A place without runs of its own shares the skill's every-run values:
-                    # computed once a sweep.
-                    key = place if place in stacks else None
+                    # A place without runs of its own shares the skill's values of a coarser
+                    # place (with in_view, the at-or-not place's; else every run's): computed
+                    # once a sweep.
+                    key = self._source(stacks, place)
                     q = shared.get((name, key))
                     if q is None:
                         reward, idx, coef = stacks[key]
@@ -426,8 +449,8 @@ class DriveModel:
                       for name, v in values.items()}
         if bonus:
             place = self._place(at, view)
-            # a place without a stack of its own is valued from every run, as in _plan
-            runs = {name: n.get(place, n[None]) for name, n in self._stacked_runs.items()}
+            # a place without a stack of its own is valued from a coarser one's runs, as in _plan
+            runs = {name: n[self._source(n, place)] for name, n in self._stacked_runs.items()}
             values = {name: v + bonus / np.sqrt(1.0 + runs.get(name, 0)) for name, v in values.items()}
         return values
 
