@@ -475,6 +475,25 @@ def test_the_dms_clocks_each_skills_runs_and_its_summary_leaves_the_staleness_bo
     assert dms.planned(visited, "play").greedy == "chase_ball"
 
 
+@pytest.mark.parametrize("own", [False, True])
+def test_the_staleness_bonus_can_be_kept_to_the_skills_of_the_dominant_motivation(own):
+    """staleness_own_motivation: under energy only recharge gains the bonus, when rested
+    only rest; without it every skill left untried does."""
+    kappa, every = 0.01, 30
+    model = DriveModel(DmsConfig(values="drive_model", decision_every=every, drive_model=DriveModelConfig(
+        min_runs=1, staleness_bonus=kappa, staleness_own_motivation=own)))
+    for name, t in (("chase_ball", trace(10, -0.004, catch_at=9)), ("recharge", trace(30, 0.01)),
+                    ("rest", trace(30, -0.0002))):
+        model.add(name, t, now=0)
+    bonus = kappa * np.sqrt(300 / every)
+    for drives, gains in (({"play": 0.1, "energy": 0.6}, "recharge"), ({"play": 0.1, "energy": 0.1}, "rest"),
+                          ({"play": 0.6, "energy": 0.1}, "chase_ball")):
+        plain, ranked = model.skill_values(drives), model.choice_values(drives, now=300)
+        for name in model.names:
+            expected = bonus if (name == gains or not own) else 0.0
+            assert ranked[name] == pytest.approx(plain[name] + expected)
+
+
 @pytest.mark.parametrize("kappa", [-0.01, float("nan")])
 def test_a_negative_or_nan_staleness_bonus_is_a_clear_config_error(kappa):
     with pytest.raises((ValueError, ConfigError), match="staleness_bonus"):

@@ -42,10 +42,9 @@ import numpy as np
 
 from mdb.config import Config, check_choice, check_range
 from mdb.messages import Perception
-from services.dms.drive_model import DriveModel, DriveModelConfig, RunTrace
+from services.dms.drive_model import REST, DriveModel, DriveModelConfig, RunTrace
 from services.dms.qlearning import ObjectQLearning, QConfig
 
-REST = "rest"
 POLICIES = ("q", "random", "oracle")
 REWARDS = ("change", "cost", "excess_cost")
 Q_TABLES = ("per_target", "one")

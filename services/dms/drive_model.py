@@ -31,6 +31,7 @@ from mdb.config import Config, check_range
 if TYPE_CHECKING:  # the DMS's configuration; core imports this module
     from services.dms.core import DmsConfig
 
+REST = "rest"   # the motivation when no drive presses (every drive below rest_below)
 MAX_GRID_POINTS = 20_000   # grid ** drives: three drives at 27 points per drive
 
 
@@ -85,8 +86,15 @@ class DriveModelConfig(Config):
     # choice never tries again a skill its old runs undervalue. Unlike ``bonus`` it does not
     # fade: it grows while a skill is left untried, and a run resets it. The summary's greedy
     # rows leave it out (it is exploration, not what the model values). Counted from the
-    # DMS's start (a restart counts every skill as just run). 0: none.
+    # DMS's start (a restart counts every skill as just run). 0: none. Measured (README,
+    # "Measured since, not shipped: trying again a skill left untried"), 36 seeds at 0.003:
+    # better on 19, worse on 17, every visited state on 12 (16); seed 203 recharged or
+    # rested under play for 319 iterations (100).
     staleness_bonus: float = 0.0
+    # With staleness_bonus: only the skills that serve the dominant motivation (a recharge
+    # under energy, a rest when rested) gain it, so that a skill is tried again where it is
+    # meant to relieve a drive, not wherever it was left untried longest.
+    staleness_own_motivation: bool = False
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
@@ -445,8 +453,14 @@ class DriveModel:
         bonus = c.bonus
         if c.staleness_bonus and now is not None:
             every = self.config.decision_every
-            values = {name: v + c.staleness_bonus * np.sqrt(max(now - self.last_ran[name], 0) / every)
-                      for name, v in values.items()}
+            gains = set(values)
+            if c.staleness_own_motivation:
+                point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
+                i = int(self._dominant(point)[0])
+                dominant = self.drives[i].name if i >= 0 else REST
+                gains = {name for name in values if self.skills[name].motivation == dominant}
+            values = {name: v + (c.staleness_bonus * np.sqrt(max(now - self.last_ran[name], 0) / every)
+                                 if name in gains else 0.0) for name, v in values.items()}
         if bonus:
             place = self._place(at, view)
             # a place without a stack of its own is valued from a coarser one's runs, as in _plan
