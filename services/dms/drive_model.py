@@ -62,7 +62,9 @@ class DriveModelConfig(Config):
     # fewer, from every run. Measured before that back-off (README, "Measured since, not
     # shipped: how near a tie the disagreements are"), seeds 0-11: median wellbeing 0.893
     # against 0.902, every visited state on 2 (3); each of the nine places held too few runs
-    # of its own, and valued a skill from every run.
+    # of its own, and valued a skill from every run. With it (README, "Measured since, not
+    # shipped: trying again a skill left untried"), seeds 0-11: 0.903 against 0.904, the
+    # same runs as without the view on 6 seeds, every visited state on 6 (6).
     in_view: bool = False
     # The choice adds bonus / sqrt(1 + n) to each skill's planned value, n being the kept runs
     # its value at the robot's place comes from (MBIE-EB's bonus, Strehl and Littman 2008,
@@ -82,8 +84,8 @@ class DriveModelConfig(Config):
     # decision periods (decision_every iterations) since a run of it last ended (Dyna-Q+'s
     # bonus, Sutton 1990, at the choice as in Sutton and Barto's exercise 8.4): what a skill
     # does is not fixed, since the behaviour that runs it learns all life (a dock search
-    # failed while the energy satisfaction model was young succeeds later), and a greedy
-    # choice never tries again a skill its old runs undervalue. Unlike ``bonus`` it does not
+    # that failed on young models may succeed later), and a greedy choice never tries again
+    # a skill its old runs undervalue. Unlike ``bonus`` it does not
     # fade: it grows while a skill is left untried, and a run resets it. The summary's greedy
     # rows leave it out (it is exploration, not what the model values). Counted from the
     # DMS's start (a restart counts every skill as just run). 0: none. Measured (README,
@@ -93,7 +95,8 @@ class DriveModelConfig(Config):
     staleness_bonus: float = 0.0
     # With staleness_bonus: only the skills that serve the dominant motivation (a recharge
     # under energy, a rest when rested) gain it, so that a skill is tried again where it is
-    # meant to relieve a drive, not wherever it was left untried longest.
+    # meant to relieve a drive, not wherever it was left untried longest. Measured (the same
+    # README entry), seeds 0-11 at 0.003: better on 6, worse on 6, every visited state on 5 (6).
     staleness_own_motivation: bool = False
 
     def __post_init__(self) -> None:
