@@ -21,6 +21,7 @@ model, Sutton 1990; the options' model of Sutton, Precup and Singh 1999).
 from __future__ import annotations
 
 import itertools
+from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -85,9 +86,9 @@ class DriveModelConfig(Config):
     # bonus, Sutton 1990, at the choice as in Sutton and Barto's exercise 8.4): what a skill
     # does is not fixed, since the behaviour that runs it learns all life (a dock search
     # that failed on young models may succeed later), and a greedy choice never tries again
-    # a skill its old runs undervalue. Unlike ``bonus`` it does not
-    # fade: it grows while a skill is left untried, and a run resets it. The summary's greedy
-    # rows leave it out (it is exploration, not what the model values). Counted from the
+    # a skill its old runs undervalue. Unlike ``bonus`` it does not fade: it grows while a
+    # skill is left untried, and a run resets it. The summary's greedy rows leave it out
+    # (it is exploration, not what the model values). Counted from the
     # DMS's start (a restart counts every skill as just run). 0: none. Measured (README,
     # "Measured since, not shipped: trying again a skill left untried"), 36 seeds at 0.003:
     # better on 19, worse on 17, every visited state on 12 (16); seed 203 recharged or
@@ -219,12 +220,14 @@ class DriveModel:
         self._stacked[skill] = {None: self._stack(outcomes)}
         self._stacked_runs[skill] = {None: len(outcomes)}
         if self.config.drive_model.at_targets:
-            keys = [self._place(r.at, r.view) for r in kept]
-            if self.config.drive_model.in_view:
-                keys += [self._coarse(place) for place in keys]
-                outcomes = outcomes + outcomes
-            for key in set(keys):
-                mine = [o for k, o in zip(keys, outcomes) if k == key]
+            # Each run counts at its place and (in_view) at its at-or-not place.
+            groups: dict[tuple, list[tuple[np.ndarray, ...]]] = defaultdict(list)
+            for r, o in zip(kept, outcomes):
+                place = self._place(r.at, r.view)
+                groups[place].append(o)
+                if self.config.drive_model.in_view:
+                    groups[self._coarse(place)].append(o)
+            for key, mine in groups.items():
                 if len(mine) >= self.config.drive_model.min_runs:
                     self._stacked[skill][key] = self._stack(mine)
                     self._stacked_runs[skill][key] = len(mine)
@@ -453,22 +456,21 @@ class DriveModel:
         iteration ``now``, the staleness bonus (``staleness_bonus``)."""
         values = self.skill_values(drives, at, view)
         c = self.config.drive_model
-        bonus = c.bonus
         if c.staleness_bonus and now is not None:
-            every = self.config.decision_every
             gains = set(values)
             if c.staleness_own_motivation:
                 point = np.array([[drives.get(d.name, 0.0) for d in self.drives]])
                 i = int(self._dominant(point)[0])
                 dominant = self.drives[i].name if i >= 0 else REST
-                gains = {name for name in values if self.skills[name].motivation == dominant}
-            values = {name: v + (c.staleness_bonus * np.sqrt(max(now - self.last_ran[name], 0) / every)
-                                 if name in gains else 0.0) for name, v in values.items()}
-        if bonus:
+                gains = {name for name in gains if self.skills[name].motivation == dominant}
+            for name in gains:
+                periods = max(now - self.last_ran[name], 0) / self.config.decision_every
+                values[name] += c.staleness_bonus * np.sqrt(periods)
+        if c.bonus:
             place = self._place(at, view)
             # a place without a stack of its own is valued from a coarser one's runs, as in _plan
             runs = {name: n[self._source(n, place)] for name, n in self._stacked_runs.items()}
-            values = {name: v + bonus / np.sqrt(1.0 + runs.get(name, 0)) for name, v in values.items()}
+            values = {name: v + c.bonus / np.sqrt(1.0 + runs.get(name, 0)) for name, v in values.items()}
         return values
 
     def blocked_at(self, drives: dict[str, float]) -> set[str]:
