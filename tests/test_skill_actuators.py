@@ -16,20 +16,27 @@ pytestmark = pytest.mark.system
 
 def test_a_resting_robot_stands_still_and_the_world_models_learn_nothing_from_it():
     with InProcessRun("deploy/full.toml", seed=0) as run:
-        records = run.run(150)
+        records, standing = [], []
+        # A search pressed against an obstacle stands too, where [behavior.undecided]
+        # stand_when names the bump sensor.
+        stand_when = run.behavior.conf.undecided.stand_when
+        for _ in range(150):
+            bumped = bool(stand_when) and run.frame.sensors[stand_when] > 0.5
+            records.append(run.step())
+            standing.append(records[-1].why == "search" and bumped)
         rest = [r for r in records if r.skill == "rest"]
         assert rest and len(rest) < len(records)            # it rests, and it does other things too
-        for r in records:
-            expected = (0.0, 0.0) if r.skill == "rest" else (0.1, None)
+        for r, stands in zip(records, standing):
+            expected = (0.0, 0.0) if r.skill == "rest" else (0.0 if stands else 0.1, None)
             assert r.action["linear_speed"] == expected[0], r
             if expected[1] is not None:
                 assert r.action["angular_speed"] == expected[1], r
         assert run.behavior.summary()["decisions"]["skill"] == len(rest)
-        # The pairs that start at a resting iteration (the last one's has no end yet).
-        resting_pairs = sum(r.skill == "rest" for r in records[:-1])
+        # The pairs that start at an iteration standing (the last one's has no end yet).
+        standing_pairs = sum(r.skill == "rest" or stands for r, stands in zip(records[:-1], standing))
         counters = run.service("memory").memory.counters
         for model in ("w_ball_distance", "w_ball_angle", "w_dock_distance", "w_dock_angle", "i_battery"):
-            assert counters[f"unmodelled_action.{model}"] == resting_pairs, model
+            assert counters[f"unmodelled_action.{model}"] == standing_pairs, model
 
 
 def test_a_hold_the_robot_cannot_take_is_rejected_by_name_and_the_iteration_is_imagined():

@@ -106,17 +106,30 @@ class UndecidedConfig(Config):
     a target on one side and turn it away; searching the side last turned to then turns
     away from it, most of a full turn (traced in the full experiment: 4 of 5 docks lost on
     the way in were searched for that way, 17-33 iterations each, against 4 for the one
-    searched towards). ``turn_back`` applies where centring has no answer."""
+    searched towards). ``turn_back`` applies where centring has no answer.
+
+    ``stand_when`` (scan only): a flag sensor of the robot (its ``bump``) on which a search
+    turns standing: while it reads set, the search's command also brings every other
+    actuator to the value of its range nearest 0 (the walk's speed to its lowest). A search
+    walks on while it turns, and pressed against an obstacle it cannot turn: traced in the
+    full experiment, a robot that had docked turned at the limit for 20 iterations back on
+    play with its body held against the dock and the ball behind it. Standing, it turns off
+    the obstacle; only searches stand, so that a robot that sees its target walks away.
+    "": searches walk on whatever the sensor says."""
 
     mode: str = "random"
     tolerance: float = 1e-3
     turn_back: bool = False
     side: str = "last_turn"
+    stand_when: str = ""
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, list(UNDECIDED_MODES))
         check_range("tolerance", self.tolerance, 0.0)
         check_choice("side", self.side, list(SEARCH_SIDES))
+        if self.stand_when and self.mode != "scan":
+            raise ValueError(f"stand_when: {self.stand_when!r} makes a search stand, and only mode = \"scan\" "
+                             f"searches (mode is {self.mode!r})")
 
 
 @dataclass

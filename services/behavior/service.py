@@ -143,6 +143,14 @@ class Behavior:
         self.models = CurrentModels.of(self.division, conf.model_window,
                                        frozenset(m for m, s in self.division.models.items() if s.kind == "satisfaction"))
         others = {k: v for k, v in robot.actuator_defaults().items() if k != conf.actuator}
+        stand_when = conf.undecided.stand_when
+        if stand_when and stand_when not in robot.perception_ranges():
+            raise ValueError(f"undecided.stand_when: {stand_when!r} is not a sensor of the robot (expected one of "
+                             f"{sorted(robot.perception_ranges())})")
+        # What a search standing commands beside its turn: each other actuator at the value
+        # of its range nearest 0 (a walk's speed at its lowest).
+        self.standing = {k: float(min(max(0.0, a), b)) for k, (a, b) in self.actuator_ranges.items()
+                         if k != conf.actuator}
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator,
                                                      conf.clamp_to_support, frozenset(conf.clamp_satisfaction),
                                                      conf.clamp_predictions),
@@ -409,9 +417,14 @@ class Behavior:
         if n % 50 == 0:
             self.rt.log.info("%d decisions: %s", n,
                              {k: self.rt.counter(f"decisions.{k}") for k in DECISION_KINDS})
+        actuators = {self.conf.actuator: value}
+        stand_when = self.conf.undecided.stand_when
+        if why == "search" and stand_when and p.sensors.get(stand_when, 0.0) > 0.5:
+            actuators.update(self.standing)   # pressed against an obstacle, it turns standing
+            self.rt.count("searches_standing")
         # The command before any controller this perception ships: on the iteration of the
         # first shipment the gateway is still waiting for a command, and takes it.
-        self.command_pub.put(Command(seq=p.seq, actuators={self.conf.actuator: value}, stamp=p.stamp, by=why))
+        self.command_pub.put(Command(seq=p.seq, actuators=actuators, stamp=p.stamp, by=why))
         self.digest.add([p.seq, value, why, self._scores()])
         self.rt.log.debug("decision %s", self.digest.last[-1])
         sat = None if decision.imagined is None else decision.imagined.satisfaction.copy()
