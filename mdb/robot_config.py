@@ -184,5 +184,10 @@ class RobotConfig(Config):
         return {a.name: a.default for a in self.actuators}
 
 
+def nearest_zero(ranges: dict[str, tuple[float, float]]) -> dict[str, float]:
+    """Each actuator at the value of its range nearest 0: for speeds, standing still."""
+    return {name: float(min(max(0.0, low), high)) for name, (low, high) in ranges.items()}
+
+
 def load_robot(path: str | Path) -> RobotConfig:
     return load(path, RobotConfig)

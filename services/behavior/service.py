@@ -30,7 +30,7 @@ from mdb.division import Division, DivisionConfig, check_division, divide
 from mdb.genome import forward
 from mdb.messages import (BehaviorContext, BehaviorCurrent, Command, LtmEntry, ModelBest, Motivation, Perception,
                           Satisfaction, StmIngested, StmSnapshot, StmVersion)
-from mdb.robot_config import load_robot, previous_action
+from mdb.robot_config import load_robot, nearest_zero, previous_action
 from mdb.runtime import Runtime
 from mdb.transport import Request
 from mdb.contract import Port
@@ -147,10 +147,8 @@ class Behavior:
         if stand_when and stand_when not in robot.perception_ranges():
             raise ValueError(f"undecided.stand_when: {stand_when!r} is not a sensor of the robot (expected one of "
                              f"{sorted(robot.perception_ranges())})")
-        # What a search standing commands beside its turn: each other actuator at the value
-        # of its range nearest 0 (a walk's speed at its lowest).
-        self.standing = {k: float(min(max(0.0, a), b)) for k, (a, b) in self.actuator_ranges.items()
-                         if k != conf.actuator}
+        # What a search standing commands beside its turn: each other actuator nearest 0.
+        self.standing = nearest_zero({k: r for k, r in self.actuator_ranges.items() if k != conf.actuator})
         self.selection = ActionSelection(Imagination(self.division, self.models, conf.actuator,
                                                      conf.clamp_to_support, frozenset(conf.clamp_satisfaction),
                                                      conf.clamp_predictions),

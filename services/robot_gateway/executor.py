@@ -13,6 +13,7 @@ import numpy as np
 
 from mdb.genome import forward
 from mdb.messages import BehaviorCurrent, Command, Perception
+from mdb.robot_config import nearest_zero
 
 
 class ReactiveExecutor:
@@ -51,7 +52,7 @@ class ReactiveExecutor:
         if command is not None and command.actuators:
             action, source = {**self.defaults, **command.actuators}, "command"
         elif self.fallback == "stop":
-            action = {n: min(max(0.0, lo), hi) for n, (lo, hi) in self.ranges.items()}
+            action = nearest_zero(self.ranges)
             source = "stop"
         elif self.behavior is not None and (self.fallback == "behavior" or self.behavior.drives):
             action, source = self._run_behavior(perception), "behavior"
