@@ -193,6 +193,26 @@ def test_an_event_skill_runs_until_its_target_is_caught():
     assert dms.active.iteration == 20 and dms.active.skill.name == "chase_ball"
 
 
+@pytest.mark.parametrize("catch_once, catches", [(True, 2), (False, 5)])
+def test_a_catch_is_an_event_a_robot_standing_at_the_ball_is_relieved_once(catch_once, catches):
+    """Three iterations running within the catch distance are one catch (one relief, one end
+    of the event skill); leaving and coming back is a second. With catch_once = false every
+    iteration there counts, as before."""
+    dms = Dms(DmsConfig(catch_once=catch_once, drives=[
+        DriveConfig(name="play", target="ball", initial=1.0, relief=0.15, growth_per_s=0.0),
+        DriveConfig(name="energy", target="dock", kind="deficit", sensor="battery")],
+        skills=[SkillConfig(name="chase_ball", motivation="play", target="ball", mode="events",
+                            ends_on=["caught"]),
+                SkillConfig(name="recharge", motivation="energy", target="dock"),
+                SkillConfig(name="rest", motivation="rest", target="ball")], policy="oracle"))
+    balls = [(1.0, 0.1), (0.3, 0.1), (0.25, 0.0), (0.3, -0.1), (1.0, 0.1), (0.2, 0.0), (0.2, 0.0)]
+    for seq, ball in enumerate(balls, start=1):
+        dms.step(perception(seq, battery=0.95, ball=ball))
+    assert dms.catches == catches
+    assert dms.drives["play"] == pytest.approx(1.0 - 0.15 * catches)   # still the dominant drive
+    assert dms.endings[("chase_ball", "caught")] == catches
+
+
 def test_an_event_or_continuous_skill_ends_at_its_max_iterations_or_once_it_is_blocked():
     dms = Dms(_only(SkillConfig(name="chase_ball", motivation="play", target="ball", mode="continuous",
                                 max_iterations=8)))

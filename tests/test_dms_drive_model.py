@@ -318,6 +318,44 @@ def test_in_view_without_at_targets_is_a_clear_config_error():
         DriveModelConfig(in_view=True, at_targets=False)
 
 
+def test_a_rest_beside_the_ball_is_replayed_as_one_catch_not_one_per_iteration():
+    """The DMS records where the robot is (at the ball on every iteration of a rest beside
+    it) apart from what it caught (the first iteration only): the replay relieves the play
+    drive once. A run stored before the two were kept apart counts a catch wherever the
+    robot was at the ball."""
+    c = DmsConfig(values="drive_model", decision_every=30)
+    model = DriveModel(c)
+    t = RunTrace(at=(True, False))
+    for i in range(30):
+        t.add(0.8, [-0.0002], [True, False], [True, False], [i == 0, False])
+    model.add("rest", t)
+    run = model.runs["rest"][0]
+    growth = 30 * 0.8 * 0.004
+
+    def end(run) -> float:
+        _, _, corners, weights = model._replay("rest", run, np.array([[0.8, 0.1]]))
+        return float((model.points[corners[0] % len(model.points)] * weights[0][:, None]).sum(axis=0)[0])
+
+    assert end(run) == pytest.approx(0.8 - 0.5 + growth, abs=1e-9)
+    run.catches = None
+    assert end(run) == 0.0   # relieved to 0 on the second iteration, where the motivation turns to rest
+
+
+def test_the_catches_survive_the_store(tmp_path):
+    c = DmsConfig(values="drive_model", drive_model=DriveModelConfig(min_runs=1))
+    model = DriveModel(c)
+    t = RunTrace(at=(True, False))
+    for i in range(3):
+        t.add(0.8, [-0.0002], [True, False], [True, False], [i == 0, False])
+    model.add("rest", t)
+    QStore(tmp_path / "q.sqlite").save_runs(model)
+    again = DriveModel(c)
+    assert QStore(tmp_path / "q.sqlite").load_runs(again) == 1
+    (run,), (back,) = model.runs["rest"], again.runs["rest"]
+    np.testing.assert_array_equal(back.catches, run.catches)
+    np.testing.assert_array_equal(back.caught_events, [[True, False], [False, False], [False, False]])
+
+
 def test_the_view_survives_the_store_and_a_store_from_before_it_still_loads(tmp_path):
     """The runs' view is stored beside them; a store written before it was kept (no such
     columns) gains them and its runs load without a view, read as seen where the robot was
@@ -349,7 +387,7 @@ def test_the_view_survives_the_store_and_a_store_from_before_it_still_loads(tmp_
     restored = DriveModel(c)
     assert QStore(old).load_runs(restored) == 1
     (rest,) = restored.runs["rest"]
-    assert rest.view == () and rest.visible is None
+    assert rest.view == () and rest.visible is None and rest.catches is None
     assert restored._place(rest.at, rest.view) == (0, 2)   # on the dock, so in view of it
 
 

@@ -148,6 +148,16 @@ class DmsConfig(Config):
     motivation_schedule: list[ScheduleEntry] = []   # scripted motivation by iteration (experiments)
     catch_distance: float = 0.35      # m: a target this close and in front counts as caught
     catch_angle: float = 0.5          # rad
+    # True: a catch is an event, counted on the iteration a target comes within the catch
+    # distance and angle (it was not on the one before): it relieves its drive once, ends an
+    # event skill once, and a robot standing beside the ball is not relieved on every
+    # iteration it stays. False: every iteration within them counts a catch, as before.
+    # Measured on the full experiment (seeds 0 and 1 traced): the DMS saw 23 and 31 catches
+    # where the world counted 22 and 21, 3 and 9 of them seen on two iterations running (the
+    # ball first within 0.35 m, then within the teacher's 0.3, before it was placed again),
+    # each relieving the play drive twice, and the drive model replayed a rest beside the
+    # ball as relieving it on every iteration.
+    catch_once: bool = True
     rest_below: float = 0.2
     decision_every: int = 10          # iterations a chosen skill runs before the next choice
     # True: every change of the dominant motivation interrupts the active skill (seed 001),
@@ -462,6 +472,11 @@ class Dms:
         self._sensors: dict[str, float] = {}   # the deficit drives' sensors at the last iteration
         self.at: tuple[bool, ...] = ()          # per drive model target, whether the robot is at it now
         self.view: tuple[bool, ...] = ()        # per drive model target, whether it is in view now
+        # Every target a catch is seen of: the drives', the skills' and the drive model's.
+        self._catch_targets = list(dict.fromkeys([*(d.target for d in c.drives), *self.targets,
+                                                  *(self.model.targets if self.model is not None else ())]))
+        self.at_target: dict[str, bool] = {}    # per target, whether it is within the catch distance and angle
+        self.caught_now: dict[str, bool] = {}   # per target, whether it was caught on this iteration
 
     # --- drives ---------------------------------------------------------------------
 
@@ -494,13 +509,22 @@ class Dms:
         return (p.visible.get(target, False) and p.sensors.get(f"{target}_distance", 1e9) < c.catch_distance
                 and abs(p.sensors.get(f"{target}_angle", 1e9)) < c.catch_angle)
 
+    def _see_catches(self, p: Perception) -> None:
+        """Which targets the robot is at now (``self.at_target``) and which of them it has
+        just caught (``self.caught_now``: at it now and, with ``catch_once``, not at it on the
+        iteration before)."""
+        before = self.at_target
+        self.at_target = {t: self._caught(p, t) for t in self._catch_targets}
+        self.caught_now = {t: at and not (self.config.catch_once and before.get(t, False))
+                           for t, at in self.at_target.items()}
+
     def _update_drives(self, p: Perception) -> float:
         """Update the drives from ``p``; the seconds since the last perception."""
         dt = 0.0 if self.last_stamp is None else max(0.0, p.stamp - self.last_stamp)
         self.last_stamp = p.stamp
         for d in self.config.drives:
             if d.kind == "growing":
-                caught = self._caught(p, d.target)
+                caught = self.caught_now[d.target]
                 self.catches += caught
                 value = self.drives[d.name] + d.growth_per_s * dt - (d.relief if caught else 0.0)
             elif d.sensor in p.sensors:
@@ -516,10 +540,11 @@ class Dms:
         changes = [p.sensors[s] - self._sensors[s] if s in p.sensors and s in self._sensors else 0.0
                    for s in model.sensors]
         self._sensors.update({s: p.sensors[s] for s in model.sensors if s in p.sensors})
-        self.at = tuple(self._caught(p, t) for t in model.targets)
+        self.at = tuple(self.at_target[t] for t in model.targets)
         self.view = tuple(bool(p.visible.get(t, False)) for t in model.targets)
         if self.active is not None and self.active.trace is not None:
-            self.active.trace.add(dt, changes, list(self.at), list(self.view))
+            self.active.trace.add(dt, changes, list(self.at), list(self.view),
+                                  [self.caught_now[t] for t in model.targets])
 
     # --- skills ---------------------------------------------------------------------
 
@@ -564,6 +589,7 @@ class Dms:
     def step(self, p: Perception) -> tuple[Skill, bool]:
         """One iteration: update drives; learn and choose when due. (active skill, changed)."""
         self.iteration += 1
+        self._see_catches(p)
         dt = self._update_drives(p)
         if self.model is not None:
             self._trace(p, dt)
@@ -664,7 +690,7 @@ class Dms:
                 return "period"
         elif skill.max_iterations and ran >= skill.max_iterations:
             return "max_iterations"
-        elif "caught" in skill.ends_on and self._caught(p, skill.target):
+        elif "caught" in skill.ends_on and self.caught_now[skill.target]:
             return "caught"
         if skill.name in blocked:
             return "blocked"

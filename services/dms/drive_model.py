@@ -42,9 +42,8 @@ class DriveModelConfig(Config):
     min_runs: int = 3       # every skill this many runs before the planned values choose
     sweeps: int = 60        # value-iteration sweeps after each new run (from the last values)
     # Plan on the drives and the place: which targets the robot is at (caught: near and in
-    # front). Resting beside the ball keeps the play drive at 0 and resting on the dock
-    # charges, resting elsewhere does neither, and the drives alone cannot say where the
-    # robot is; a recharge ends on the dock, a chase at the ball. A skill is valued at a
+    # front). Resting on the dock charges, resting elsewhere does not, and the drives alone
+    # cannot say where the robot is; a recharge ends on the dock, a chase at the ball. A skill is valued at a
     # place from its runs that began there (all its runs while it has fewer than min_runs
     # there), each leading to the drives and the place it ended at. False: the drives
     # alone, every run of a skill counting wherever the robot is. Measured (README, "the DMS
@@ -129,6 +128,15 @@ class Run:
     # were kept), read as in view where the robot was at it.
     view: tuple[bool, ...] = ()
     visible: np.ndarray | None = None
+    # (k, targets): the catches of each iteration, the iterations a target was caught on
+    # (``caught`` says where the robot was: at the target); None for a run recorded before
+    # they were kept apart, whose catches are read from ``caught``.
+    catches: np.ndarray | None = None
+
+    @property
+    def caught_events(self) -> np.ndarray:
+        """(k, targets): the iterations each target was caught on (what relieves a drive)."""
+        return self.caught if self.catches is None else self.catches
 
 
 @dataclass
@@ -141,18 +149,24 @@ class RunTrace:
     sensors: list[list[float]] = field(default_factory=list)
     caught: list[list[bool]] = field(default_factory=list)
     visible: list[list[bool]] = field(default_factory=list)
+    catches: list[list[bool]] = field(default_factory=list)
 
     def add(self, seconds: float, sensor_changes: list[float], caught: list[bool],
-            visible: list[bool] | None = None) -> None:
+            visible: list[bool] | None = None, catches: list[bool] | None = None) -> None:
+        """One iteration: its seconds, the deficit sensors' changes, per target whether the
+        robot is at it (``caught``), sees it (None: where it is at it) and has just caught it
+        (``catches``; None: wherever it is at it)."""
         self.seconds.append(seconds)
         self.sensors.append(sensor_changes)
         self.caught.append(caught)
         self.visible.append(caught if visible is None else visible)
+        self.catches.append(caught if catches is None else catches)
 
     def run(self, deficits: int, targets: int) -> Run:
         return Run(np.asarray(self.seconds, float), np.asarray(self.sensors, float).reshape(-1, deficits),
                    np.asarray(self.caught, bool).reshape(-1, targets), tuple(self.at), tuple(self.view),
-                   np.asarray(self.visible, bool).reshape(-1, targets))
+                   np.asarray(self.visible, bool).reshape(-1, targets),
+                   np.asarray(self.catches, bool).reshape(-1, targets))
 
 
 class DriveModel:
@@ -321,6 +335,7 @@ class DriveModel:
         end = drives.copy()
         end_place = np.zeros(len(drives), int)
         k = len(run.seconds)
+        catches = run.caught_events
         # Where the recorded run ended (blocked, interrupted) and the replay runs on, it goes
         # on as its last iteration went, no catch, up to the length the skill may run, if
         # that iteration relieved the skill's own drive (at the dock: charging): a recharge
@@ -332,7 +347,7 @@ class DriveModel:
             length = max(k, every if s.mode == "periodic" else s.max_iterations or 4 * k)
         for i in range(length):
             t = min(i, k - 1)
-            caught = run.caught[i] if i < k else np.zeros(len(self.targets), bool)
+            caught = catches[i] if i < k else np.zeros(len(self.targets), bool)
             for j, d in enumerate(self.drives):
                 if d.kind == "growing":
                     relief = d.relief if caught[self.targets.index(d.target)] else 0.0
@@ -388,7 +403,7 @@ class DriveModel:
             return True
         if drive.kind == "deficit":
             return bool(run.sensors[-1, self.deficits.index(drive)] > 0.0)
-        return bool(run.caught[-1, self.targets.index(drive.target)])
+        return bool(run.caught_events[-1, self.targets.index(drive.target)])
 
     def _corners(self, drives: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Multilinear interpolation on the grid: for each row of ``drives`` the indices of

@@ -19,11 +19,12 @@ CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value REAL);
 CREATE TABLE IF NOT EXISTS visits (target TEXT, state INTEGER, action INTEGER, n INTEGER,
                                    PRIMARY KEY (target, state, action));
 CREATE TABLE IF NOT EXISTS drive_runs (n INTEGER PRIMARY KEY, skill TEXT, at TEXT, iterations INTEGER,
-                                       seconds BLOB, sensors BLOB, caught BLOB, view TEXT, visible BLOB);
+                                       seconds BLOB, sensors BLOB, caught BLOB, view TEXT, visible BLOB,
+                                       catches BLOB);
 """
 # Columns added to a table after it was first written, with the type each is added as: a
 # store from before them gets them, NULL in its old rows.
-ADDED_COLUMNS = {"drive_runs": {"view": "TEXT", "visible": "BLOB"}}
+ADDED_COLUMNS = {"drive_runs": {"view": "TEXT", "visible": "BLOB", "catches": "BLOB"}}
 
 
 class QStore:
@@ -92,21 +93,22 @@ class QStore:
         """Replace the stored runs with the drive model's kept runs (oldest first per skill)."""
         rows = [(skill, json.dumps(list(run.at)), len(run.seconds), run.seconds.astype("<f8").tobytes(),
                  run.sensors.astype("<f8").tobytes(), run.caught.astype(np.uint8).tobytes(),
-                 json.dumps(list(run.view)), None if run.visible is None else run.visible.astype(np.uint8).tobytes())
+                 json.dumps(list(run.view)), _bits(run.visible), _bits(run.catches))
                 for skill, runs in model.runs.items() for run in runs]
         with self.db:
             self.db.execute("BEGIN")
             self.db.execute("DELETE FROM drive_runs")
             self.db.executemany("INSERT INTO drive_runs (skill, at, iterations, seconds, sensors, caught, view, "
-                                "visible) VALUES (?,?,?,?,?,?,?,?)", rows)
+                                "visible, catches) VALUES (?,?,?,?,?,?,?,?,?)", rows)
             self.db.execute("COMMIT")
 
     def load_runs(self, model: DriveModel) -> int:
         """Give the drive model the stored runs; how many there were."""
         runs = []
         widths = (len(model.deficits), len(model.targets))
-        for n, skill, at, k, seconds, sensors, caught, view, visible in self.db.execute(
-                "SELECT n, skill, at, iterations, seconds, sensors, caught, view, visible FROM drive_runs ORDER BY n"):
+        for n, skill, at, k, seconds, sensors, caught, view, visible, catches in self.db.execute(
+                "SELECT n, skill, at, iterations, seconds, sensors, caught, view, visible, catches FROM drive_runs "
+                "ORDER BY n"):
             if skill not in model.runs:
                 raise ValueError(f"{self.path}: holds drive model runs of skill {skill!r}, which this "
                                  f"configuration does not have ({sorted(model.runs)}); move the file away")
@@ -114,19 +116,32 @@ class QStore:
                       np.frombuffer(caught, np.uint8).astype(bool), tuple(json.loads(at)),
                       # a run stored before the view was kept has none (NULL)
                       tuple(json.loads(view)) if view is not None else (),
-                      np.frombuffer(visible, np.uint8).astype(bool) if visible is not None else None)
+                      _unbits(visible),
+                      # a run stored before catches were kept apart from "at the target" has none
+                      _unbits(catches))
             if (run.sensors.size != k * widths[0] or run.caught.size != k * widths[1]
                     or len(run.at) not in (0, widths[1]) or len(run.view) not in (0, widths[1])
-                    or (run.visible is not None and run.visible.size != k * widths[1])):
+                    or any(a is not None and a.size != k * widths[1] for a in (run.visible, run.catches))):
                 raise ValueError(f"{self.path}: drive model run {n} ({skill}) is not of {widths[0]} deficit "
                                  f"drives and {widths[1]} targets, as this configuration's drives and skills "
                                  "are; move the file away")
             run.sensors, run.caught = run.sensors.reshape(k, widths[0]), run.caught.reshape(k, widths[1])
             if run.visible is not None:
                 run.visible = run.visible.reshape(k, widths[1])
+            if run.catches is not None:
+                run.catches = run.catches.reshape(k, widths[1])
             runs.append((skill, run))
         model.restore(runs)
         return len(runs)
 
     def close(self) -> None:
         self.db.close()
+
+
+def _bits(a: np.ndarray | None) -> bytes | None:
+    """A bool array as one byte per element (None: NULL)."""
+    return None if a is None else a.astype(np.uint8).tobytes()
+
+
+def _unbits(blob: bytes | None) -> np.ndarray | None:
+    return None if blob is None else np.frombuffer(blob, np.uint8).astype(bool)
