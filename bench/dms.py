@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
 # under any value of them (checked for state_in_view, which shapes the Q state alone).
 LEARNED_ONLY = ("dms.q.", "dms.values=", "dms.drive_model.", "dms.state_in_view=", "dms.state_levels=",
                 "dms.rested_levels=", "dms.reward_exponent=", "dms.reward_knee=", "dms.reward=", "dms.deficit_cost=",
-                "dms.shaping_discounted=", "dms.q_tables=")
+                "dms.shaping_discounted=", "dms.q_tables=", "dms.oracle_motivations=")
 
 
 def _compared_settings(settings: list[str] | None) -> list[str]:

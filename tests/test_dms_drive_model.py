@@ -106,6 +106,42 @@ def test_the_dms_explores_by_its_q_tables_until_every_skill_has_run_then_plans()
     assert all(r["greedy"] in dms.model.names and r["oracle"] in dms.model.names for r in rows)
 
 
+def test_oracle_motivations_take_the_oracles_skill_there_once_the_model_plans_and_the_planners_elsewhere():
+    """The experiment of ``oracle_motivations = ["rest"]``: every choice made while rested
+    once the model plans is the oracle's (recharging, or resting once the battery is full),
+    every other planned choice is the model's own; before it plans, the Q tables choose as
+    usual."""
+    c = DmsConfig(values="drive_model", decision_every=5, oracle_skills={"rest": "recharge"},
+                  oracle_motivations=["rest"], drive_model=DriveModelConfig(min_runs=2))
+    dms = Dms(c, seed=3)
+    rng = np.random.default_rng(0)
+    battery, rested, elsewhere = 0.9, 0, 0
+    for seq in range(1, 400):
+        # a catch on about 1 iteration in 250, so that play comes to press between them
+        skill, _ = dms.step(perception(seq, battery=battery, ball=(rng.uniform(0.34, 3.0), 0.1)))
+        if dms.active.iteration == dms.iteration and dms.planning:   # a choice, made by the plan
+            motivation = dms.dominant(seq)
+            blocked = dms.model.blocked_at(dms.drives)
+            if motivation == "rest":
+                rested += 1
+                assert skill.name == dms.oracle("rest", blocked)
+            else:
+                elsewhere += 1
+                assert skill.name == dms.model.best(dms.drives, blocked, dms.at, dms.view, dms.iteration)
+        battery = min(1.0, battery + 0.01) if skill.name == "recharge" else max(0.0, battery - 0.003)
+    assert rested and elsewhere
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"oracle_motivations": ["sleep"], "values": "drive_model"}, "'oracle_motivations': 'sleep' is no motivation"),
+    ({"oracle_motivations": ["rest"]}, "'oracle_motivations': takes the oracle's skill once the drive model plans; "
+                                       'set values = "drive_model"')])
+def test_bad_oracle_motivations_are_named(settings, message):
+    with pytest.raises(ConfigError) as err:
+        convert(settings, DmsConfig, "dms.toml")
+    assert str(err.value).startswith("dms.toml: ") and message in str(err.value)
+
+
 def test_the_summary_says_on_how_many_iterations_and_by_how_much_the_planner_differs_from_the_oracle():
     """A state's row counts the iterations on which the planned choice is the oracle's, at the
     drives of each, and the value the planner expects to gain by differing: never below 0

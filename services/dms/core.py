@@ -144,6 +144,11 @@ class DmsConfig(Config):
     # The oracle's skill per motivation where it is not the motivation's own (e.g. {rest =
     # "chase_ball"}: chase whenever no drive presses); a blocked one gives way to the default.
     oracle_skills: dict[str, str] = {}
+    # An experiment, not a policy to ship: under these motivations the q policy takes the
+    # oracle's skill once the drive model plans (values = "drive_model"; the Q tables and the
+    # model learn on from every run), so that a benchmark run measures what the learner's own
+    # choices there gain or cost against agreeing with the oracle. []: none.
+    oracle_motivations: list[str] = []
     fixed_motivation: str = ""        # paper-faithful: no drives, no learning, only this satisfaction
     motivation_schedule: list[ScheduleEntry] = []   # scripted motivation by iteration (experiments)
     catch_distance: float = 0.35      # m: a target this close and in front counts as caught
@@ -329,6 +334,13 @@ class DmsConfig(Config):
         if self.fixed_motivation:
             check_choice("fixed_motivation", self.fixed_motivation, motivations)
         skills = sorted({s.name for s in self.skills})
+        for motivation in self.oracle_motivations:
+            if motivation not in motivations:
+                raise ValueError(f"oracle_motivations: {motivation!r} is no motivation (expected one of "
+                                 f"{motivations})")
+        if self.oracle_motivations and self.values != "drive_model":
+            raise ValueError("oracle_motivations: takes the oracle's skill once the drive model plans; set "
+                             "values = \"drive_model\"")
         for motivation, skill in self.oracle_skills.items():
             if motivation not in motivations:
                 raise ValueError(f"oracle_skills: {motivation!r} is no motivation (expected one of {motivations})")
@@ -707,6 +719,9 @@ class Dms:
         if policy == "random":
             names = sorted({s.name for s in self.skills if s.name not in blocked})
             name = names[int(self.rng.integers(len(names)))]
+            return next(s for s in self.skills if s.name == name)
+        if self.planning and motivation in self.config.oracle_motivations:
+            name = self.oracle(motivation, blocked)
             return next(s for s in self.skills if s.name == name)
         if self.planning:
             name = self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
