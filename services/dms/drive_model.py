@@ -43,9 +43,9 @@ class DriveModelConfig(Config):
     sweeps: int = 60        # value-iteration sweeps after each new run (from the last values)
     # Plan on the drives and the place: which targets the robot is at (caught: near and in
     # front). Resting on the dock charges, resting elsewhere does not, and the drives alone
-    # cannot say where the robot is; a recharge ends on the dock, a chase at the ball. A skill is valued at a
-    # place from its runs that began there (all its runs while it has fewer than min_runs
-    # there), each leading to the drives and the place it ended at. False: the drives
+    # cannot say where the robot is; a recharge ends on the dock, a chase at the ball. A
+    # skill is valued at a place from its runs that began there (all its runs while it has
+    # fewer than min_runs there), each leading to the drives and the place it ended at. False: the drives
     # alone, every run of a skill counting wherever the robot is. Measured (README, "the DMS
     # plans with a model of its drives"), 36 seeds: on the drives alone a little better than
     # the Q tables (median wellbeing 0.900 against 0.893, better on 21) and agreeing with the
