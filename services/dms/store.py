@@ -92,7 +92,7 @@ class QStore:
     def save_runs(self, model: DriveModel) -> None:
         """Replace the stored runs with the drive model's kept runs (oldest first per skill)."""
         rows = [(skill, json.dumps(list(run.at)), len(run.seconds), run.seconds.astype("<f8").tobytes(),
-                 run.sensors.astype("<f8").tobytes(), run.caught.astype(np.uint8).tobytes(),
+                 run.sensors.astype("<f8").tobytes(), _bits(run.caught),
                  json.dumps(list(run.view)), _bits(run.visible), _bits(run.catches))
                 for skill, runs in model.runs.items() for run in runs]
         with self.db:
@@ -113,7 +113,7 @@ class QStore:
                 raise ValueError(f"{self.path}: holds drive model runs of skill {skill!r}, which this "
                                  f"configuration does not have ({sorted(model.runs)}); move the file away")
             run = Run(np.frombuffer(seconds, "<f8").copy(), np.frombuffer(sensors, "<f8").copy(),
-                      np.frombuffer(caught, np.uint8).astype(bool), tuple(json.loads(at)),
+                      _unbits(caught), tuple(json.loads(at)),
                       # a run stored before the view was kept has none (NULL)
                       tuple(json.loads(view)) if view is not None else (),
                       _unbits(visible),
@@ -126,10 +126,8 @@ class QStore:
                                  f"drives and {widths[1]} targets, as this configuration's drives and skills "
                                  "are; move the file away")
             run.sensors, run.caught = run.sensors.reshape(k, widths[0]), run.caught.reshape(k, widths[1])
-            if run.visible is not None:
-                run.visible = run.visible.reshape(k, widths[1])
-            if run.catches is not None:
-                run.catches = run.catches.reshape(k, widths[1])
+            run.visible, run.catches = (None if a is None else a.reshape(k, widths[1])
+                                        for a in (run.visible, run.catches))
             runs.append((skill, run))
         model.restore(runs)
         return len(runs)
