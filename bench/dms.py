@@ -16,7 +16,8 @@ with a flat battery; the greedy Q policy in each visited state against the oracl
 iterations on which the learner's choice is the oracle's), with the Q updates the greedy skill has had there (`greedy_updates`;
 0: never tried, greedy on its initial value); skill switches per 100 iterations; each
 skill's runs by what ended them (`skill_endings`: its period, a catch, its max_iterations,
-its becoming blocked, an interruption). Over all seeds: the visited states where the
+its becoming blocked, an interruption); with `[dms] values = "drive_model"` the iteration
+the drive model began to choose (`planning_from_iteration`). Over all seeds: the visited states where the
 greedy policy differs from the oracle's (`states_disagreeing`) and how many of those are
 on a skill never tried there.
 
@@ -121,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                          "skills_per_motivation": by["q"]["skills_per_motivation"],
                          "greedy_policy": by["q"]["greedy_policy"],
                          "exploiting_from_iteration": by["q"]["exploiting_from_iteration"],
+                         # Older result files have none: None.
+                         "planning_from_iteration": by["q"].get("planning_from_iteration"),
                          "skill_rewards": {p: by[p]["skill_rewards"] for p in POLICIES},
                          # Older result files, reused as baselines, have no endings: {}.
                          "skill_endings": {p: by[p].get("skill_endings", {}) for p in POLICIES},
@@ -200,6 +203,9 @@ def summarize(per_seed: list[dict]) -> dict:
             "median_normalized_wellbeing_where_valid": _median([r["normalized_wellbeing"] for r in valid]),
               "median_policy_agreement": _median([r["policy_agreement"] for r in per_seed]),
               "median_iteration_agreement": _median([r.get("iteration_agreement") for r in per_seed]),
+              # The iteration the drive model began to choose (values = "drive_model"; None
+              # where it never did, or in result files older than the figure).
+              "median_planning_from_iteration": _median([r.get("planning_from_iteration") for r in per_seed]),
               # How near a tie the disagreeing states are: the mean, over them, of the share of
               # their iterations on which the two would choose the same, and of the value the
               # learner expects to gain by differing (the Q update's reward).
@@ -271,6 +277,9 @@ def report(result: dict) -> None:
           f"the visited iterations (median over seeds); in the disagreeing states on "
           f"{fmt(result.get('disagreeing_states_agreeing'), '.2f')} of theirs, the learner expecting to gain "
           f"{fmt(result.get('disagreeing_states_value_gap'), '.4f')} by differing (mean)")
+    if result.get("median_planning_from_iteration") is not None:
+        print(f"  the drive model chose from iteration {fmt(result['median_planning_from_iteration'], '.0f')} on "
+              "(median over seeds)")
     print("reward (the Q update's: the change of wellbeing, or of the drives' powers with dms.reward_exponent, "
           "minus dms.deficit_cost times their deficits, or minus the deficits alone with dms.reward=\"cost\") "
           "per ended skill run, all seeds: runs, mean reward, mean length")

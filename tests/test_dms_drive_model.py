@@ -101,9 +101,52 @@ def test_the_dms_explores_by_its_q_tables_until_every_skill_has_run_then_plans()
             planned_from = seq
             assert all(len(runs) >= 2 for runs in dms.model.runs.values())
     assert planned_from is not None and dms.q.updates > 0    # the Q tables learned on beside it
+    assert record.summary(dms)["planning_from_iteration"] == planned_from
+    assert DmsRecord().summary(Dms(c))["planning_from_iteration"] is None
     rows = record.summary(dms)["greedy_policy"]
     assert rows and all(r["greedy_updates"] == len(dms.model.runs[r["greedy"]]) for r in rows)
     assert all(r["greedy"] in dms.model.names and r["oracle"] in dms.model.names for r in rows)
+
+
+def test_until_ready_fewest_runs_runs_every_skill_min_runs_times_before_it_plans():
+    """``until_ready = "fewest_runs"``: until the model is ready, each choice is a skill still
+    short of min_runs runs, the dominant motivation's own first, then the fewest run; no
+    skill runs more than min_runs times before the model plans, and the plan starts as soon
+    as every skill has its runs."""
+    c = DmsConfig(values="drive_model", decision_every=5,
+                  drive_model=DriveModelConfig(min_runs=2, until_ready="fewest_runs"))
+    dms = Dms(c, seed=3)
+    rng = np.random.default_rng(0)
+    battery, chosen = 0.9, []
+    for seq in range(1, 300):
+        skill, _ = dms.step(perception(seq, battery=battery, ball=(rng.uniform(0.2, 2.0), 0.1)))
+        battery = min(1.0, battery + 0.01) if skill.name == "recharge" else max(0.0, battery - 0.003)
+        if dms.active.iteration == dms.iteration and not dms.planning:   # a choice made before the plan
+            motivation, blocked = dms.dominant(seq), dms._blocked(perception(seq, battery=battery))
+            runs = {n: len(r) for n, r in dms.model.runs.items()}
+            assert runs[skill.name] < 2, (seq, skill.name, runs)
+            own = [n for n in runs if runs[n] < 2 and dms.model.skills[n].motivation == motivation]
+            if own:
+                assert skill.name in own
+            chosen.append(skill.name)
+        if dms.planning:
+            break
+    assert dms.planning and sorted(set(chosen)) == sorted(dms.model.names)
+    assert len(chosen) == 2 * len(dms.model.names)   # each skill its runs, no choice wasted
+
+
+def test_until_ready_fewest_runs_leaves_a_blocked_skill_to_the_q_tables():
+    """Where the only skill short of runs is blocked (a recharge with a full battery), the
+    choice is the Q tables' among the others."""
+    c = DmsConfig(values="drive_model", decision_every=5,
+                  drive_model=DriveModelConfig(min_runs=1, until_ready="fewest_runs"))
+    model = DriveModel(c)
+    for name in ("chase_ball", "rest"):
+        model.add(name, trace(3, -0.001))
+    assert model.short_of_runs({"recharge"}, "play") is None
+    assert model.short_of_runs(set(), "play") == "recharge"
+    model.add("recharge", trace(3, 0.01))
+    assert model.ready and model.short_of_runs(set(), "play") is None
 
 
 def test_oracle_motivations_take_the_oracles_skill_there_once_the_model_plans_and_the_planners_elsewhere():
@@ -183,6 +226,8 @@ def test_a_run_without_iterations_is_not_kept():
     ({"drive_model": {"grid": 1}}, "key 'drive_model.grid': expected a value in [2, inf], got 1"),
     ({"drive_model": {"min_runs": 0}}, "key 'drive_model.min_runs': expected a value in [1, inf]"),
     ({"drive_model": {"sweep": 3}}, "drive_model.sweep"),
+    ({"drive_model": {"until_ready": "oracle"}},
+     "key 'drive_model.until_ready': expected one of 'q', 'fewest_runs', got 'oracle'"),
 ])
 def test_bad_drive_model_settings_are_named(settings, message):
     with pytest.raises(ConfigError) as err:

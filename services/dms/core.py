@@ -267,7 +267,7 @@ class DmsConfig(Config):
     shaping_discounted: bool = False
     q: QConfig = QConfig()
     # What the q policy chooses by. "q": the Q tables (seed 001). "drive_model": once every
-    # skill has run drive_model.min_runs times (the Q tables' exploration until then), the
+    # skill has run drive_model.min_runs times (until then, drive_model.until_ready), the
     # values planned at the robot's actual drives with a model of what each skill does to
     # them, learned from its runs under every motivation (services/dms/drive_model.py): a
     # chase when rested is valued by the battery it spends, which the rested Q state, the
@@ -726,6 +726,10 @@ class Dms:
         if self.planning:
             name = self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
             return next(s for s in self.skills if s.name == name)
+        if self.model is not None and self.config.drive_model.until_ready == "fewest_runs":
+            name = self.model.short_of_runs(blocked, motivation)
+            if name is not None:
+                return next(s for s in self.skills if s.name == name)
         by_skill = {name: [(t, a) for t in self.actions for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
         table, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))

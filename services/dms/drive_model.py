@@ -27,13 +27,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mdb.config import Config, check_range
+from mdb.config import Config, check_choice, check_range
 
 if TYPE_CHECKING:  # the DMS's configuration; core imports this module
     from services.dms.core import DmsConfig
 
 REST = "rest"   # the motivation when no drive presses (every drive below rest_below)
 MAX_GRID_POINTS = 20_000   # grid ** drives: three drives at 27 points per drive
+UNTIL_READY = ("q", "fewest_runs")   # what chooses before the model plans (DriveModelConfig.until_ready)
 
 
 class DriveModelConfig(Config):
@@ -98,6 +99,16 @@ class DriveModelConfig(Config):
     # meant to relieve a drive, not wherever it was left untried longest. Measured (the same
     # README entry), seeds 0-11 at 0.003: better on 6, worse on 6, every visited state on 5 (6).
     staleness_own_motivation: bool = False
+    # What the q policy chooses by while some skill has run fewer than min_runs times (the
+    # model cannot plan yet). "q": the Q tables' exploration (seed 001's Boltzmann draw).
+    # "fewest_runs": each choice is a skill still short of min_runs runs and not blocked,
+    # one that serves the dominant motivation first, else the one of fewest runs (the Q
+    # tables choose where every short skill is blocked: a recharge with a full battery).
+    # The Boltzmann draw of a few updates goes on choosing what one lucky run valued: on
+    # seed 103 of bench/dms.py a rest under play that saw a catch made the robot rest under
+    # play seven periods running, its play drive rising from 0.2 to 0.87, and the model
+    # planned from iteration 489 on.
+    until_ready: str = "q"
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
@@ -106,6 +117,7 @@ class DriveModelConfig(Config):
         check_range("sweeps", self.sweeps, 1)
         check_range("bonus", self.bonus, 0.0)
         check_range("staleness_bonus", self.staleness_bonus, 0.0)
+        check_choice("until_ready", self.until_ready, UNTIL_READY)
         if self.gamma is not None:
             check_range("gamma", self.gamma, 0.0, 1.0)
             if self.gamma >= 1.0:
@@ -287,6 +299,17 @@ class DriveModel:
     @property
     def ready(self) -> bool:
         return all(len(self.runs[name]) >= self.config.drive_model.min_runs for name in self.names)
+
+    def short_of_runs(self, blocked: set[str], motivation: str) -> str | None:
+        """``until_ready = "fewest_runs"``: the skill to run next for the model's sake, of
+        those not blocked with fewer than min_runs runs the first serving ``motivation``,
+        else the one of fewest runs (the configuration's order breaks ties); None where
+        every such skill is blocked."""
+        short = [n for n in self.names
+                 if len(self.runs[n]) < self.config.drive_model.min_runs and n not in blocked]
+        if not short:
+            return None
+        return min(short, key=lambda n: (self.skills[n].motivation != motivation, len(self.runs[n])))
 
     # --- replaying a run from other drives --------------------------------------------
 

@@ -26,6 +26,7 @@ class DmsRecord:
     visited_drives: dict[tuple, deque] = field(default_factory=dict)
     visited_kept: int = 5000
     exploiting_from: int | None = None    # the iteration the exploitation phase began (alpha at its minimum)
+    planning_from: int | None = None      # the iteration the drive model began to choose (values = "drive_model")
     _sums: list[float] = field(default_factory=list)
     # The same per block of Dms.comfort: what the Q update's reward is made of (wellbeing
     # itself at reward_exponent 1), so that a run can be scored as the learner scores it.
@@ -53,6 +54,8 @@ class DmsRecord:
             kept.append((dict(dms.drives), dms.at, dms.view))
         if self.exploiting_from is None and dms.q.exploiting:
             self.exploiting_from = self.iterations
+        if self.planning_from is None and dms.planning:
+            self.planning_from = self.iterations
 
     def mean_wellbeing(self, start: float, end: float) -> float | None:
         """Mean wellbeing over the fraction [start, end) of the run, at block resolution."""
@@ -124,6 +127,7 @@ class DmsRecord:
                 "skill_switches_per_100": 100.0 * self.switches / max(self.iterations, 1),
                 "q_updates": dms.q.updates, "alpha": dms.q.alpha,
                 "exploiting_from_iteration": self.exploiting_from,
+                "planning_from_iteration": self.planning_from,
                 "greedy_policy": policy, "policy_agreement": agreement,
                 "iteration_agreement": by_iteration,
                 # The reward (Dms.comfort's change) of each skill run that ended, by the
