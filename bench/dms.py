@@ -17,9 +17,9 @@ iterations on which the learner's choice is the oracle's), with the Q updates th
 0: never tried, greedy on its initial value); skill switches per 100 iterations; each
 skill's runs by what ended them (`skill_endings`: its period, a catch, its max_iterations,
 its becoming blocked, an interruption); with `[dms] values = "drive_model"` the iteration
-the drive model began to choose (`planning_from_iteration`). Over all seeds: the visited states where the
-greedy policy differs from the oracle's (`states_disagreeing`) and how many of those are
-on a skill never tried there.
+the drive model began to choose (`planning_from_iteration`). Over all seeds: the visited
+states where the greedy policy differs from the oracle's (`states_disagreeing`) and how
+many of those are on a skill never tried there.
 
     python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE]
                         [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]

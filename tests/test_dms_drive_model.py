@@ -226,6 +226,7 @@ def test_a_run_without_iterations_is_not_kept():
     ({"drive_model": {"grid": 1}}, "key 'drive_model.grid': expected a value in [2, inf], got 1"),
     ({"drive_model": {"min_runs": 0}}, "key 'drive_model.min_runs': expected a value in [1, inf]"),
     ({"drive_model": {"sweep": 3}}, "drive_model.sweep"),
+    ({"drive_model": {"min_runs": 4, "runs_kept": 3}}, "key 'drive_model.min_runs': 4 runs of every skill"),
     ({"drive_model": {"until_ready": "oracle"}},
      "key 'drive_model.until_ready': expected one of 'q', 'fewest_runs', got 'oracle'"),
 ])

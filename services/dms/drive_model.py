@@ -118,6 +118,9 @@ class DriveModelConfig(Config):
         check_range("bonus", self.bonus, 0.0)
         check_range("staleness_bonus", self.staleness_bonus, 0.0)
         check_choice("until_ready", self.until_ready, UNTIL_READY)
+        if self.min_runs > self.runs_kept:
+            raise ValueError(f"min_runs: {self.min_runs} runs of every skill before the model plans, but only "
+                             f"runs_kept = {self.runs_kept} are kept: it would never plan")
         if self.gamma is not None:
             check_range("gamma", self.gamma, 0.0, 1.0)
             if self.gamma >= 1.0:
