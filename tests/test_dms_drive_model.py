@@ -149,6 +149,46 @@ def test_until_ready_fewest_runs_leaves_a_blocked_skill_to_the_q_tables():
     assert model.ready and model.short_of_runs(set(), "play") is None
 
 
+def test_retry_unrelieved_names_the_skill_whose_runs_never_relieved_its_drive():
+    """A recharge none of whose kept runs charged is the one to try again under energy
+    (unless blocked); one run that charged, on any iteration, is enough; a chase is judged
+    by its catches; rest has no drive."""
+    model = DriveModel(DmsConfig(values="drive_model", drive_model=DriveModelConfig(min_runs=1)))
+    for _ in range(3):
+        model.add("recharge", trace(40, -0.002))               # searches that never reached the dock
+        model.add("chase_ball", trace(10, -0.002))             # chases that never caught
+    model.add("rest", trace(30, -0.0016))
+    assert model.unrelieved("energy", set()) == "recharge"
+    assert model.unrelieved("energy", {"recharge"}) is None
+    assert model.unrelieved("play", set()) == "chase_ball"
+    assert model.unrelieved("rest", set()) is None
+    charged = trace(40, -0.002)
+    charged.sensors[-1] = [0.04]                                # on the dock at last
+    model.add("recharge", charged)
+    model.add("chase_ball", trace(10, -0.002, catch_at=9))
+    assert model.unrelieved("energy", set()) is None and model.unrelieved("play", set()) is None
+
+
+@pytest.mark.parametrize("retry", [True, False])
+def test_retry_unrelieved_tries_the_recharge_again_under_energy_where_the_plan_would_not(retry):
+    """Planned on recharges that never charged, the model chooses something else under
+    energy; with ``retry_unrelieved`` the DMS chooses the recharge (its summary's greedy
+    rows still say what the model values)."""
+    c = DmsConfig(values="drive_model", decision_every=5,
+                  drive_model=DriveModelConfig(min_runs=1, retry_unrelieved=retry))
+    dms = Dms(c, seed=0)
+    for _ in range(3):
+        dms.model.add("recharge", trace(40, -0.01))
+        dms.model.add("chase_ball", trace(5, -0.001, catch_at=4))
+        dms.model.add("rest", trace(30, -0.001))
+    assert dms.planning
+    dms.drives.update(play=0.1, energy=0.5)
+    assert dms.model.best(dms.drives, set()) != "recharge"
+    skill, _ = dms.step(perception(1, battery=0.5))
+    assert dms.dominant(1) == "energy"
+    assert (skill.name == "recharge") is retry
+
+
 def test_oracle_motivations_take_the_oracles_skill_there_once_the_model_plans_and_the_planners_elsewhere():
     """The experiment of ``oracle_motivations = ["rest"]``: every choice made while rested
     once the model plans is the oracle's (recharging, or resting once the battery is full),

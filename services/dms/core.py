@@ -724,7 +724,8 @@ class Dms:
             name = self.oracle(motivation, blocked)
             return next(s for s in self.skills if s.name == name)
         if self.planning:
-            name = self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
+            name = self.model.unrelieved(motivation, blocked) if self.config.drive_model.retry_unrelieved else None
+            name = name or self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
             return next(s for s in self.skills if s.name == name)
         if self.model is not None and self.config.drive_model.until_ready == "fewest_runs":
             name = self.model.short_of_runs(blocked, motivation)

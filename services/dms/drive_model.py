@@ -109,6 +109,14 @@ class DriveModelConfig(Config):
     # play seven periods running, its play drive rising from 0.2 to 0.87, and the model
     # planned from iteration 489 on.
     until_ready: str = "q"
+    # Once the model plans: under a drive whose skill none of the kept runs shows relieving
+    # it (no recharge that ever charged, no chase that ever caught), that skill is chosen,
+    # tried again, rather than planned around: its runs say only that it has not worked yet,
+    # and planned around it the drive can only grow. With min_runs = 2 seed 6 of bench/dms.py
+    # kept two recharges chosen when rested, both interrupted on the way, and chased or
+    # rested under energy for 800 iterations, 327 of them on a flat battery. The summary's
+    # greedy rows leave it out (it is exploration, not what the model values).
+    retry_unrelieved: bool = False
 
     def __post_init__(self) -> None:
         check_range("grid", self.grid, 2)
@@ -313,6 +321,27 @@ class DriveModel:
         if not short:
             return None
         return min(short, key=lambda n: (self.skills[n].motivation != motivation, len(self.runs[n])))
+
+    def unrelieved(self, motivation: str, blocked: set[str]) -> str | None:
+        """``retry_unrelieved``: the skill serving the drive of ``motivation``, not blocked,
+        none of whose kept runs relieved that drive on any iteration (a deficit drive's
+        sensor rose, a growing drive's target was caught); None where there is none (rest
+        has no drive)."""
+        drive = next((d for d in self.drives if d.name == motivation), None)
+        if drive is None:
+            return None
+        for name in self.names:
+            if self.skills[name].motivation != motivation or name in blocked:
+                continue
+            if drive.kind == "deficit":
+                column = self.deficits.index(drive)
+                relieved = any((run.sensors[:, column] > 0.0).any() for run in self.runs[name])
+            else:
+                column = self.targets.index(drive.target)
+                relieved = any(run.caught_events[:, column].any() for run in self.runs[name])
+            if not relieved:
+                return name
+        return None
 
     # --- replaying a run from other drives --------------------------------------------
 
