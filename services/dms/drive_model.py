@@ -113,8 +113,8 @@ class DriveModelConfig(Config):
     # it (no recharge that ever charged, no chase that ever caught), that skill is chosen,
     # tried again, rather than planned around: its runs say only that it has not worked yet,
     # and planned around it the drive can only grow. With min_runs = 2 seed 6 of bench/dms.py
-    # kept two recharges chosen when rested, both interrupted on the way, and chased or
-    # rested under energy for 800 iterations, 327 of them on a flat battery. The summary's
+    # kept two recharges, both interrupted before the dock, and from iteration 198 chased or
+    # rested under energy and never recharged again, 327 iterations on a flat battery. The summary's
     # greedy rows leave it out (it is exploration, not what the model values).
     retry_unrelieved: bool = False
 
