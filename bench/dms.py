@@ -17,9 +17,14 @@ iterations on which the learner's choice is the oracle's), with the Q updates th
 0: never tried, greedy on its initial value); skill switches per 100 iterations; each
 skill's runs by what ended them (`skill_endings`: its period, a catch, its max_iterations,
 its becoming blocked, an interruption); with `[dms] values = "drive_model"` the iteration
-the drive model began to choose (`planning_from_iteration`). Over all seeds: the visited
-states where the greedy policy differs from the oracle's (`states_disagreeing`) and how
-many of those are on a skill never tried there.
+the drive model began to choose (`planning_from_iteration`); the share of the learned
+policy's own choices (the drive model once it plans, the Q tables once they exploit) that
+were the oracle's at that moment (`choice_agreement`; each greedy row also has its state's
+`choices`, the most frequent one, `chosen`, and `choices_agreeing`). Over all seeds: the
+visited states where the greedy policy differs from the oracle's (`states_disagreeing`)
+and how many of those are on a skill never tried there, and the seeds on which most of the
+learned policy's choices were the oracle's in every state where it chose
+(`seeds_choosing_as_oracle`).
 
     python bench/dms.py [--quick] [--seeds A-B] [--iterations N] [--config FILE]
                         [--set PROCESS.FIELD=VALUE ...] [--json PATH] [--jobs N]
@@ -116,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                          "policy_agreement": by["q"]["policy_agreement"],
                          # Older result files, reused as baselines, have none: None.
                          "iteration_agreement": by["q"].get("iteration_agreement"),
+                         # The learned policy's own choices (older result files have none: None).
+                         "choice_agreement": by["q"].get("choice_agreement"),
                          "skill_switches_per_100": {p: by[p]["skill_switches_per_100"] for p in POLICIES},
                          "catches": {p: by[p]["catches"] for p in POLICIES},
                          "battery_end": {p: by[p]["battery_end"] for p in POLICIES},
@@ -203,6 +210,12 @@ def summarize(per_seed: list[dict]) -> dict:
             "median_normalized_wellbeing_where_valid": _median([r["normalized_wellbeing"] for r in valid]),
               "median_policy_agreement": _median([r["policy_agreement"] for r in per_seed]),
               "median_iteration_agreement": _median([r.get("iteration_agreement") for r in per_seed]),
+              "median_choice_agreement": _median([r.get("choice_agreement") for r in per_seed]),
+              # Seeds on which, in every state where the learned policy chose, most of its
+              # choices were the oracle's: the goal's agreement judged by what the robot did.
+              "seeds_choosing_as_oracle": sum(
+                  all(2 * g["choices_agreeing"] > g["choices"] for g in r["greedy_policy"] if g.get("choices"))
+                  and any(g.get("choices") for g in r["greedy_policy"]) for r in per_seed),
               # The iteration the drive model began to choose (values = "drive_model"; None
               # where it never did, or in result files older than the figure).
               "median_planning_from_iteration": _median([r.get("planning_from_iteration") for r in per_seed]),
@@ -277,6 +290,10 @@ def report(result: dict) -> None:
           f"the visited iterations (median over seeds); in the disagreeing states on "
           f"{fmt(result.get('disagreeing_states_agreeing'), '.2f')} of theirs, the learner expecting to gain "
           f"{fmt(result.get('disagreeing_states_value_gap'), '.4f')} by differing (mean)")
+    if result.get("median_choice_agreement") is not None:
+        print(f"  the learned policy's own choices were the oracle's on {fmt(result['median_choice_agreement'], '.2f')} "
+              f"of them (median over seeds); most of them in every state where it chose on "
+              f"{result['seeds_choosing_as_oracle']}/{len(per_seed)} seeds")
     if result.get("median_planning_from_iteration") is not None:
         print(f"  the drive model chose from iteration {fmt(result['median_planning_from_iteration'], '.0f')} on "
               "(median over seeds)")

@@ -189,6 +189,35 @@ def test_retry_unrelieved_tries_the_recharge_again_under_energy_where_the_plan_w
     assert (skill.name == "recharge") is retry
 
 
+def test_the_summary_counts_the_learned_policys_own_choices_beside_the_oracles():
+    """Each greedy row also says what the robot chose in its state once the model planned
+    (not before: exploration), and how many of those choices were the oracle's then."""
+    c = DmsConfig(values="drive_model", decision_every=5,
+                  drive_model=DriveModelConfig(min_runs=2, until_ready="fewest_runs"))
+    dms = Dms(c, seed=3)
+    record = DmsRecord()
+    rng = np.random.default_rng(0)
+    battery, tally = 0.9, {}
+    for seq in range(1, 400):
+        p = perception(seq, battery=battery, ball=(rng.uniform(0.2, 2.0), 0.1))
+        skill, _ = dms.step(p)
+        motivation = dms.dominant(seq)
+        state = dms.state(p, motivation)
+        record.add(dms, motivation, skill.name, state, battery)
+        battery = min(1.0, battery + 0.01) if skill.name == "recharge" else max(0.0, battery - 0.003)
+        if dms.active.iteration == dms.iteration and dms.planning:
+            key = tuple(sorted(state.items()))
+            made, agreeing = tally.get(key, (0, 0))
+            tally[key] = (made + 1, agreeing + (skill.name == dms.oracle(motivation, dms._blocked(p))))
+    summary = record.summary(dms)
+    rows = summary["greedy_policy"]
+    assert sum(r["choices"] for r in rows) == sum(n for n, _ in tally.values()) > 0
+    assert sorted((r["choices"], r["choices_agreeing"]) for r in rows if r["choices"]) == sorted(tally.values())
+    assert all(r["chosen"] in dms.model.names for r in rows if r["choices"])
+    made = sum(n for n, _ in tally.values())
+    assert summary["choice_agreement"] == pytest.approx(sum(k for _, k in tally.values()) / made)
+
+
 def test_oracle_motivations_take_the_oracles_skill_there_once_the_model_plans_and_the_planners_elsewhere():
     """The experiment of ``oracle_motivations = ["rest"]``: every choice made while rested
     once the model plans is the oracle's (recharging, or resting once the battery is full),

@@ -460,6 +460,10 @@ class Dms:
     # ended on the latest iteration, None when none did.
     endings: Counter = field(default_factory=Counter)
     ended: tuple[str, str] | None = None
+    # The choice made on the latest iteration by the learned policy (the drive model once it
+    # plans, the Q tables once they exploit), as (skill, the oracle's skill at the same
+    # moment); None on every other iteration, exploration's choices included.
+    policy_choice: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
         c = self.config
@@ -612,6 +616,7 @@ class Dms:
             self.deficit_sum += deficit
         motivation = self.dominant(p.seq)
         self.ended = None
+        self.policy_choice = None
         if self.config.scripted(p.seq) is not None:  # the motivation is given: no choice, no learning
             skill = next(s for s in self.skills if s.motivation == motivation)
             previous = self.active.skill if self.active else None
@@ -641,7 +646,10 @@ class Dms:
                 table = self._table(self.active.skill)
                 self.q.update(table, self.actions[table].index(self.active.skill.name), self.active.state, state,
                               reward, self.active.allowed, allowed, discount)
+        learned = self.config.policy == "q" and (self.planning if self.model is not None else self.q.exploiting)
         skill = self._choose(state, motivation, blocked, allowed)
+        if learned:
+            self.policy_choice = (skill.name, self.oracle(motivation, blocked))
         previous = self.active.skill if self.active else None
         changed = previous is None or previous.motivation != skill.motivation
         if changed and previous is not None:

@@ -27,6 +27,10 @@ class DmsRecord:
     visited_kept: int = 5000
     exploiting_from: int | None = None    # the iteration the exploitation phase began (alpha at its minimum)
     planning_from: int | None = None      # the iteration the drive model began to choose (values = "drive_model")
+    # Q state -> Counter of the learned policy's choices there (Dms.policy_choice: the skill
+    # and the oracle's skill at the same moment): what the robot chose, beside what the
+    # greedy rows say the final values would choose.
+    choices: dict[tuple, Counter] = field(default_factory=dict)
     _sums: list[float] = field(default_factory=list)
     # The same per block of Dms.comfort: what the Q update's reward is made of (wellbeing
     # itself at reward_exponent 1), so that a run can be scored as the learner scores it.
@@ -56,6 +60,8 @@ class DmsRecord:
             self.exploiting_from = self.iterations
         if self.planning_from is None and dms.planning:
             self.planning_from = self.iterations
+        if dms.policy_choice is not None:
+            self.choices.setdefault(key, Counter())[dms.policy_choice] += 1
 
     def mean_wellbeing(self, start: float, end: float) -> float | None:
         """Mean wellbeing over the fraction [start, end) of the run, at block resolution."""
@@ -85,7 +91,11 @@ class DmsRecord:
         share of the state's iterations on which the two choose the same (``agreeing``; with
         the Q tables 1 or 0) and how much more the learner values its choice than the
         oracle's (``value_gap``, in the Q update's reward; with the drive model the mean over
-        those iterations): a small gap is a near tie."""
+        those iterations): a small gap is a near tie. Beside what the final values would
+        choose, each row gives what the learned policy chose there (the drive model once it
+        planned, the Q tables once they exploited; exploration left out): its ``choices``,
+        the most frequent of them (``chosen``, None without any) and how many were the
+        oracle's at that moment (``choices_agreeing``)."""
         rows = []
         for state, motivation in sorted(self.visited.items()):
             s = dict(state)
@@ -96,9 +106,18 @@ class DmsRecord:
                 greedy = dms.greedy(s)
                 oracle, updates = dms.oracle(motivation), dms.updates(s, greedy)
                 agreeing, gap = float(greedy == oracle), dms.q_value(s, greedy) - dms.q_value(s, oracle)
+            made = self.choices.get(state, Counter())
+            chosen = Counter()
+            for (mine, _), n in made.items():
+                chosen[mine] += n
             rows.append({"motivation": motivation, "in_view": in_view, "level": dms.state_level(s),
                          "greedy": greedy, "oracle": oracle, "greedy_updates": updates,
-                         "iterations": self.visits[state], "agreeing": agreeing, "value_gap": gap})
+                         "iterations": self.visits[state], "agreeing": agreeing, "value_gap": gap,
+                         # The learned policy's own choices in the state: how many, the most
+                         # frequent, and how many of them were the oracle's at that moment.
+                         "choices": sum(made.values()),
+                         "chosen": chosen.most_common(1)[0][0] if chosen else None,
+                         "choices_agreeing": sum(n for (mine, theirs), n in made.items() if mine == theirs)})
         return rows
 
     def summary(self, dms: Dms) -> dict:
@@ -111,6 +130,9 @@ class DmsRecord:
         # choice would be the oracle's (each state's share weighted by its iterations).
         spent = sum(r["iterations"] for r in policy)
         by_iteration = sum(r["agreeing"] * r["iterations"] for r in policy) / spent if spent else None
+        # The share of the learned policy's own choices that were the oracle's.
+        chose = sum(r["choices"] for r in policy)
+        by_choice = sum(r["choices_agreeing"] for r in policy) / chose if chose else None
         rewards: dict[str, dict[str, dict]] = {}
         for (motivation, skill), (n, total, ran) in sorted(dms.outcomes.items()):
             rewards.setdefault(motivation, {})[skill] = {"runs": int(n), "mean_reward": total / n,
@@ -129,7 +151,7 @@ class DmsRecord:
                 "exploiting_from_iteration": self.exploiting_from,
                 "planning_from_iteration": self.planning_from,
                 "greedy_policy": policy, "policy_agreement": agreement,
-                "iteration_agreement": by_iteration,
+                "iteration_agreement": by_iteration, "choice_agreement": by_choice,
                 # The reward (Dms.comfort's change) of each skill run that ended, by the
                 # motivation it was chosen under: what Q-learning learns from.
                 "skill_rewards": rewards, "skill_endings": endings}
