@@ -720,25 +720,23 @@ class Dms:
 
     def _choose(self, state: dict[str, int], motivation: str, blocked: set[str],
                 allowed: dict[str, list[int]]) -> Skill:
-        policy = self.config.policy
+        policy, dm = self.config.policy, self.config.drive_model
+        name = None
         if policy == "oracle":
             name = self.oracle(motivation, blocked)
-            return next(s for s in self.skills if s.name == name)
-        if policy == "random":
+        elif policy == "random":
             names = sorted({s.name for s in self.skills if s.name not in blocked})
             name = names[int(self.rng.integers(len(names)))]
+        elif self.planning:
+            if motivation in self.config.oracle_motivations:
+                name = self.oracle(motivation, blocked)
+            else:
+                retried = self.model.unrelieved(motivation, blocked) if dm.retry_unrelieved else None
+                name = retried or self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
+        elif self.model is not None and dm.until_ready == "fewest_runs":
+            name = self.model.short_of_runs(blocked, motivation)   # None: the Q tables choose
+        if name is not None:
             return next(s for s in self.skills if s.name == name)
-        if self.planning and motivation in self.config.oracle_motivations:
-            name = self.oracle(motivation, blocked)
-            return next(s for s in self.skills if s.name == name)
-        if self.planning:
-            name = self.model.unrelieved(motivation, blocked) if self.config.drive_model.retry_unrelieved else None
-            name = name or self.model.best(self.drives, blocked, self.at, self.view, self.iteration)
-            return next(s for s in self.skills if s.name == name)
-        if self.model is not None and self.config.drive_model.until_ready == "fewest_runs":
-            name = self.model.short_of_runs(blocked, motivation)
-            if name is not None:
-                return next(s for s in self.skills if s.name == name)
         by_skill = {name: [(t, a) for t in self.actions for a in allowed[t] if self.actions[t][a] == name]
                     for name in dict.fromkeys(s.name for s in self.skills)}
         table, action = self.q.choose(state, self.rng, allowed, list(by_skill.values()))

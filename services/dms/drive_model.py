@@ -30,7 +30,7 @@ import numpy as np
 from mdb.config import Config, check_choice, check_range
 
 if TYPE_CHECKING:  # the DMS's configuration; core imports this module
-    from services.dms.core import DmsConfig
+    from services.dms.core import DmsConfig, DriveConfig
 
 REST = "rest"   # the motivation when no drive presses (every drive below rest_below)
 MAX_GRID_POINTS = 20_000   # grid ** drives: three drives at 27 points per drive
@@ -327,21 +327,12 @@ class DriveModel:
         none of whose kept runs relieved that drive on any iteration (a deficit drive's
         sensor rose, a growing drive's target was caught); None where there is none (rest
         has no drive)."""
-        drive = next((d for d in self.drives if d.name == motivation), None)
+        drive = self._drive(motivation)
         if drive is None:
             return None
-        for name in self.names:
-            if self.skills[name].motivation != motivation or name in blocked:
-                continue
-            if drive.kind == "deficit":
-                column = self.deficits.index(drive)
-                relieved = any((run.sensors[:, column] > 0.0).any() for run in self.runs[name])
-            else:
-                column = self.targets.index(drive.target)
-                relieved = any(run.caught_events[:, column].any() for run in self.runs[name])
-            if not relieved:
-                return name
-        return None
+        return next((name for name in self.names
+                     if self.skills[name].motivation == motivation and name not in blocked
+                     and not any(self._relief(drive, run).any() for run in self.runs[name])), None)
 
     # --- replaying a run from other drives --------------------------------------------
 
@@ -453,12 +444,19 @@ class DriveModel:
         """Whether the last iteration of ``run`` relieved the drive ``skill`` serves (a deficit
         drive's sensor rose, a growing drive's target was caught); a skill of rest has no drive
         and always goes on."""
-        drive = next((d for d in self.drives if d.name == skill.motivation), None)
-        if drive is None:
-            return True
+        drive = self._drive(skill.motivation)
+        return True if drive is None else bool(self._relief(drive, run)[-1])
+
+    def _drive(self, motivation: str) -> "DriveConfig | None":
+        """The drive of ``motivation``, None for rest."""
+        return next((d for d in self.drives if d.name == motivation), None)
+
+    def _relief(self, drive: "DriveConfig", run: Run) -> np.ndarray:
+        """(k,) bool: the iterations of ``run`` that relieved ``drive`` (a deficit drive's
+        sensor rose, a growing drive's target was caught)."""
         if drive.kind == "deficit":
-            return bool(run.sensors[-1, self.deficits.index(drive)] > 0.0)
-        return bool(run.caught_events[-1, self.targets.index(drive.target)])
+            return run.sensors[:, self.deficits.index(drive)] > 0.0
+        return run.caught_events[:, self.targets.index(drive.target)]
 
     def _corners(self, drives: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Multilinear interpolation on the grid: for each row of ``drives`` the indices of
